@@ -1,0 +1,1 @@
+"""PyTorch side of taichi-quad: networks, losses, trainers, baselines and evaluation."""

@@ -1,0 +1,100 @@
+"""`taichi-quad bench`: the one home of the project's benchmarks.
+
+Each benchmark is a function returning a flat dict of named numbers; `run_bench` prints
+one line per number and can write them all as one flat JSON object.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import torch
+
+
+def _timeit(fn, repeats: int, warmup: int = 3) -> float:
+    """Median wall time of `fn()` in seconds."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    times.sort()
+    return times[len(times) // 2]
+
+
+def bench_step(batch_size: int = 64) -> dict:
+    """Forward + backward of one dynamics step at B = 64, float32."""
+    from taichi_quad import dynamics as dyn
+    from taichi_quad import QuadEnv, SimConfig
+
+    env = QuadEnv(SimConfig(batch_size=batch_size), seed=0).reset()
+    state = env.state.clone().requires_grad_(True)
+    action = torch.zeros(batch_size, 3)
+    action[:, 2] = 9.81
+    action.requires_grad_(True)
+    env.step(action.detach())
+    params = torch.zeros(batch_size, dyn.PARAM_DIM)
+    params[:, dyn.PARAM_DT] = 1 / 15
+    params[:, dyn.PARAM_LAMBDA] = 12.0
+    params[:, dyn.PARAM_THRUST_SCALE] = 1.0
+    params[:, dyn.PARAM_DRAG_LIN] = 0.375
+    params[:, dyn.PARAM_DRAG_LIN_UP] = 0.375
+    params[:, dyn.PARAM_HEADING] = 1.0
+    params[:, dyn.PARAM_YAW_RATE] = 6.0
+    params[:, dyn.PARAM_GRAVITY + 2] = -9.80665
+    grad = torch.ones(batch_size, dyn.STATE_DIM)
+
+    def fwd_bwd():
+        out = dyn.dynamics_step(state, action, params, 0.92, "state")
+        out.backward(grad)
+
+    horizon = 150
+
+    def rollout_fwd_bwd():
+        x = state
+        for _ in range(horizon):
+            x = dyn.dynamics_step(x, action, params, 0.92, "state")
+        x.backward(grad)
+
+    def fwd():
+        with torch.no_grad():
+            dyn.dynamics_step(state, action, params, 0.92, "state")
+
+    def env_step():
+        with torch.no_grad():
+            env.step(action.detach())
+
+    return {
+        # Per step of a 150-step rollout, forward then one backward (as in training).
+        "step_fwd_bwd_ms": 1e3 * _timeit(rollout_fwd_bwd, 30) / horizon,
+        # One isolated step: includes starting the autograd engine once per step.
+        "step_fwd_bwd_isolated_ms": 1e3 * _timeit(fwd_bwd, 2000),
+        "step_fwd_ms": 1e3 * _timeit(fwd, 2000),
+        "env_step_fwd_ms": 1e3 * _timeit(env_step, 1000),
+    }
+
+
+BENCHMARKS = {
+    "step": bench_step,
+}
+
+
+def run_bench(json_out: str | None = None, only: str | None = None) -> dict:
+    names = list(BENCHMARKS) if not only else [n.strip() for n in only.split(",") if n.strip()]
+    unknown = [n for n in names if n not in BENCHMARKS]
+    if unknown:
+        raise SystemExit(f"unknown benchmark(s) {unknown}; known: {sorted(BENCHMARKS)}")
+    rows: dict = {"torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count()}
+    for name in names:
+        result = BENCHMARKS[name]()
+        for key, value in result.items():
+            print(f"{key:32s} {value:12.4f}", flush=True)
+        rows.update(result)
+    if json_out:
+        os.makedirs(os.path.dirname(os.path.abspath(json_out)), exist_ok=True)
+        with open(json_out, "w") as f:
+            json.dump(rows, f, indent=2)
+    return rows

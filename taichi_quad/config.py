@@ -1,0 +1,121 @@
+"""Every physical and numerical parameter of the simulator, in one dataclass."""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+DECAY_MODES = ("state", "position_velocity")
+GRAVITY = 9.80665
+
+
+@dataclass
+class SimConfig:
+    """Parameters of the batched point-mass quadrotor (paper: "Differentiable physics
+    simulation", Supplementary S1; ../shared/REFERENCE.md "Point-mass dynamics").
+
+    Spreads are per-environment randomisation drawn at `QuadEnv.reset()`; set
+    `randomize=False` to fly every environment with the nominal values and no wind,
+    disturbance or thrust error.
+    """
+
+    batch_size: int = 64
+    """B, environments simulated in parallel."""
+    dt: float = 1.0 / 15.0
+    """Delta t, the control period in seconds (15 Hz)."""
+    dt_jitter: float = 0.1 / 15.0
+    """Std of the per-step, per-environment time step: dt_k ~ N(dt, dt_jitter^2). 0 = off."""
+    decay_alpha: float = 0.92
+    """alpha (1/s), temporal gradient decay: state gradients scaled by e^{-alpha dt} per
+    step in the backward pass. 0 = plain backpropagation through time."""
+    decay_mode: str = "state"
+    """"state": the paper's formula, every state-to-state Jacobian dx_{k+1}/dx_k is scaled;
+    "position_velocity": the published code's variant, only the gradients carried into
+    position and velocity are scaled."""
+    latency_lambda: float = 12.0
+    """lambda (1/s), rate of the flight controller's exponential response
+    eta(t) = lambda e^{-lambda (t - tau)}; tau is one control step."""
+    latency_lambda_std: float = 1.2
+    """Std of lambda across environments."""
+    drag_quadratic: float = 0.01
+    """theta_1 (1/m), quadratic drag a = -theta_1 |v_rel| v_rel."""
+    drag_quadratic_spread: float = 0.005
+    """theta_1 is drawn from U(theta_1 - spread, theta_1 + spread), clipped at 0."""
+    drag_linear: float = 0.375
+    """theta_2 (1/s), linear drag along the body's forward and left axes."""
+    drag_linear_spread: float = 0.075
+    """theta_2 is drawn from U(theta_2 - spread, theta_2 + spread) (code: U(0.3, 0.45))."""
+    drag_linear_up_scale: float = 1.0
+    """The linear drag along the body's up axis is theta_2 times this factor."""
+    wind_std: tuple[float, float, float] = (1.0, 1.0, 0.2)
+    """Std (m/s) per world axis of the constant per-episode wind velocity."""
+    disturbance_std: float = 0.2
+    """Stationary std (m/s^2) of the Ornstein-Uhlenbeck disturbance acceleration."""
+    disturbance_tau: float = 4.0
+    """Correlation time (s) of the disturbance process."""
+    thrust_error_std: float = 0.01
+    """Thrust-estimation error: the applied command is scaled by (1 + N(0, std^2))."""
+    yaw_rate: float = 6.0
+    """Rate (1/s) at which the forward axis turns towards the desired heading:
+    f <- f + (1 - e^{-yaw_rate dt}) (h - f), then made orthogonal to the up axis."""
+    gravity: float = GRAVITY
+    """|g| (m/s^2); gravity is (0, 0, -gravity) in the world frame (z up)."""
+    randomize: bool = True
+    """Draw the per-environment parameters above; False flies the nominal model."""
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first invalid field."""
+        def bad(name: str, why: str) -> ValueError:
+            return ValueError(f"SimConfig.{name} = {getattr(self, name)!r}: {why}")
+
+        if not isinstance(self.batch_size, int) or self.batch_size < 1:
+            raise bad("batch_size", "must be a positive integer")
+        for name in dataclasses.fields(self):
+            value = getattr(self, name.name)
+            if isinstance(value, float) and not math.isfinite(value):
+                raise bad(name.name, "must be finite")
+        if self.dt <= 0:
+            raise bad("dt", "must be > 0")
+        if self.dt_jitter < 0 or self.dt_jitter > 0.3 * self.dt:
+            raise bad("dt_jitter", "must be in [0, 0.3 dt] so every step keeps dt > 0")
+        if self.decay_alpha < 0:
+            raise bad("decay_alpha", "must be >= 0 (0 = plain BPTT)")
+        if self.decay_mode not in DECAY_MODES:
+            raise bad("decay_mode", f"must be one of {DECAY_MODES}")
+        if self.latency_lambda <= 0:
+            raise bad("latency_lambda", "must be > 0 (it is a rate, 1/s)")
+        for name in ("latency_lambda_std", "drag_quadratic", "drag_quadratic_spread",
+                     "drag_linear", "drag_linear_spread", "drag_linear_up_scale",
+                     "disturbance_std", "thrust_error_std", "yaw_rate"):
+            if getattr(self, name) < 0:
+                raise bad(name, "must be >= 0")
+        if self.drag_linear_spread > self.drag_linear:
+            raise bad("drag_linear_spread", "must not exceed drag_linear (negative drag)")
+        if self.disturbance_tau <= 0:
+            raise bad("disturbance_tau", "must be > 0")
+        if len(self.wind_std) != 3 or any(w < 0 for w in self.wind_std):
+            raise bad("wind_std", "must be three non-negative numbers")
+        if self.gravity < 0:
+            raise bad("gravity", "must be >= 0")
+
+    def replace(self, **changes) -> "SimConfig":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["wind_std"] = list(self.wind_std)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "SimConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown SimConfig fields: {sorted(unknown)}")
+        d = dict(d)
+        if "wind_std" in d:
+            d["wind_std"] = tuple(d["wind_std"])
+        return cls(**d)

@@ -1,0 +1,172 @@
+"""`QuadEnv`: the batched, differentiable quadrotor environment (state as torch tensors)."""
+from __future__ import annotations
+
+import math
+
+import torch
+
+from . import dynamics as dyn
+from .config import SimConfig
+
+
+def check_tensor(name: str, x, shape: tuple, dtype: torch.dtype) -> torch.Tensor:
+    """Raise ValueError naming what is wrong with a user-supplied tensor."""
+    if not isinstance(x, torch.Tensor):
+        raise ValueError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+    if x.device.type != "cpu":
+        raise ValueError(f"{name} must be on the CPU, got device {x.device}")
+    if x.dtype != dtype:
+        raise ValueError(f"{name} must have dtype {dtype}, got {x.dtype}")
+    if tuple(x.shape) != tuple(shape):
+        raise ValueError(f"{name} must have shape {list(shape)}, got {list(x.shape)}")
+    if not x.is_contiguous():
+        raise ValueError(f"{name} must be contiguous (call .contiguous() first)")
+    if not torch.isfinite(x).all():
+        raise ValueError(f"{name} contains NaN or inf")
+    return x
+
+
+class QuadEnv:
+    """B point-mass quadrotors with latency, drag, wind and disturbances.
+
+    `step(action)` takes `action [B, 3]`: the desired thrust acceleration u_k in the
+    world frame (m/s^2), the specific force the rotors should produce, gravity NOT
+    included (hover: u = (0, 0, +9.80665)). It reaches the vehicle one step later
+    (latency tau = dt) through the exponential response with rate lambda.
+
+    After `step`, `p`, `v`, `a` (and `u_hat`, `R`) carry autograd history back to every
+    earlier action; the backward applies the temporal gradient decay of `config`.
+    Everything is deterministic given `seed` and the actions.
+    """
+
+    def __init__(self, config: SimConfig | None = None, seed: int = 0,
+                 dtype: torch.dtype = torch.float32):
+        if dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+        self.config = config if config is not None else SimConfig()
+        self.config.validate()
+        self.dtype = dtype
+        self.batch_size = self.config.batch_size
+        self.generator = torch.Generator().manual_seed(int(seed))
+        self.state: torch.Tensor | None = None
+
+    # -- random draws, all from self.generator -------------------------------------------
+    def _randn(self, *shape) -> torch.Tensor:
+        return torch.randn(*shape, generator=self.generator, dtype=torch.float64)
+
+    def _rand(self, *shape) -> torch.Tensor:
+        return torch.rand(*shape, generator=self.generator, dtype=torch.float64)
+
+    def _randomize_dynamics(self) -> None:
+        c, B = self.config, self.batch_size
+        on = 1.0 if c.randomize else 0.0
+        self.latency_lambda = (c.latency_lambda + on * c.latency_lambda_std * self._randn(B)).clamp(min=0.25 * c.latency_lambda)
+        self.thrust_scale = 1.0 + on * c.thrust_error_std * self._randn(B)
+        self.drag_quadratic = (c.drag_quadratic + on * c.drag_quadratic_spread * (2 * self._rand(B) - 1)).clamp(min=0.0)
+        self.drag_linear = c.drag_linear + on * c.drag_linear_spread * (2 * self._rand(B) - 1)
+        self.wind = on * self._randn(B, 3) * torch.tensor(c.wind_std, dtype=torch.float64)
+        self.disturbance = on * c.disturbance_std * self._randn(B, 3)
+        gravity = torch.tensor([0.0, 0.0, -c.gravity], dtype=torch.float64)
+        # Constant columns of the per-step parameter block.
+        self._static_params = torch.cat([
+            self.latency_lambda[:, None], self.thrust_scale[:, None],
+            self.drag_quadratic[:, None], self.drag_linear[:, None],
+            (self.drag_linear * c.drag_linear_up_scale)[:, None], self.wind,
+        ], dim=1)
+        self._tail_params = torch.cat([
+            torch.full((B, 1), c.yaw_rate, dtype=torch.float64), gravity.expand(B, 3)], dim=1)
+
+    # -- episode --------------------------------------------------------------------------
+    def reset(self, start: torch.Tensor | None = None, goal: torch.Tensor | None = None,
+              velocity: torch.Tensor | None = None) -> "QuadEnv":
+        """Start a new episode: hover at `start [B, 3]` (default origin) facing `goal
+        [B, 3]` (default 20 m ahead along x), with optional initial `velocity [B, 3]`."""
+        B, dt = self.batch_size, self.dtype
+        start = torch.zeros(B, 3, dtype=dt) if start is None else check_tensor("start", start, (B, 3), dt)
+        if goal is None:
+            goal = start + torch.tensor([20.0, 0.0, 0.0], dtype=dt)
+        goal = check_tensor("goal", goal, (B, 3), dt)
+        velocity = torch.zeros(B, 3, dtype=dt) if velocity is None else check_tensor("velocity", velocity, (B, 3), dt)
+        self._randomize_dynamics()
+        self.goal = goal.detach().clone()
+        hover = torch.tensor([0.0, 0.0, self.config.gravity], dtype=dt).expand(B, 3)
+        heading = self.heading_to_goal(start)
+        up = torch.tensor([0.0, 0.0, 1.0], dtype=dt).expand(B, 3)
+        rotation = torch.stack([heading, torch.cross(up, heading, dim=1), up], dim=2)
+        self.state = torch.cat([
+            start, velocity, torch.zeros(B, 3, dtype=dt), hover, hover,
+            rotation.reshape(B, 9)], dim=1).contiguous()
+        self.step_count = 0
+        self.time = torch.zeros(B, dtype=torch.float64)
+        self.last_dt = torch.full((B,), self.config.dt, dtype=torch.float64)
+        return self
+
+    def heading_to_goal(self, p: torch.Tensor) -> torch.Tensor:
+        """Unit horizontal direction from `p` to the goal (no gradient)."""
+        d = (self.goal - p.detach()).clone()
+        d[:, 2] = 0
+        n = d.norm(dim=1, keepdim=True)
+        fallback = torch.tensor([1.0, 0.0, 0.0], dtype=d.dtype).expand_as(d)
+        return torch.where(n > 1e-6, d / n.clamp(min=1e-6), fallback)
+
+    def _draw_dt(self) -> torch.Tensor:
+        c = self.config
+        return c.dt + c.dt_jitter * self._randn(self.batch_size)
+
+    def _advance_disturbance(self, dt: torch.Tensor) -> None:
+        """Ornstein-Uhlenbeck: d' = d e^{-dt/tau} + sigma sqrt(1 - e^{-2 dt/tau}) xi."""
+        c = self.config
+        noise = self._randn(self.batch_size, 3)
+        if not c.randomize:
+            return
+        keep = torch.exp(-dt / c.disturbance_tau)[:, None]
+        self.disturbance = self.disturbance * keep + c.disturbance_std * torch.sqrt(1 - keep ** 2) * noise
+
+    def step(self, action: torch.Tensor, heading: torch.Tensor | None = None) -> "QuadEnv":
+        """Advance every environment one control step with thrust command `action [B, 3]`.
+        `heading [B, 3]` (unit, horizontal; default: towards the goal) is where the
+        forward axis turns to."""
+        if self.state is None:
+            raise RuntimeError("call reset() before step()")
+        B = self.batch_size
+        check_tensor("action", action, (B, 3), self.dtype)
+        heading = self.heading_to_goal(self.p) if heading is None else check_tensor("heading", heading, (B, 3), self.dtype)
+        dt = self._draw_dt()
+        self._advance_disturbance(dt)
+        params = torch.cat([dt[:, None], self._static_params, self.disturbance,
+                            heading.detach().to(torch.float64), self._tail_params], dim=1)
+        params = params.to(self.dtype).contiguous()
+        c = self.config
+        self.state = dyn.dynamics_step(self.state, action, params, c.decay_alpha, c.decay_mode)
+        self.step_count += 1
+        self.time = self.time + dt
+        self.last_dt = dt
+        return self
+
+    # -- views of the packed state (they carry autograd history) -------------------------
+    @property
+    def p(self) -> torch.Tensor:
+        return self.state[:, dyn.P:dyn.P + 3]
+
+    @property
+    def v(self) -> torch.Tensor:
+        return self.state[:, dyn.V:dyn.V + 3]
+
+    @property
+    def a(self) -> torch.Tensor:
+        return self.state[:, dyn.A:dyn.A + 3]
+
+    @property
+    def u_hat(self) -> torch.Tensor:
+        """Filtered thrust command applied by the flight controller."""
+        return self.state[:, dyn.U_HAT:dyn.U_HAT + 3]
+
+    @property
+    def u_delayed(self) -> torch.Tensor:
+        """The command issued last step, applied (through the filter) this step."""
+        return self.state[:, dyn.U_DELAYED:dyn.U_DELAYED + 3]
+
+    @property
+    def R(self) -> torch.Tensor:
+        """Attitude [B, 3, 3]: columns are the forward, left and up axes (world frame)."""
+        return self.state[:, dyn.ROT:dyn.ROT + 9].reshape(-1, 3, 3)

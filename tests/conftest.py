@@ -1,0 +1,40 @@
+import pytest
+import torch
+
+from taichi_quad import dynamics as dyn
+
+
+def random_rotation(B, generator, dtype):
+    q = torch.linalg.qr(torch.randn(B, 3, 3, generator=generator, dtype=torch.float64))[0]
+    det = torch.linalg.det(q)
+    q[:, :, 2] *= det[:, None]
+    return q.to(dtype)
+
+
+def random_state_and_params(B, seed=0, dtype=torch.float64):
+    """Random states (any attitude, fast motion) and randomised per-step parameters."""
+    g = torch.Generator().manual_seed(seed)
+    rn = lambda *s: torch.randn(*s, generator=g, dtype=torch.float64)
+    R = random_rotation(B, g, torch.float64)
+    state = torch.cat([rn(B, 3) * 3, rn(B, 3) * 4, rn(B, 3) * 3,
+                       rn(B, 3) * 3 + torch.tensor([0, 0, 9.8], dtype=torch.float64),
+                       rn(B, 3) * 3 + torch.tensor([0, 0, 9.8], dtype=torch.float64),
+                       R.reshape(B, 9)], dim=1)
+    heading = rn(B, 3)
+    heading[:, 2] = 0
+    heading = heading / heading.norm(dim=1, keepdim=True)
+    params = torch.cat([
+        1 / 15 + 0.007 * rn(B, 1), 12 + 1.2 * rn(B, 1), 1 + 0.01 * rn(B, 1),
+        0.01 + 0.005 * torch.rand(B, 1, generator=g, dtype=torch.float64),
+        0.3 + 0.15 * torch.rand(B, 1, generator=g, dtype=torch.float64),
+        0.2 + 0.2 * torch.rand(B, 1, generator=g, dtype=torch.float64),
+        rn(B, 3), 0.2 * rn(B, 3), heading, torch.full((B, 1), 6.0, dtype=torch.float64),
+        torch.tensor([0.0, 0.0, -9.80665], dtype=torch.float64).expand(B, 3)], dim=1)
+    assert params.shape[1] == dyn.PARAM_DIM
+    action = rn(B, 3) * 3 + torch.tensor([0, 0, 9.8], dtype=torch.float64)
+    return state.to(dtype).contiguous(), action.to(dtype).contiguous(), params.to(dtype).contiguous()
+
+
+@pytest.fixture
+def float64_batch():
+    return random_state_and_params(8, seed=1)

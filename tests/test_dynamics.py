@@ -1,0 +1,213 @@
+"""The Taichi dynamics step against its PyTorch twin, gradients and decay."""
+import math
+
+import pytest
+import torch
+
+from taichi_quad import QuadEnv, SimConfig
+from taichi_quad import dynamics as dyn
+
+from conftest import random_state_and_params
+from reference_dynamics import reference_step
+
+
+def test_forward_matches_twin_over_150_random_steps():
+    state, action, params = random_state_and_params(16, seed=2)
+    x_ti, x_ref = state, state
+    g = torch.Generator().manual_seed(3)
+    for k in range(150):
+        action = (torch.randn(16, 3, generator=g, dtype=torch.float64) * 3
+                  + torch.tensor([0.0, 0.0, 9.8], dtype=torch.float64))
+        x_ti = dyn.dynamics_step(x_ti, action, params)
+        x_ref = reference_step(x_ref, action, params)
+        err = (x_ti - x_ref).abs().max().item()
+        assert err < 1e-6, f"step {k}: max |taichi - twin| = {err}"
+
+
+@pytest.mark.parametrize("decay_alpha, decay_mode", [(0.0, "state"), (0.92, "state"),
+                                                     (0.92, "position_velocity")])
+def test_backward_matches_twin_autograd_over_rollout(decay_alpha, decay_mode):
+    state, _, params = random_state_and_params(6, seed=4)
+    g = torch.Generator().manual_seed(5)
+    actions = (torch.randn(40, 6, 3, generator=g, dtype=torch.float64) * 2
+               + torch.tensor([0.0, 0.0, 9.8], dtype=torch.float64))
+    grads = []
+    for step in (dyn.dynamics_step, reference_step):
+        s0 = state.clone().requires_grad_(True)
+        acts = actions.clone().requires_grad_(True)
+        x, loss = s0, 0.0
+        for k in range(40):
+            x = step(x, acts[k], params, decay_alpha, decay_mode)
+            loss = loss + (x[:, :3] ** 2).sum() + (x[:, 3:6] * x[:, 15:18]).sum() + x[:, 6:9].sum()
+        loss.backward()
+        grads.append((s0.grad, acts.grad))
+    torch.testing.assert_close(grads[0][0], grads[1][0], rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(grads[0][1], grads[1][1], rtol=1e-9, atol=1e-9)
+
+
+def test_gradcheck_float64_several_steps_decay_off():
+    state, action, params = random_state_and_params(3, seed=6)
+    actions = torch.stack([action, action.flip(0), action * 0.9]).requires_grad_(True)
+    state = state.requires_grad_(True)
+
+    def rollout(s, acts):
+        for k in range(acts.shape[0]):
+            s = dyn.dynamics_step(s, acts[k], params)
+        return s
+
+    assert torch.autograd.gradcheck(rollout, (state, actions), eps=1e-6, atol=1e-6, rtol=1e-5)
+
+
+def test_env_rollout_gradcheck_with_randomisation():
+    """Through QuadEnv with wind, drag, disturbance, latency and dt jitter drawn. The
+    heading is an input without gradient (like the paper's v_set), so it is held fixed."""
+    cfg = SimConfig(batch_size=3, decay_alpha=0.0)
+    heading = torch.tensor([[1.0, 0.0, 0.0], [0.6, 0.8, 0.0], [0.0, -1.0, 0.0]], dtype=torch.float64)
+
+    def rollout(actions):
+        env = QuadEnv(cfg, seed=7, dtype=torch.float64).reset()
+        for k in range(actions.shape[0]):
+            env.step(actions[k], heading=heading)
+        return torch.cat([env.p, env.v, env.a, env.R.reshape(3, 9)], dim=1)
+
+    actions = torch.randn(5, 3, 3, dtype=torch.float64) + torch.tensor([1.0, 0.5, 9.8], dtype=torch.float64)
+    assert torch.autograd.gradcheck(rollout, (actions.requires_grad_(True),), eps=1e-6, atol=1e-6)
+
+
+def _final_position_grads(decay_alpha, decay_mode, steps=30):
+    cfg = SimConfig(batch_size=2, dt_jitter=0.0, decay_alpha=decay_alpha, decay_mode=decay_mode)
+    env = QuadEnv(cfg, seed=8, dtype=torch.float64).reset()
+    actions = (torch.randn(steps, 2, 3, generator=torch.Generator().manual_seed(9), dtype=torch.float64)
+               + torch.tensor([2.0, 0.0, 9.8], dtype=torch.float64)).requires_grad_(True)
+    for k in range(steps):
+        env.step(actions[k])
+    env.p.sum().backward()
+    return actions.grad, cfg.dt
+
+
+def test_decayed_gradient_scales_by_exp_alpha_dt_per_transition():
+    alpha, steps = 0.92, 30
+    decayed, dt = _final_position_grads(alpha, "state", steps)
+    plain, _ = _final_position_grads(0.0, "state", steps)
+    checked = 0
+    for i in range(steps):
+        # action i enters the state after step i; m = steps - 1 - i transitions follow.
+        m = steps - 1 - i
+        mask = plain[i].abs() > 1e-10
+        if not mask.any():  # the last actions have not reached the position yet (latency)
+            assert i >= steps - 3
+            continue
+        checked += 1
+        ratio = decayed[i][mask] / plain[i][mask]
+        torch.testing.assert_close(ratio, torch.full_like(ratio, math.exp(-alpha * dt * m)),
+                                   rtol=1e-9, atol=0)
+    assert checked >= steps - 3
+
+
+def test_position_velocity_decay_follows_published_rule():
+    """Published code: only gradients carried into p and v are scaled by e^{-alpha dt};
+    checked against the twin with exactly that rule, and shown to differ from "state"."""
+    pv, _ = _final_position_grads(0.92, "position_velocity")
+    st, _ = _final_position_grads(0.92, "state")
+    plain, _ = _final_position_grads(0.0, "state")
+    assert not torch.allclose(pv, st)
+    # The last action reaches p only through the p/v path one transition later: scaled once.
+    # Earlier actions are scaled less than in "state" mode (u_hat and a carry gradient undecayed).
+    assert (pv[:-3].abs() >= st[:-3].abs() - 1e-12).all()
+    assert (pv[:-3].abs() <= plain[:-3].abs() + 1e-12).all()
+
+
+def test_forward_is_unchanged_by_decay():
+    state, action, params = random_state_and_params(4, seed=10)
+    a = dyn.dynamics_step(state, action, params, 0.0)
+    b = dyn.dynamics_step(state, action, params, 2.0, "position_velocity")
+    assert torch.equal(a, b)
+
+
+def test_env_is_deterministic_given_seed_and_actions():
+    def run(seed):
+        env = QuadEnv(SimConfig(batch_size=4), seed=seed).reset()
+        for k in range(20):
+            env.step(torch.tensor([[1.0, 0.0, 9.8]] * 4))
+        return env.state.clone()
+
+    assert torch.equal(run(3), run(3))
+    assert not torch.equal(run(3), run(4))
+
+
+def test_float32_follows_float64():
+    def run(dtype):
+        env = QuadEnv(SimConfig(batch_size=4), seed=11, dtype=dtype).reset()
+        for k in range(50):
+            env.step(torch.tensor([[1.0, 0.5, 9.8]] * 4, dtype=dtype))
+        return env.state.double()
+
+    torch.testing.assert_close(run(torch.float32), run(torch.float64), rtol=1e-4, atol=1e-4)
+
+
+def test_hover_command_holds_position_without_noise():
+    cfg = SimConfig(batch_size=2, randomize=False, dt_jitter=0.0)
+    env = QuadEnv(cfg, dtype=torch.float64).reset()
+    hover = torch.tensor([[0.0, 0.0, cfg.gravity]] * 2, dtype=torch.float64)
+    for _ in range(100):
+        env.step(hover)
+    assert env.p.abs().max() < 1e-9
+    torch.testing.assert_close(env.R[0], torch.eye(3, dtype=torch.float64))
+
+
+def test_attitude_up_axis_follows_thrust_and_forward_follows_heading():
+    cfg = SimConfig(batch_size=1, randomize=False, dt_jitter=0.0)
+    env = QuadEnv(cfg, dtype=torch.float64).reset(goal=torch.tensor([[0.0, 1000.0, 0.0]], dtype=torch.float64))
+    thrust = torch.tensor([[0.0, 3.0, 9.8]], dtype=torch.float64)
+    for _ in range(60):
+        env.step(thrust)
+    R = env.R[0]
+    torch.testing.assert_close(R[:, 2], thrust[0] / thrust[0].norm(), atol=1e-6, rtol=0)
+    torch.testing.assert_close(R.T @ R, torch.eye(3, dtype=torch.float64), atol=1e-9, rtol=0)
+    # forward axis: the goal's direction +y, made orthogonal to the tilted up axis
+    h = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+    up = R[:, 2]
+    expected = (h - (h @ up) * up) / (h - (h @ up) * up).norm()
+    torch.testing.assert_close(R[:, 0], expected, atol=1e-6, rtol=0)
+
+
+def test_constant_command_reaches_drag_limited_speed():
+    """With linear drag only, a constant horizontal thrust a_x settles at v = a_x / theta_2."""
+    cfg = SimConfig(batch_size=1, randomize=False, dt_jitter=0.0, drag_quadratic=0.0)
+    env = QuadEnv(cfg, dtype=torch.float64).reset()
+    cmd = torch.tensor([[1.5, 0.0, cfg.gravity]], dtype=torch.float64)
+    for _ in range(600):
+        env.step(cmd)
+    assert abs(env.v[0, 0].item() - 1.5 / cfg.drag_linear) < 2e-2
+
+
+BAD_ACTIONS = {
+    "shape": (torch.zeros(4, 2), "shape"),
+    "batch": (torch.zeros(3, 3), "shape"),
+    "dtype": (torch.zeros(4, 3, dtype=torch.float64), "dtype"),
+    "noncontig": (torch.zeros(3, 4).t(), "contiguous"),
+    "nan": (torch.full((4, 3), float("nan")), "NaN"),
+    "type": (None, "torch.Tensor"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_ACTIONS))
+def test_bad_action_raises_value_error_naming_problem(case):
+    env = QuadEnv(SimConfig(batch_size=4)).reset()
+    action, word = BAD_ACTIONS[case]
+    with pytest.raises(ValueError, match=word):
+        env.step(action)
+
+
+def test_action_on_other_device_is_rejected():
+    env = QuadEnv(SimConfig(batch_size=4)).reset()
+    with pytest.raises(ValueError, match="device"):
+        env.step(torch.zeros(4, 3, device="meta"))
+
+
+@pytest.mark.parametrize("field, value", [("dt", 0.0), ("dt", -0.1), ("latency_lambda", -1.0),
+                                          ("batch_size", 0), ("decay_mode", "bogus"),
+                                          ("decay_alpha", -1.0), ("drag_linear", -0.1)])
+def test_invalid_config_raises_value_error_naming_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        SimConfig(**{field: value})
