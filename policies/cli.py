@@ -16,6 +16,33 @@ def _cmd_bench(args) -> int:
     return 0
 
 
+def _cmd_train(args) -> int:
+    from .config_cli import apply_config_options
+    from .train import TrainingDiverged, load_checkpoint, preset, train
+
+    try:
+        if args.resume:
+            cfg = load_checkpoint(args.resume)["config"]
+        else:
+            cfg = preset(args.preset)
+        cfg = apply_config_options(cfg, args)
+    except ValueError as exc:
+        print(f"taichi-quad train: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        metrics = train(cfg, args.out, resume=args.resume, progress=not args.no_progress,
+                        stop_at=args.stop_at)
+    except TrainingDiverged as exc:
+        print(f"taichi-quad train: stopped: {exc}; the last good checkpoint is kept in {args.out}",
+              file=sys.stderr)
+        return 3
+    if metrics:
+        print(f"done: iteration {metrics['iter']}, loss {metrics['loss']:.4f}, "
+              f"success {metrics['success']:.2f}, avg speed {metrics['avg_speed']:.2f} m/s; "
+              f"checkpoint in {args.out}/checkpoint.pt")
+    return 0
+
+
 def _cmd_demo(args) -> int:
     from .demo import run_demo
     return run_demo(args)
@@ -32,6 +59,19 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--json", metavar="OUT", help="write all rows as one flat JSON object")
     bench.add_argument("--only", metavar="NAMES", help="comma-separated subset of benchmarks")
     bench.set_defaults(func=_cmd_bench)
+
+    from .config_cli import add_config_options
+    from .train import PRESETS
+
+    trainp = sub.add_parser("train", help="train the CRNN policy by BPTT through the simulator")
+    trainp.add_argument("--preset", default="quick", help=f"one of {', '.join(PRESETS)} (default quick)")
+    trainp.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    trainp.add_argument("--resume", metavar="CKPT", help="continue from a checkpoint (its config)")
+    trainp.add_argument("--stop-at", type=int, metavar="ITER",
+                        help="end this run after ITER iterations (resume it later)")
+    trainp.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_config_options(trainp)
+    trainp.set_defaults(func=_cmd_train)
 
     demo = sub.add_parser("demo", help="the main job: train the quick preset, evaluate, plot")
     demo.add_argument("--out", default="runs/demo", help="output directory")

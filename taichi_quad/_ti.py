@@ -5,6 +5,8 @@ kernel is compiled once per tensor dtype and reads/writes float32 or float64 sto
 directly (zero-copy). Arithmetic inside the kernels runs in float64
 (`default_fp=ti.f64`), so float32 tensors only round on load and store.
 """
+import contextlib
+import io
 import os
 
 import taichi as ti
@@ -18,10 +20,11 @@ def init() -> None:
     if _initialised:
         return
     threads = int(os.environ.get("TAICHI_QUAD_THREADS", os.cpu_count() or 1))
-    ti.init(
-        arch=ti.cpu,
-        default_fp=ti.f64,
-        log_level=ti.ERROR,
-        cpu_max_num_threads=max(1, threads),
-    )
+    with contextlib.redirect_stdout(io.StringIO()):  # ti.init prints its arch banner
+        ti.init(
+            arch=ti.cpu,
+            default_fp=ti.f64,
+            log_level=ti.ERROR,
+            cpu_max_num_threads=max(1, threads),
+        )
     _initialised = True

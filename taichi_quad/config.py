@@ -60,6 +60,15 @@ class SimConfig:
     f <- f + (1 - e^{-yaw_rate dt}) (h - f), then made orthogonal to the up axis."""
     gravity: float = GRAVITY
     """|g| (m/s^2); gravity is (0, 0, -gravity) in the world frame (z up)."""
+    camera_pitch_deg: float = 10.0
+    """The depth camera is mounted pitched up by this angle about the body's left axis
+    (REFERENCE: about 10 degrees; 20 in the published single-agent config)."""
+    camera_fov_x_half_tan: float = 0.82
+    """tan of half the horizontal field of view (both published configs: 0.82)."""
+    depth_width: int = 64
+    depth_height: int = 48
+    depth_noise_std: float = 0.02
+    """Gaussian noise added to the normalised depth input (paper code: 0.02)."""
     randomize: bool = True
     """Draw the per-environment parameters above; False flies the nominal model."""
 
@@ -98,6 +107,12 @@ class SimConfig:
             raise bad("disturbance_tau", "must be > 0")
         if len(self.wind_std) != 3 or any(w < 0 for w in self.wind_std):
             raise bad("wind_std", "must be three non-negative numbers")
+        if self.depth_width < 1 or self.depth_height < 1:
+            raise bad("depth_width", "depth image size must be positive")
+        if self.camera_fov_x_half_tan <= 0:
+            raise bad("camera_fov_x_half_tan", "must be > 0")
+        if self.depth_noise_std < 0:
+            raise bad("depth_noise_std", "must be >= 0")
         if self.gravity < 0:
             raise bad("gravity", "must be >= 0")
 

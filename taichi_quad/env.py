@@ -9,6 +9,10 @@ from . import dynamics as dyn
 from .config import SimConfig
 
 
+FAR_DISTANCE = 100.0
+"""Distance reported in empty space (no scene)."""
+
+
 def check_tensor(name: str, x, shape: tuple, dtype: torch.dtype) -> torch.Tensor:
     """Raise ValueError naming what is wrong with a user-supplied tensor."""
     if not isinstance(x, torch.Tensor):
@@ -78,10 +82,12 @@ class QuadEnv:
 
     # -- episode --------------------------------------------------------------------------
     def reset(self, start: torch.Tensor | None = None, goal: torch.Tensor | None = None,
-              velocity: torch.Tensor | None = None) -> "QuadEnv":
+              velocity: torch.Tensor | None = None, scene=None) -> "QuadEnv":
         """Start a new episode: hover at `start [B, 3]` (default origin) facing `goal
-        [B, 3]` (default 20 m ahead along x), with optional initial `velocity [B, 3]`."""
+        [B, 3]` (default 20 m ahead along x), with optional initial `velocity [B, 3]`,
+        among the obstacles of `scene` (a `Scene` of batch 1 or B; None: empty space)."""
         B, dt = self.batch_size, self.dtype
+        self.scene = scene
         start = torch.zeros(B, 3, dtype=dt) if start is None else check_tensor("start", start, (B, 3), dt)
         if goal is None:
             goal = start + torch.tensor([20.0, 0.0, 0.0], dtype=dt)
@@ -139,9 +145,42 @@ class QuadEnv:
         c = self.config
         self.state = dyn.dynamics_step(self.state, action, params, c.decay_alpha, c.decay_mode)
         self.step_count += 1
+        if self.scene is not None and self.scene.has_motion:
+            self.scene = self.scene.advance(dt)
         self.time = self.time + dt
         self.last_dt = dt
         return self
+
+    # -- sensing ------------------------------------------------------------------------
+    def camera_rotation(self) -> torch.Tensor:
+        """Camera axes [B, 3, 3] (forward, left, up): the body pitched up by
+        `camera_pitch_deg` about its left axis."""
+        from .render import camera_rotation
+        return camera_rotation(self.R.detach(), self.config.camera_pitch_deg)
+
+    def render_depth(self) -> torch.Tensor:
+        """The depth image `[B, H, W]` (planar depth, m) the camera sees now; no gradient."""
+        from .render import NO_HIT_DEPTH, render_depth
+        c = self.config
+        if self.scene is None:
+            return torch.full((self.batch_size, c.depth_height, c.depth_width), NO_HIT_DEPTH, dtype=self.dtype)
+        return render_depth(self.scene, self.p.detach().contiguous(), self.camera_rotation().contiguous(),
+                            width=c.depth_width, height=c.depth_height,
+                            fov_x_half_tan=c.camera_fov_x_half_tan)
+
+    def depth_input(self, generator: torch.Generator | None = None) -> torch.Tensor:
+        """The policy's depth input `[B, 12, 16]`: normalised, noised, max-pooled."""
+        from .render import depth_to_policy_input
+        return depth_to_policy_input(self.render_depth(), self.config.depth_noise_std,
+                                     generator if generator is not None else self.generator)
+
+    def obstacle_distance(self, points: torch.Tensor) -> torch.Tensor:
+        """Distance from `points [B, K, 3]` to the nearest obstacle surface, `[B, K]`,
+        differentiable in the points (exact derivative)."""
+        from .distance import obstacle_distance
+        if self.scene is None:
+            return torch.full(points.shape[:2], FAR_DISTANCE, dtype=points.dtype)
+        return obstacle_distance(self.scene, points)
 
     # -- views of the packed state (they carry autograd history) -------------------------
     @property

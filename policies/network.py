@@ -1,0 +1,77 @@
+"""The paper's CRNN policy (Method, "Network architecture")."""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+FEATURE_DIM = 192
+"""Width of the image feature, the state projection and the GRU (paper: 192)."""
+LEAKY_SLOPE = 0.05
+HEAD_INIT_SCALE = 0.01
+"""The published code scales the head's initial weights by 0.01: the first commands
+are close to hover."""
+DEPTH_INPUT_HW = (12, 16)
+"""The policy sees the depth image max-pooled to 16x12 (width x height)."""
+ACTION_DIM = 3
+VELOCITY_ESTIMATE_DIM = 3
+
+
+def state_dim(use_velocity: bool) -> int:
+    """target velocity (3) + up axis (3) + margin (1) [+ velocity (3)]."""
+    return 10 if use_velocity else 7
+
+
+class DepthStem(nn.Module):
+    """conv 32(k2) - 64(k3) - 128(k3), LeakyReLU(0.05), flatten, linear to 192.
+    `first_stride` 2 follows the published code (the paper states stride 1)."""
+
+    def __init__(self, first_stride: int = 2):
+        super().__init__()
+        h, w = DEPTH_INPUT_HW
+        h, w = (h - 2) // first_stride + 1, (w - 2) // first_stride + 1
+        h, w = h - 4, w - 4
+        self.layers = nn.Sequential(
+            nn.Conv2d(1, 32, 2, stride=first_stride, bias=False), nn.LeakyReLU(LEAKY_SLOPE),
+            nn.Conv2d(32, 64, 3, bias=False), nn.LeakyReLU(LEAKY_SLOPE),
+            nn.Conv2d(64, 128, 3, bias=False), nn.LeakyReLU(LEAKY_SLOPE),
+            nn.Flatten(), nn.Linear(128 * h * w, FEATURE_DIM, bias=False))
+
+    def forward(self, depth_input: torch.Tensor) -> torch.Tensor:
+        """`depth_input [N, 12, 16]` -> features `[N, 192]`."""
+        return self.layers(depth_input.unsqueeze(1))
+
+
+class CRNNPolicy(nn.Module):
+    """Depth stem + state projection, summed, into a GRU cell; a linear head gives the
+    net acceleration command (3) and a velocity estimate (3), both in the yaw-aligned
+    frame. `policies.rollout` turns them into the environment's world-frame action."""
+
+    def __init__(self, use_velocity: bool = True, first_stride: int = 2):
+        super().__init__()
+        self.use_velocity = use_velocity
+        self.first_stride = first_stride
+        self.stem = DepthStem(first_stride)
+        self.state_proj = nn.Linear(state_dim(use_velocity), FEATURE_DIM, bias=False)
+        self.gru = nn.GRUCell(FEATURE_DIM, FEATURE_DIM)
+        self.head = nn.Linear(FEATURE_DIM, ACTION_DIM + VELOCITY_ESTIMATE_DIM, bias=False)
+        with torch.no_grad():
+            self.head.weight.mul_(HEAD_INIT_SCALE)
+        self.activation = nn.LeakyReLU(LEAKY_SLOPE)
+
+    def initial_hidden(self, batch_size: int) -> torch.Tensor:
+        return torch.zeros(batch_size, FEATURE_DIM)
+
+    def encode_depth(self, depth_input: torch.Tensor) -> torch.Tensor:
+        return self.stem(depth_input)
+
+    def recurrent_step(self, depth_feature: torch.Tensor, state: torch.Tensor,
+                       hidden: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """-> (acceleration command [B, 3], velocity estimate [B, 3], new hidden [B, 192]),
+        both outputs in the yaw-aligned frame."""
+        x = self.activation(depth_feature + self.state_proj(state))
+        hidden = self.gru(x, hidden)
+        out = self.head(self.activation(hidden))
+        return out[:, :ACTION_DIM], out[:, ACTION_DIM:], hidden
+
+    def forward(self, depth_input, state, hidden):
+        return self.recurrent_step(self.encode_depth(depth_input), state, hidden)
