@@ -77,8 +77,42 @@ def bench_step(batch_size: int = 64) -> dict:
     }
 
 
+def bench_train() -> dict:
+    """One `paper` iteration (B = 64, T = 150, simulation, rendering, loss, backward,
+    AdamW step), and the bare network over the same rollout written the naive way
+    (one forward call per step, one backward), for comparison."""
+    from policies.network import CRNNPolicy, state_dim
+    from policies.train import make_optimizer, preset, train_iteration
+
+    cfg = preset("paper")
+    policy = CRNNPolicy()
+    optimizer, _ = make_optimizer(cfg, policy)
+    iteration = iter(range(10**6))
+    train_s = _timeit(lambda: train_iteration(cfg, policy, optimizer, next(iteration)), 3, warmup=1)
+    cfg_naive = preset("paper")
+    cfg_naive.batched_stem = False
+    naive_stem_s = _timeit(lambda: train_iteration(cfg_naive, policy, optimizer, next(iteration)), 2, warmup=1)
+
+    B, T = cfg.batch_size, cfg.horizon
+    depth = torch.randn(T, B, 12, 16)
+    state = torch.randn(T, B, state_dim(True))
+
+    def network_naive():
+        policy.zero_grad()
+        h = policy.initial_hidden(B)
+        loss = 0.0
+        for k in range(T):
+            cmd, v_est, h = policy(depth[k], state[k], h)
+            loss = loss + (cmd ** 2).sum() + (v_est ** 2).sum()
+        loss.backward()
+
+    return {"train_iter_s": train_s, "train_iter_unbatched_stem_s": naive_stem_s,
+            "network_naive_s": _timeit(network_naive, 3, warmup=1)}
+
+
 BENCHMARKS = {
     "step": bench_step,
+    "train": bench_train,
 }
 
 

@@ -43,6 +43,30 @@ def _cmd_train(args) -> int:
     return 0
 
 
+def _cmd_eval(args) -> int:
+    from .evaluate import evaluate, format_table, write_json
+
+    try:
+        speeds = [float(s) for s in args.speeds.split(",") if s.strip()]
+        scenes = [s.strip() for s in args.scenes.split(",") if s.strip()] if args.scenes else []
+        if args.scenes is None and not args.scene_file:
+            scenes = ["random", "forest", "urban", "dynamic", "gate"]
+        report = evaluate(args.checkpoint, scenes=scenes, scene_files=args.scene_file or [],
+                          speeds=speeds, episodes=args.episodes, seed=args.seed,
+                          drone_radius=args.drone_radius, goal_radius=args.goal_radius,
+                          time_limit=args.time_limit, plots_dir=args.plots, progress=None)
+    except ValueError as exc:
+        print(f"taichi-quad eval: error: {exc}", file=sys.stderr)
+        return 2
+    print(format_table(report))
+    if args.json:
+        write_json(report, args.json)
+        print(f"wrote {args.json}")
+    if args.plots:
+        print(f"plots in {args.plots}")
+    return 0
+
+
 def _cmd_demo(args) -> int:
     from .demo import run_demo
     return run_demo(args)
@@ -72,6 +96,21 @@ def build_parser() -> argparse.ArgumentParser:
     trainp.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_config_options(trainp)
     trainp.set_defaults(func=_cmd_train)
+
+    evalp = sub.add_parser("eval", help="success rate and speed of a checkpoint per scene and speed")
+    evalp.add_argument("checkpoint", metavar="CKPT")
+    evalp.add_argument("--scenes", metavar="NAMES",
+                       help="comma-separated families: random, forest, urban, dynamic, gate (default all)")
+    evalp.add_argument("--scene-file", action="append", metavar="F", help="a JSON scene file (repeatable)")
+    evalp.add_argument("--speeds", default="4,7,10,13", help="target speeds in m/s (default 4,7,10,13)")
+    evalp.add_argument("--episodes", type=int, default=64, help="episodes per scene and speed")
+    evalp.add_argument("--seed", type=int, default=0)
+    evalp.add_argument("--drone-radius", type=float, default=0.15, help="collision radius (m)")
+    evalp.add_argument("--goal-radius", type=float, default=5.0, help="success radius (m)")
+    evalp.add_argument("--time-limit", type=float, help="seconds (default 2 x distance / speed + 5)")
+    evalp.add_argument("--json", metavar="OUT", help="write the results as JSON")
+    evalp.add_argument("--plots", metavar="DIR", help="write figures into DIR")
+    evalp.set_defaults(func=_cmd_eval)
 
     demo = sub.add_parser("demo", help="the main job: train the quick preset, evaluate, plot")
     demo.add_argument("--out", default="runs/demo", help="output directory")

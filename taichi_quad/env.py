@@ -177,9 +177,9 @@ class QuadEnv:
     def obstacle_distance(self, points: torch.Tensor) -> torch.Tensor:
         """Distance from `points [B, K, 3]` to the nearest obstacle surface, `[B, K]`,
         differentiable in the points (exact derivative)."""
-        from .distance import obstacle_distance
         if self.scene is None:
             return torch.full(points.shape[:2], FAR_DISTANCE, dtype=points.dtype)
+        from .distance import obstacle_distance
         return obstacle_distance(self.scene, points)
 
     # -- views of the packed state (they carry autograd history) -------------------------

@@ -1,0 +1,154 @@
+"""`taichi-quad eval`: a deterministic evaluator of success rate and speed.
+
+Protocol (paper, Results D): an episode succeeds when the drone comes within
+`goal_radius` (5 m) of the goal before the time limit without touching an obstacle
+(centre closer than `drone_radius` to the nearest obstacle surface). Each (scene family,
+target speed) pair flies `episodes` episodes in one batch, without gradients. Speeds
+are reported over successful episodes: `avg_speed` is the mean over them of each
+episode's mean speed until it reached the goal, `peak_speed` the mean of their peaks.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass
+
+import torch
+
+from taichi_quad import QuadEnv, load_scene, scene_family
+
+from .rollout import Trajectory, rollout
+from .train import TrainConfig, load_policy
+
+DEFAULT_SCENES = ("random", "forest", "urban", "dynamic", "gate")
+DEFAULT_SPEEDS = (4.0, 7.0, 10.0, 13.0)
+
+
+@dataclass
+class EpisodeOutcome:
+    success: torch.Tensor      # [B] bool
+    collision: torch.Tensor    # [B] bool
+    timeout: torch.Tensor      # [B] bool
+    end_step: torch.Tensor     # [B] step index of the first event (or T - 1)
+    avg_speed: torch.Tensor    # [B] mean speed until end_step
+    peak_speed: torch.Tensor   # [B] max speed until end_step
+
+
+def classify(traj: Trajectory, drone_radius: float, goal_radius: float) -> EpisodeOutcome:
+    """First event decides: a collision (distance < drone_radius) or reaching the goal;
+    neither before the last step is a timeout."""
+    T = traj.p.shape[0]
+    steps = torch.arange(T)[:, None]
+    never = torch.full((traj.p.shape[1],), T, dtype=torch.long)
+    hit = traj.distance < drone_radius
+    reached = (traj.p - traj.goal[None]).norm(dim=-1) < goal_radius
+    first_hit = torch.where(hit.any(0), hit.float().argmax(0), never)
+    first_goal = torch.where(reached.any(0), reached.float().argmax(0), never)
+    success = first_goal < first_hit
+    collision = first_hit <= first_goal
+    collision &= first_hit < T
+    timeout = ~(success | collision)
+    end = torch.minimum(torch.minimum(first_hit, first_goal), torch.full_like(never, T - 1))
+    speed = traj.v.norm(dim=-1)
+    until = steps <= end[None]
+    avg = (speed * until).sum(0) / until.sum(0).clamp(min=1)
+    peak = torch.where(until, speed, torch.zeros_like(speed)).max(0).values
+    return EpisodeOutcome(success, collision, timeout, end, avg, peak)
+
+
+def episode_steps(start, goal, speed: float, dt: float, time_limit: float | None) -> int:
+    """Time limit: given, or twice the straight-line flight time at the target speed + 5 s."""
+    if time_limit is None:
+        distance = (goal - start).norm(dim=1).max().item()
+        time_limit = 2.0 * distance / speed + 5.0
+    return max(2, int(math.ceil(time_limit / dt)))
+
+
+def evaluate_batch(policy, cfg: TrainConfig, scene, start, goal, speed: float, seed: int,
+                   drone_radius: float, goal_radius: float, time_limit: float | None = None,
+                   margin: float | None = None, record_depth: bool = False):
+    """Fly one batch of episodes; returns (Trajectory, EpisodeOutcome)."""
+    B = start.shape[0]
+    sim = cfg.sim.replace(batch_size=B)
+    generator = torch.Generator().manual_seed(seed)
+    env = QuadEnv(sim, seed=seed).reset(start=start.float().contiguous(), goal=goal.float().contiguous(), scene=scene)
+    margin_value = 0.5 * (cfg.margin_min + cfg.margin_max) if margin is None else margin
+    T = episode_steps(start, goal, speed, sim.dt, time_limit)
+    with torch.no_grad():
+        traj = rollout(policy, env, T, torch.full((B,), float(speed)), torch.full((B,), margin_value),
+                       generator, substeps=cfg.substeps, record_depth=record_depth)
+    return traj, classify(traj, drone_radius, goal_radius), env
+
+
+def summarize(outcome: EpisodeOutcome) -> dict:
+    n = outcome.success.numel()
+    ok = outcome.success
+    mean = lambda x: float(x[ok].mean()) if ok.any() else None  # JSON null: no success
+    return {"episodes": n,
+            "success_rate": float(ok.double().mean()),
+            "collision_rate": float(outcome.collision.double().mean()),
+            "timeout_rate": float(outcome.timeout.double().mean()),
+            "avg_speed": mean(outcome.avg_speed),
+            "peak_speed": mean(outcome.peak_speed)}
+
+
+def _scene_batches(scenes, scene_files, episodes: int, speed: float, seed: int):
+    """Yield (name, scene, start, goal) for each requested family and scene file."""
+    for i, name in enumerate(scenes):
+        g = torch.Generator().manual_seed(seed * 7919 + i * 104729 + int(round(speed * 1000)))
+        scene, start, goal, _ = scene_family(name, episodes, g, max_speed=speed)
+        yield name, scene, start, goal
+    for path in scene_files:
+        scene = load_scene(path)
+        d = scene.to_dict()
+        if d.get("start") is None or d.get("goal") is None:
+            raise ValueError(f"scene file {path!r} needs 'start' and 'goal' for evaluation")
+        start = torch.tensor(d["start"], dtype=torch.float32).expand(episodes, 3).clone()
+        goal = torch.tensor(d["goal"], dtype=torch.float32).expand(episodes, 3).clone()
+        # Episodes differ in a small initial position perturbation and the dynamics drawn.
+        g = torch.Generator().manual_seed(seed + int(round(speed * 1000)))
+        start = start + 0.1 * torch.randn(episodes, 3, generator=g)
+        yield d.get("name") or os.path.splitext(os.path.basename(path))[0], scene.to(torch.float32), start, goal
+
+
+def evaluate(checkpoint: str, scenes=DEFAULT_SCENES, scene_files=(), speeds=DEFAULT_SPEEDS,
+             episodes: int = 64, seed: int = 0, drone_radius: float = 0.15, goal_radius: float = 5.0,
+             time_limit: float | None = None, plots_dir: str | None = None, progress=print) -> dict:
+    policy, cfg = load_policy(checkpoint)
+    results, examples = [], {}
+    for speed in speeds:
+        for name, scene, start, goal in _scene_batches(scenes, scene_files, episodes, speed, seed):
+            traj, outcome, _ = evaluate_batch(policy, cfg, scene, start, goal, speed, seed,
+                                              drone_radius, goal_radius, time_limit)
+            row = {"scene": name, "target_speed": float(speed), **summarize(outcome)}
+            results.append(row)
+            examples[(name, float(speed))] = (scene, traj, outcome)
+            if progress:
+                progress(format_row(row))
+    report = {"results": results, "checkpoint": checkpoint, "seed": seed,
+              "drone_radius": drone_radius, "goal_radius": goal_radius}
+    if plots_dir:
+        from .eval_plots import write_eval_plots
+        report["plots"] = write_eval_plots(plots_dir, report, examples, policy, cfg, seed,
+                                           drone_radius, goal_radius)
+    return report
+
+
+HEADER = f"{'scene':>10s} {'speed':>6s} {'episodes':>8s} {'success':>8s} {'collision':>9s} {'timeout':>8s} {'avg_v':>7s} {'peak_v':>7s}"
+
+
+def format_row(r: dict) -> str:
+    speed = lambda x: f"{x:7.2f}" if x is not None else f"{'-':>7s}"
+    return (f"{r['scene']:>10s} {r['target_speed']:6.1f} {r['episodes']:8d} {r['success_rate']:8.2f} "
+            f"{r['collision_rate']:9.2f} {r['timeout_rate']:8.2f} {speed(r['avg_speed'])} {speed(r['peak_speed'])}")
+
+
+def format_table(report: dict) -> str:
+    return "\n".join([HEADER] + [format_row(r) for r in report["results"]])
+
+
+def write_json(report: dict, path: str) -> None:
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "w") as f:
+        json.dump(report, f, indent=2)
