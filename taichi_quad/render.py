@@ -1,0 +1,342 @@
+"""Ray-cast depth images of a scene batch: a culled, fused Taichi kernel
+(`render_depth`), a straightforward eager-PyTorch caster of the same images
+(`render_depth_eager`, the speed baseline and a test twin), and the camera helpers the
+environment uses (`camera_rotation`, `depth_to_policy_input`).
+
+Camera model (REFERENCE.md "Sensor"): R's columns are the camera's forward f, left l
+and up u axes in the world. Pixel (row u from the top, column v from the left) of an
+H x W image casts
+    d = f + (1 - 2 (u + 1/2) / H) tan_y u + (1 - 2 (v + 1/2) / W) tan_x l,
+    tan_x = fov_x_half_tan, tan_y = tan_x H / W,
+and reports the smallest t > 0 with pos + t d on an obstacle surface. d has unit
+component along f, so t is the planar depth along the optical axis. No hit, or a hit
+beyond NO_HIT_DEPTH: NO_HIT_DEPTH.
+
+Inside an obstacle, surfaces are two-sided: the ray reports the exit surface of the
+obstacle it starts in (or a nearer surface of another one); below the ground looking
+up, the ground plane. It does not report 0.
+
+Culling (exact: never changes a pixel): one kernel launch; per environment and per
+image tile of TILE x TILE pixels it first keeps the primitives that can meet a ray of
+the tile: the tile's rays lie in a cone (axis through the tile's centre, half-angle
+theta to its farthest corner ray); a sphere or box is kept if its bounding sphere
+(c, rho) meets the cone, i.e. with V = c - pos, along = V.a, lateral = |V x a|,
+    lateral cos(theta) - along sin(theta) <= rho  and  along >= -rho,
+and its planar depth V.f - rho <= NO_HIT_DEPTH; an infinite cylinder (axis e) is kept
+if its circle meets, in the plane normal to e, the wedge the cone projects to, of
+half-angle psi with sin(psi) = sin(theta) / |a - (a.e) e| (all directions when that
+exceeds 1). Then it casts the tile's rays against the kept list only.
+"""
+import math
+
+import taichi as ti
+import torch
+import torch.nn.functional as F
+
+from . import _ti
+from .geometry import INF, PARALLEL_EPS, ray_plane_z, ray_primitive, vec2, vec3
+from .scene import (HEADER_CEILING, HEADER_GROUND, PRIM_BOX, PRIM_CYLINDER, PRIM_CYLINDER_H,
+                    PRIM_SPHERE, ROW_BOUND, Scene)
+
+_ti.init()
+
+NO_HIT_DEPTH = 100.0
+"""Depth (m) of a pixel whose ray meets nothing within this planar depth."""
+DEFAULT_WIDTH = 64
+DEFAULT_HEIGHT = 48
+DEFAULT_FOV_X_HALF_TAN = 0.82
+"""tan of half the horizontal field of view (both published configs)."""
+TILE = 8
+"""Side in pixels of a culling tile."""
+CONE_MARGIN = 1e-9
+"""Widening of each tile cone's cos(theta) and of the cull thresholds, far above the
+rounding of the tests, so culling is conservative."""
+ORTHONORMAL_TOL = 1e-3
+"""max |R^T R - I| accepted for a camera rotation."""
+
+DEPTH_CLAMP = (0.3, 24.0)
+DEPTH_INPUT_SCALE = 3.0
+DEPTH_INPUT_OFFSET = 0.6
+"""Policy input x = DEPTH_INPUT_SCALE / clamp(depth, 0.3, 24) - DEPTH_INPUT_OFFSET."""
+DEPTH_NOISE_STD = 0.02
+POLICY_POOL = 4
+"""Max-pool window: 64 x 48 -> the policy's 16 x 12."""
+
+
+@ti.func
+def pixel_slope(i, n):
+    """1 - 2 (i + 1/2) / n: the pixel's offset on the image plane, in units of tan."""
+    return 1.0 - 2.0 * (ti.cast(i, ti.f64) + 0.5) / ti.cast(n, ti.f64)
+
+
+@ti.func
+def cone_keeps_ball(v, axis, cos_t, sin_t, radius):
+    """Does the ball (centre offset v from the apex, radius) meet the cone?"""
+    along = v.dot(axis)
+    lateral = ti.sqrt(ti.max(v.dot(v) - along * along, 0.0))
+    slack = CONE_MARGIN * (1.0 + v.norm())
+    return along >= -radius - slack and lateral * cos_t - along * sin_t <= radius + slack
+
+
+@ti.func
+def wedge_keeps_disk(v2, axis2, sin_t, radius):
+    """Does the disk (centre v2 from the apex in the plane normal to a cylinder axis)
+    meet the cone's projection, with axis2 the cone axis projected on that plane?"""
+    m = axis2.norm()
+    keep = True
+    if sin_t < m:
+        sin_w = sin_t / m
+        cos_w = ti.sqrt(1.0 - sin_w * sin_w)
+        a2 = axis2 / m
+        along = v2.dot(a2)
+        lateral = ti.abs(v2[0] * a2[1] - v2[1] * a2[0])
+        slack = CONE_MARGIN * (1.0 + v2.norm())
+        keep = along >= -radius - slack and lateral * cos_w - along * sin_w <= radius + slack
+    return keep
+
+
+@ti.kernel
+def render_kernel(prims: ti.types.ndarray(), cams: ti.types.ndarray(), tile_lists: ti.types.ndarray(),
+                  depth: ti.types.ndarray(), tan_x: ti.f64, tile: ti.i32, cull: ti.i32):
+    """prims [Bs, 1 + N, 8] packed scene (Bs = 1 or B); cams [B, 12]: pos, R row-major;
+    tile_lists [B, T, N] int32 scratch; depth [B, H, W] out."""
+    height = depth.shape[1]
+    width = depth.shape[2]
+    tan_y = tan_x * height / width
+    tiles_u = (height + tile - 1) // tile
+    tiles_v = (width + tile - 1) // tile
+    n_prims = prims.shape[1] - 1
+    for b, tile_id in ti.ndrange(depth.shape[0], tiles_u * tiles_v):
+        sb = ti.select(prims.shape[0] > 1, b, 0)
+        o = vec3(cams[b, 0], cams[b, 1], cams[b, 2])
+        forward = vec3(cams[b, 3], cams[b, 6], cams[b, 9])
+        left = vec3(cams[b, 4], cams[b, 7], cams[b, 10])
+        up = vec3(cams[b, 5], cams[b, 8], cams[b, 11])
+        ground = prims[sb, 0, HEADER_GROUND]
+        ceiling = prims[sb, 0, HEADER_CEILING]
+        u0 = (tile_id // tiles_v) * tile
+        v0 = (tile_id % tiles_v) * tile
+        u1 = ti.min(u0 + tile, height) - 1
+        v1 = ti.min(v0 + tile, width) - 1
+
+        # Tile cone in camera coordinates (forward, left, up), then in the world.
+        su0 = pixel_slope(u0, height) * tan_y
+        su1 = pixel_slope(u1, height) * tan_y
+        sv0 = pixel_slope(v0, width) * tan_x
+        sv1 = pixel_slope(v1, width) * tan_x
+        axis_cam = vec3(1.0, 0.5 * (sv0 + sv1), 0.5 * (su0 + su1)).normalized()
+        cos_t = ti.min(ti.min(axis_cam.dot(vec3(1.0, sv0, su0).normalized()),
+                              axis_cam.dot(vec3(1.0, sv0, su1).normalized())),
+                       ti.min(axis_cam.dot(vec3(1.0, sv1, su0).normalized()),
+                              axis_cam.dot(vec3(1.0, sv1, su1).normalized()))) - CONE_MARGIN
+        sin_t = ti.sqrt(ti.max(1.0 - cos_t * cos_t, 0.0))
+        axis = axis_cam[0] * forward + axis_cam[1] * left + axis_cam[2] * up
+
+        count = 0
+        for i in range(n_prims):
+            row = i + 1
+            kind = ti.cast(prims[sb, row, 0], ti.i32)
+            keep = kind >= 0
+            if keep and cull != 0:
+                radius = prims[sb, row, ROW_BOUND]
+                if kind == PRIM_SPHERE or kind == PRIM_BOX:
+                    v = vec3(prims[sb, row, 1], prims[sb, row, 2], prims[sb, row, 3]) - o
+                    keep = (v.dot(forward) - radius <= NO_HIT_DEPTH
+                            and cone_keeps_ball(v, axis, cos_t, sin_t, radius))
+                elif kind == PRIM_CYLINDER:
+                    v2 = vec2(prims[sb, row, 1] - o[0], prims[sb, row, 2] - o[1])
+                    keep = wedge_keeps_disk(v2, vec2(axis[0], axis[1]), sin_t, radius)
+                elif kind == PRIM_CYLINDER_H:
+                    v2 = vec2(prims[sb, row, 1] - o[0], prims[sb, row, 2] - o[2])
+                    keep = wedge_keeps_disk(v2, vec2(axis[0], axis[2]), sin_t, radius)
+            if keep:
+                tile_lists[b, tile_id, count] = row
+                count += 1
+
+        for u in range(u0, u1 + 1):
+            su = pixel_slope(u, height) * tan_y
+            for v in range(v0, v1 + 1):
+                d = forward + su * up + pixel_slope(v, width) * tan_x * left
+                t_best = ti.min(ray_plane_z(o, d, ground), ray_plane_z(o, d, ceiling))
+                for k in range(count):
+                    t_best = ti.min(t_best, ray_primitive(prims, sb, tile_lists[b, tile_id, k], o, d))
+                depth[b, u, v] = ti.min(t_best, NO_HIT_DEPTH)
+
+
+_scratch: dict = {}
+
+
+def _tile_lists(batch_size: int, num_tiles: int, num_rows: int) -> torch.Tensor:
+    key = (batch_size, num_tiles, num_rows)
+    if key not in _scratch:
+        _scratch.clear()
+        _scratch[key] = torch.empty(batch_size, num_tiles, max(num_rows, 1), dtype=torch.int32)
+    return _scratch[key]
+
+
+def check_camera(scene: Scene, pos: torch.Tensor, R: torch.Tensor) -> int:
+    """Validate a camera batch against a scene batch; returns B. ValueError otherwise."""
+    if not isinstance(scene, Scene):
+        raise ValueError(f"scene must be a taichi_quad.Scene, got {type(scene).__name__}")
+    if not isinstance(pos, torch.Tensor) or pos.dim() != 2 or pos.shape[1] != 3:
+        raise ValueError(f"pos must be a tensor of shape [B, 3], got "
+                         f"{list(pos.shape) if isinstance(pos, torch.Tensor) else type(pos).__name__}")
+    B = pos.shape[0]
+    if not isinstance(R, torch.Tensor) or tuple(R.shape) != (B, 3, 3):
+        raise ValueError(f"R must be a tensor of shape [{B}, 3, 3], got "
+                         f"{list(R.shape) if isinstance(R, torch.Tensor) else type(R).__name__}")
+    if pos.dtype not in (torch.float32, torch.float64) or R.dtype != pos.dtype:
+        raise ValueError(f"pos and R must share a float dtype, got {pos.dtype} and {R.dtype}")
+    if scene.batch_size not in (1, B):
+        raise ValueError(f"scene batch size {scene.batch_size} matches neither 1 nor B = {B}")
+    if not bool(torch.isfinite(pos).all()):
+        raise ValueError("pos contains NaN or inf")
+    if not bool(torch.isfinite(R).all()):
+        raise ValueError("R contains NaN or inf")
+    eye = torch.eye(3, dtype=R.dtype)
+    err = (R.transpose(1, 2) @ R - eye).abs().amax().item() if B else 0.0
+    if err > ORTHONORMAL_TOL:
+        raise ValueError(f"R is not orthonormal: max |R^T R - I| = {err:.3g} > {ORTHONORMAL_TOL}")
+    return B
+
+
+def render_depth(scene: Scene, pos: torch.Tensor, R: torch.Tensor, width: int = DEFAULT_WIDTH,
+                 height: int = DEFAULT_HEIGHT, fov_x_half_tan: float = DEFAULT_FOV_X_HALF_TAN,
+                 tile: int = TILE, cull: bool = True) -> torch.Tensor:
+    """Depth images [B, height, width] (dtype of pos) of cameras at pos [B, 3] with axes
+    R [B, 3, 3] (columns forward, left, up); a scene batch of 1 is shared by all B.
+    `cull=False` casts every ray against every primitive (same image, slower)."""
+    B = check_camera(scene, pos, R)
+    if width < 1 or height < 1 or tile < 1:
+        raise ValueError(f"width, height and tile must be >= 1, got {width}, {height}, {tile}")
+    if not (fov_x_half_tan > 0 and math.isfinite(fov_x_half_tan)):
+        raise ValueError(f"fov_x_half_tan must be a positive number, got {fov_x_half_tan}")
+    depth = torch.empty(B, height, width, dtype=pos.dtype)
+    if B == 0:
+        return depth
+    prims = scene.packed()
+    cams = torch.cat([pos, R.reshape(B, 9)], dim=1)
+    num_tiles = ((height + tile - 1) // tile) * ((width + tile - 1) // tile)
+    lists = _tile_lists(B, num_tiles, prims.shape[1] - 1)
+    render_kernel(prims, cams, lists, depth, float(fov_x_half_tan), int(tile), int(bool(cull)))
+    return depth
+
+
+def pixel_rays(R: torch.Tensor, width: int, height: int, fov_x_half_tan: float) -> torch.Tensor:
+    """[B, H, W, 3] ray directions d (unit component along the optical axis)."""
+    tan_y = fov_x_half_tan * height / width
+    dtype = R.dtype
+    s_up = (1.0 - 2.0 * (torch.arange(height, dtype=dtype) + 0.5) / height) * tan_y
+    s_left = (1.0 - 2.0 * (torch.arange(width, dtype=dtype) + 0.5) / width) * fov_x_half_tan
+    cam = torch.stack([torch.ones(height, width, dtype=dtype),
+                       s_left[None, :].expand(height, width),
+                       s_up[:, None].expand(height, width)], dim=-1)
+    return torch.einsum("bij,hwj->bhwi", R, cam)
+
+
+def _first_positive_root(a, h, k):
+    """Eager twin of geometry.ray_quadric (broadcasting tensors)."""
+    disc = h * h - a * k
+    ok = (a > PARALLEL_EPS * PARALLEL_EPS) & (disc >= 0)
+    s = disc.clamp_min(0).sqrt()
+    a_safe = torch.where(ok, a, torch.ones_like(a))
+    t_near, t_far = (-h - s) / a_safe, (-h + s) / a_safe
+    t = torch.where(t_near > 0, t_near, torch.where(t_far > 0, t_far, torch.full_like(t_near, INF)))
+    return torch.where(ok, t, torch.full_like(t, INF))
+
+
+EAGER_CHUNK = 8
+
+
+def _slice_scene(scene: Scene, i: int, j: int) -> Scene:
+    return Scene.create(spheres=scene.spheres[i:j], cylinders=scene.cylinders[i:j],
+                        cylinders_h=scene.cylinders_h[i:j], boxes=scene.boxes[i:j],
+                        ground_z=scene.ground_z[i:j], ceiling_z=scene.ceiling_z[i:j],
+                        batch_size=scene.spheres[i:j].shape[0], dtype=scene.dtype)
+
+
+def render_depth_eager(scene: Scene, pos: torch.Tensor, R: torch.Tensor, width: int = DEFAULT_WIDTH,
+                       height: int = DEFAULT_HEIGHT,
+                       fov_x_half_tan: float = DEFAULT_FOV_X_HALF_TAN) -> torch.Tensor:
+    """The same images as `render_depth` by vectorised eager PyTorch, every ray against
+    every primitive, computed in float64 (EAGER_CHUNK environments at a time, to bound
+    memory); returns [B, H, W] in pos's dtype."""
+    B = check_camera(scene, pos, R)
+    if scene.batch_size == 1 and B > 1:
+        scene = Scene.create(spheres=scene.spheres.expand(B, -1, -1), cylinders=scene.cylinders.expand(B, -1, -1),
+                             cylinders_h=scene.cylinders_h.expand(B, -1, -1), boxes=scene.boxes.expand(B, -1, -1),
+                             ground_z=scene.ground_z.expand(B), ceiling_z=scene.ceiling_z.expand(B),
+                             batch_size=B, dtype=scene.dtype)
+    if B > EAGER_CHUNK:
+        return torch.cat([render_depth_eager(_slice_scene(scene, i, i + EAGER_CHUNK), pos[i:i + EAGER_CHUNK],
+                                             R[i:i + EAGER_CHUNK], width, height, fov_x_half_tan)
+                          for i in range(0, B, EAGER_CHUNK)])
+    o = pos.double()
+    d = pixel_rays(R.double(), width, height, fov_x_half_tan).reshape(B, -1, 3)   # [B, P, 3]
+    sc = scene.to(torch.float64)
+    expand = lambda x: x.expand(B, *x.shape[1:]) if x.shape[0] == 1 else x
+    spheres, cyl, cyl_h, boxes = map(expand, (sc.spheres, sc.cylinders, sc.cylinders_h, sc.boxes))
+    ground, ceiling = expand(sc.ground_z), expand(sc.ceiling_z)
+    inf = torch.full(d.shape[:2], INF, dtype=torch.float64)
+    t_best = inf.clone()
+    for z0 in (ground, ceiling):
+        dz = d[..., 2]
+        ok = (dz.abs() >= PARALLEL_EPS) & torch.isfinite(z0)[:, None]
+        t = (z0[:, None] - o[:, 2:3]) / torch.where(ok, dz, torch.ones_like(dz))
+        t_best = torch.minimum(t_best, torch.where(ok & (t > 0), t, inf))
+    # Spheres: a t^2 + 2 h t + k = 0.
+    oc = o[:, None, :] - spheres[..., :3]                                          # [B, N, 3]
+    t = _first_positive_root((d * d).sum(-1)[..., None], torch.einsum("bpi,bni->bpn", d, oc),
+                             ((oc * oc).sum(-1) - spheres[..., 3] ** 2)[:, None, :])
+    t = torch.where((spheres[..., 3] > 0)[:, None, :], t, torch.full_like(t, INF))
+    if t.shape[-1]:
+        t_best = torch.minimum(t_best, t.amin(-1))
+    # Cylinders: the same in the plane normal to the axis.
+    for rows, (i, j) in ((cyl, (0, 1)), (cyl_h, (0, 2))):
+        d2 = d[..., [i, j]]
+        oc = o[:, None, [i, j]] - rows[..., :2]
+        t = _first_positive_root((d2 * d2).sum(-1)[..., None], torch.einsum("bpi,bni->bpn", d2, oc),
+                                 ((oc * oc).sum(-1) - rows[..., 2] ** 2)[:, None, :])
+        t = torch.where((rows[..., 2] > 0)[:, None, :], t, torch.full_like(t, INF))
+        if t.shape[-1]:
+            t_best = torch.minimum(t_best, t.amin(-1))
+    # Boxes, slab method.
+    if boxes.shape[1]:
+        lo = (boxes[..., :3] - boxes[..., 3:])[:, None]                              # [B, 1, N, 3]
+        hi = (boxes[..., :3] + boxes[..., 3:])[:, None]
+        dd = d[:, :, None, :]                                                        # [B, P, 1, 3]
+        oo = o[:, None, None, :]
+        parallel = dd.abs() < PARALLEL_EPS
+        d_safe = torch.where(parallel, torch.ones_like(dd), dd)
+        t0, t1 = (lo - oo) / d_safe, (hi - oo) / d_safe
+        t_min = torch.where(parallel, torch.full_like(t0, -INF), torch.minimum(t0, t1))
+        t_max = torch.where(parallel, torch.full_like(t0, INF), torch.maximum(t0, t1))
+        missed = (parallel & ((oo < lo) | (oo > hi))).any(-1)
+        t_enter, t_exit = t_min.amax(-1), t_max.amin(-1)
+        t = torch.where(t_enter > 0, t_enter, torch.where(t_exit > 0, t_exit, torch.full_like(t_exit, INF)))
+        hit = ~missed & (t_enter <= t_exit) & (boxes[..., 3:] > 0).all(-1)[:, None, :]
+        t_best = torch.minimum(t_best, torch.where(hit, t, torch.full_like(t, INF)).amin(-1))
+    return t_best.clamp_max(NO_HIT_DEPTH).reshape(B, height, width).to(pos.dtype)
+
+
+def camera_rotation(R: torch.Tensor, pitch_deg: float) -> torch.Tensor:
+    """Camera axes [..., 3, 3] of a camera mounted pitched up by pitch_deg about the
+    body's left axis: forward_c = cos(p) f + sin(p) u, left_c = l, up_c = -sin(p) f + cos(p) u,
+    i.e. R_cam = R R_pitch."""
+    p = math.radians(pitch_deg)
+    c, s = math.cos(p), math.sin(p)
+    pitch = torch.tensor([[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]], dtype=R.dtype)
+    return R @ pitch
+
+
+def depth_to_policy_input(depth: torch.Tensor, noise_std: float = DEPTH_NOISE_STD,
+                          generator: torch.Generator = None) -> torch.Tensor:
+    """[B, H, W] depth -> [B, H/4, W/4] policy input (64 x 48 -> 16 x 12):
+    x = 3 / clamp(depth, 0.3, 24) - 0.6 + N(0, noise_std^2), then max-pool 4 x 4."""
+    if depth.dim() != 3 or depth.shape[1] % POLICY_POOL or depth.shape[2] % POLICY_POOL:
+        raise ValueError(f"depth must be [B, H, W] with H and W multiples of {POLICY_POOL}, "
+                         f"got {list(depth.shape)}")
+    x = DEPTH_INPUT_SCALE / depth.clamp(*DEPTH_CLAMP) - DEPTH_INPUT_OFFSET
+    if noise_std > 0:
+        x = x + noise_std * torch.randn(x.shape, generator=generator, dtype=x.dtype)
+    return F.max_pool2d(x[:, None], POLICY_POOL)[:, 0]
