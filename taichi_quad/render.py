@@ -25,7 +25,9 @@ theta to its farthest corner ray); a sphere or box is kept if its bounding spher
 and its planar depth V.f - rho <= NO_HIT_DEPTH; an infinite cylinder (axis e) is kept
 if its circle meets, in the plane normal to e, the wedge the cone projects to, of
 half-angle psi with sin(psi) = sin(theta) / |a - (a.e) e| (all directions when that
-exceeds 1). Then it casts the tile's rays against the kept list only.
+exceeds 1). The kept list is sorted by a lower bound on the depth of any hit of the
+tile's rays; each ray then walks it nearest first and stops once the next candidate
+cannot be nearer than the hit found (ground and ceiling are tested first).
 """
 import math
 
@@ -99,7 +101,8 @@ def wedge_keeps_disk(v2, axis2, sin_t, radius):
 def render_kernel(prims: ti.types.ndarray(), cams: ti.types.ndarray(), tile_lists: ti.types.ndarray(),
                   depth: ti.types.ndarray(), tan_x: ti.f64, tile: ti.i32, cull: ti.i32):
     """prims [Bs, 1 + N, 8] packed scene (Bs = 1 or B); cams [B, 12]: pos, R row-major;
-    tile_lists [B, T, N] int32 scratch; depth [B, H, W] out."""
+    tile_lists [B, T, N, 2] float64 scratch
+    (t_near, row) per kept primitive; depth [B, H, W] out."""
     height = depth.shape[1]
     width = depth.shape[2]
     tan_y = tan_x * height / width
@@ -132,34 +135,59 @@ def render_kernel(prims: ti.types.ndarray(), cams: ti.types.ndarray(), tile_list
         sin_t = ti.sqrt(ti.max(1.0 - cos_t * cos_t, 0.0))
         axis = axis_cam[0] * forward + axis_cam[1] * left + axis_cam[2] * up
 
+        # |d| <= d_max for every ray of the tile (the corners are the longest).
+        d_max = ti.sqrt(1.0 + ti.max(sv0 * sv0, sv1 * sv1) + ti.max(su0 * su0, su1 * su1))
+
+        # Keep the primitives that can meet a ray of the tile, sorted by a lower bound
+        # t_near on the depth of any hit (balls: V.f - rho; cylinders: a hit at depth t
+        # is t |d_2d| <= t d_max from the camera in the plane normal to the axis, so
+        # t >= (|V_2d| - r) / d_max), by insertion.
         count = 0
         for i in range(n_prims):
             row = i + 1
             kind = ti.cast(prims[sb, row, 0], ti.i32)
             keep = kind >= 0
-            if keep and cull != 0:
-                radius = prims[sb, row, ROW_BOUND]
-                if kind == PRIM_SPHERE or kind == PRIM_BOX:
-                    v = vec3(prims[sb, row, 1], prims[sb, row, 2], prims[sb, row, 3]) - o
-                    keep = (v.dot(forward) - radius <= NO_HIT_DEPTH
-                            and cone_keeps_ball(v, axis, cos_t, sin_t, radius))
-                elif kind == PRIM_CYLINDER:
-                    v2 = vec2(prims[sb, row, 1] - o[0], prims[sb, row, 2] - o[1])
-                    keep = wedge_keeps_disk(v2, vec2(axis[0], axis[1]), sin_t, radius)
-                elif kind == PRIM_CYLINDER_H:
-                    v2 = vec2(prims[sb, row, 1] - o[0], prims[sb, row, 2] - o[2])
-                    keep = wedge_keeps_disk(v2, vec2(axis[0], axis[2]), sin_t, radius)
+            radius = prims[sb, row, ROW_BOUND]
+            t_near = -INF
+            if kind == PRIM_SPHERE or kind == PRIM_BOX:
+                v = vec3(prims[sb, row, 1], prims[sb, row, 2], prims[sb, row, 3]) - o
+                t_near = v.dot(forward) - radius
+                if cull != 0:
+                    keep = keep and t_near <= NO_HIT_DEPTH and cone_keeps_ball(v, axis, cos_t, sin_t, radius)
+            elif kind == PRIM_CYLINDER:
+                v2 = vec2(prims[sb, row, 1] - o[0], prims[sb, row, 2] - o[1])
+                t_near = (v2.norm() - radius) / d_max
+                if cull != 0:
+                    keep = keep and wedge_keeps_disk(v2, vec2(axis[0], axis[1]), sin_t, radius)
+            elif kind == PRIM_CYLINDER_H:
+                v2 = vec2(prims[sb, row, 1] - o[0], prims[sb, row, 2] - o[2])
+                t_near = (v2.norm() - radius) / d_max
+                if cull != 0:
+                    keep = keep and wedge_keeps_disk(v2, vec2(axis[0], axis[2]), sin_t, radius)
+            if cull == 0:
+                t_near = -INF
             if keep:
-                tile_lists[b, tile_id, count] = row
+                slot = count
+                while slot > 0 and tile_lists[b, tile_id, slot - 1, 0] > t_near:
+                    tile_lists[b, tile_id, slot, 0] = tile_lists[b, tile_id, slot - 1, 0]
+                    tile_lists[b, tile_id, slot, 1] = tile_lists[b, tile_id, slot - 1, 1]
+                    slot -= 1
+                tile_lists[b, tile_id, slot, 0] = t_near
+                tile_lists[b, tile_id, slot, 1] = row
                 count += 1
 
+        # Cast the tile's rays, nearest candidates first, until the next can only be
+        # farther than the hit already found.
         for u in range(u0, u1 + 1):
             su = pixel_slope(u, height) * tan_y
             for v in range(v0, v1 + 1):
                 d = forward + su * up + pixel_slope(v, width) * tan_x * left
                 t_best = ti.min(ray_plane_z(o, d, ground), ray_plane_z(o, d, ceiling))
                 for k in range(count):
-                    t_best = ti.min(t_best, ray_primitive(prims, sb, tile_lists[b, tile_id, k], o, d))
+                    if tile_lists[b, tile_id, k, 0] >= t_best:
+                        break
+                    row = ti.cast(tile_lists[b, tile_id, k, 1], ti.i32)
+                    t_best = ti.min(t_best, ray_primitive(prims, sb, row, o, d))
                 depth[b, u, v] = ti.min(t_best, NO_HIT_DEPTH)
 
 
@@ -170,7 +198,7 @@ def _tile_lists(batch_size: int, num_tiles: int, num_rows: int) -> torch.Tensor:
     key = (batch_size, num_tiles, num_rows)
     if key not in _scratch:
         _scratch.clear()
-        _scratch[key] = torch.empty(batch_size, num_tiles, max(num_rows, 1), dtype=torch.int32)
+        _scratch[key] = torch.empty(batch_size, num_tiles, max(num_rows, 1), 2, dtype=torch.float64)
     return _scratch[key]
 
 

@@ -167,6 +167,11 @@ class Scene:
         """Slots of all obstacle types together (ground and ceiling not counted)."""
         return sum(x.shape[1] for x in (self.spheres, self.cylinders, self.cylinders_h, self.boxes))
 
+    @property
+    def has_motion(self) -> bool:
+        """True if any sphere or vertical cylinder has a non-zero velocity."""
+        return bool(self.sphere_velocities.any()) or bool(self.cylinder_velocities.any())
+
     def to(self, dtype: torch.dtype) -> "Scene":
         conv = lambda x: None if x is None else x.to(dtype)
         return dataclasses.replace(self, **{f.name: conv(getattr(self, f.name))
