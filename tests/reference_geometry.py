@@ -1,0 +1,164 @@
+"""Plain NumPy twins of the scene kernels, used only by tests, written independently of
+the kernels' formulas where that is cheap (boxes by their six face rectangles, spheres
+with unit ray directions), all in float64.
+
+Conventions they share with the kernels (taichi_quad/render.py, distance.py): rows with
+radius <= 0 (boxes: a half extent <= 0) are empty; surfaces are two-sided; depth is the
+smallest t > 0 along d (unit component along forward), clamped to NO_HIT_DEPTH.
+"""
+import numpy as np
+
+from taichi_quad.render import NO_HIT_DEPTH
+
+
+def _np(x):
+    return x.detach().double().numpy() if hasattr(x, "detach") else np.asarray(x, dtype=np.float64)
+
+
+def reference_rays(R, width, height, tan_x):
+    """[B, H, W, 3] pixel rays d = f + s_u tan_y up + s_v tan_x left."""
+    R = _np(R)
+    tan_y = tan_x * height / width
+    su = (1 - 2 * (np.arange(height) + 0.5) / height) * tan_y
+    sv = (1 - 2 * (np.arange(width) + 0.5) / width) * tan_x
+    f, l, u = R[:, None, None, :, 0], R[:, None, None, :, 1], R[:, None, None, :, 2]
+    return f + su[None, :, None, None] * u + sv[None, None, :, None] * l
+
+
+def _sphere_t(o, d, c, r):
+    """Geometric method with unit directions: t along d of the first surface point ahead."""
+    length = np.linalg.norm(d, axis=-1)
+    w = d / length[..., None]
+    oc = c - o
+    along = w @ oc
+    perp2 = oc @ oc - along ** 2
+    half = np.sqrt(np.clip(r * r - perp2, 0, None))
+    near, far = along - half, along + half
+    s = np.where(near > 0, near, np.where(far > 0, far, np.inf))
+    s = np.where(perp2 <= r * r, s, np.inf)
+    return s / length
+
+
+def _circle_t(o2, d2, c2, r):
+    a = (d2 * d2).sum(-1)
+    oc = o2 - c2
+    h = d2 @ oc
+    k = oc @ oc - r * r
+    disc = h * h - a * k
+    ok = (a > 1e-24) & (disc >= 0)
+    a_safe = np.where(ok, a, 1.0)
+    s = np.sqrt(np.clip(disc, 0, None))
+    near, far = (-h - s) / a_safe, (-h + s) / a_safe
+    t = np.where(near > 0, near, np.where(far > 0, far, np.inf))
+    return np.where(ok, t, np.inf)
+
+
+def _box_t(o, d, c, h):
+    """Each of the 6 faces: the plane crossing, kept if it lies within the face."""
+    t_best = np.full(d.shape[:-1], np.inf)
+    for i in range(3):
+        j, k = [a for a in range(3) if a != i]
+        for sign in (-1.0, 1.0):
+            plane = c[i] + sign * h[i]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = (plane - o[i]) / d[..., i]
+            x = o + t[..., None] * d
+            tol = 1e-12 * (1 + np.abs(c).max() + h.max())
+            inside = (np.abs(x[..., j] - c[j]) <= h[j] + tol) & (np.abs(x[..., k] - c[k]) <= h[k] + tol)
+            ok = (np.abs(d[..., i]) >= 1e-12) & (t > 0) & inside
+            t_best = np.where(ok, np.minimum(t_best, t), t_best)
+    return t_best
+
+
+def reference_depth(scene, pos, R, width=64, height=48, tan_x=0.82):
+    """[B, H, W] depth by looping over primitives, vectorised over pixels."""
+    pos = _np(pos)
+    d = reference_rays(R, width, height, tan_x)
+    B = pos.shape[0]
+    pick = lambda x, b: _np(x[b if x.shape[0] > 1 else 0])
+    out = np.empty((B, height, width))
+    for b in range(B):
+        o, db = pos[b], d[b]
+        t = np.full((height, width), np.inf)
+        for z0 in (float(pick(scene.ground_z, b)), float(pick(scene.ceiling_z, b))):
+            if np.isfinite(z0):
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    tz = (z0 - o[2]) / db[..., 2]
+                t = np.where((np.abs(db[..., 2]) >= 1e-12) & (tz > 0), np.minimum(t, tz), t)
+        for x, y, z, r in pick(scene.spheres, b):
+            if r > 0:
+                t = np.minimum(t, _sphere_t(o, db, np.array([x, y, z]), r))
+        for x, y, r in pick(scene.cylinders, b):
+            if r > 0:
+                t = np.minimum(t, _circle_t(o[[0, 1]], db[..., [0, 1]], np.array([x, y]), r))
+        for x, z, r in pick(scene.cylinders_h, b):
+            if r > 0:
+                t = np.minimum(t, _circle_t(o[[0, 2]], db[..., [0, 2]], np.array([x, z]), r))
+        for row in pick(scene.boxes, b):
+            if (row[3:] > 0).all():
+                t = np.minimum(t, _box_t(o, db, row[:3], row[3:]))
+        out[b] = np.minimum(t, NO_HIT_DEPTH)
+    return out
+
+
+def _nearest_candidates(scene, b, p):
+    """(q, signed distance) of the nearest point of each surface of scene b to p [3]."""
+    pick = lambda x: _np(x[b if x.shape[0] > 1 else 0])
+    cands = []
+    g, c = float(pick(scene.ground_z)), float(pick(scene.ceiling_z))
+    if np.isfinite(g):
+        cands.append((np.array([p[0], p[1], g]), p[2] - g))
+    if np.isfinite(c):
+        cands.append((np.array([p[0], p[1], c]), c - p[2]))
+    for x, y, z, r in pick(scene.spheres):
+        if r > 0:
+            v = p - [x, y, z]
+            n = np.linalg.norm(v)
+            cands.append((np.array([x, y, z]) + r * v / n, n - r))
+    for x, y, r in pick(scene.cylinders):
+        if r > 0:
+            v = p[:2] - [x, y]
+            n = np.linalg.norm(v)
+            q2 = np.array([x, y]) + r * v / n
+            cands.append((np.array([q2[0], q2[1], p[2]]), n - r))
+    for x, z, r in pick(scene.cylinders_h):
+        if r > 0:
+            v = p[[0, 2]] - [x, z]
+            n = np.linalg.norm(v)
+            q2 = np.array([x, z]) + r * v / n
+            cands.append((np.array([q2[0], p[1], q2[1]]), n - r))
+    for row in pick(scene.boxes):
+        centre, half = row[:3], row[3:]
+        if (half > 0).all():
+            lo, hi = centre - half, centre + half
+            q = np.clip(p, lo, hi)
+            if (q != p).any():
+                cands.append((q, np.linalg.norm(p - q)))
+            else:
+                # Inside: the nearest of the six faces.
+                best = None
+                for i in range(3):
+                    for face in (lo[i], hi[i]):
+                        qf = p.copy()
+                        qf[i] = face
+                        dist = abs(p[i] - face)
+                        if best is None or dist < best[1]:
+                            best = (qf, dist)
+                cands.append((best[0], -best[1]))
+    return cands
+
+
+def reference_nearest(scene, pos):
+    """(q [..., 3], signed distance [...]) for pos [B, 3] or [B, K, 3]."""
+    pos = _np(pos)
+    pts = pos.reshape(pos.shape[0], -1, 3)
+    q_out = np.empty_like(pts)
+    s_out = np.empty(pts.shape[:2])
+    for b in range(pts.shape[0]):
+        for k in range(pts.shape[1]):
+            cands = _nearest_candidates(scene, b, pts[b, k])
+            q, s = min(cands, key=lambda c: abs(c[1]))
+            inside = any(c[1] < 0 for c in cands)
+            q_out[b, k] = q
+            s_out[b, k] = -abs(s) if inside else abs(s)
+    return q_out.reshape(pos.shape), s_out.reshape(pos.shape[:-1])
