@@ -6,14 +6,17 @@ the ceiling (z > ceiling_z) and every primitive, the nearest surface point q_i, 
 outward normal n_i and the signed distance s_i (p = q_i + s_i n_i, s_i < 0 inside),
 and keeps the primitive with the smallest |s_i|:
 
-    q = q_j, n = n_j,  j = argmin_i |s_i|,
+    q = q_j, n = n_j,  j = argmin_i |s_i|,  |p - q| = |s_j|,
     signed distance = -|p - q| if p is inside any obstacle, else +|p - q|.
 
 So inside an obstacle q is still the nearest surface point (of the union of all
 surfaces) and the signed distance is negative.
 
 Gradient (envelope theorem: q moves along the surface, orthogonally to p - q):
-    d|p - q|/dp = (p - q) / |p - q| = sign(s_j) n_j,   d(signed)/dp = +-n_j likewise.
+    d|p - q|/dp = (p - q) / |p - q| = sign(s_j) n_j,
+    d(signed)/dp = -+ sign(s_j) n_j (minus when p is inside some obstacle).
+(sign(s_j) is the nearest primitive's own side: a point inside the ceiling may be
+outside the cylinder whose surface is nearest.)
 """
 import taichi as ti
 import torch
@@ -24,7 +27,7 @@ from .scene import HEADER_CEILING, HEADER_GROUND, Scene
 
 _ti.init()
 
-OUT_Q, OUT_N, OUT_SIGNED = 0, 3, 6
+OUT_Q, OUT_N, OUT_SIGNED, OUT_SIDE = 0, 3, 6, 7
 OUT_WIDTH = 8
 EMPTY_SCENE_DISTANCE = 1e6
 """Distance reported when a scene has no obstacle at all (q = p + 1e6 e_z)."""
@@ -33,7 +36,7 @@ EMPTY_SCENE_DISTANCE = 1e6
 @ti.kernel
 def nearest_kernel(prims: ti.types.ndarray(), points: ti.types.ndarray(), out: ti.types.ndarray()):
     """prims [Bs, 1 + N, 8] (Bs = 1 or B); points [B, K, 3]; out [B, K, 8]:
-    q (0:3), outward normal n at q (3:6), signed distance (6)."""
+    q (0:3), outward normal n at q (3:6), signed distance (6), sign(s_j) (7)."""
     n_prims = prims.shape[1] - 1
     for b, k in ti.ndrange(points.shape[0], points.shape[1]):
         sb = ti.select(prims.shape[0] > 1, b, 0)
@@ -41,6 +44,7 @@ def nearest_kernel(prims: ti.types.ndarray(), points: ti.types.ndarray(), out: t
         q_best = p + vec3(0.0, 0.0, EMPTY_SCENE_DISTANCE)
         n_best = vec3(0.0, 0.0, -1.0)
         best = EMPTY_SCENE_DISTANCE
+        side = 1.0
         inside = False
         # Ground: surface z = ground_z, outward normal +z, signed distance p_z - ground_z.
         ground = prims[sb, 0, HEADER_GROUND]
@@ -49,6 +53,7 @@ def nearest_kernel(prims: ti.types.ndarray(), points: ti.types.ndarray(), out: t
             inside = inside or s < 0.0
             if ti.abs(s) < best:
                 best = ti.abs(s)
+                side = ti.select(s < 0.0, -1.0, 1.0)
                 q_best = vec3(p[0], p[1], ground)
                 n_best = vec3(0.0, 0.0, 1.0)
         # Ceiling: outward normal -z, signed distance ceiling_z - p_z.
@@ -58,6 +63,7 @@ def nearest_kernel(prims: ti.types.ndarray(), points: ti.types.ndarray(), out: t
             inside = inside or s < 0.0
             if ti.abs(s) < best:
                 best = ti.abs(s)
+                side = ti.select(s < 0.0, -1.0, 1.0)
                 q_best = vec3(p[0], p[1], ceiling)
                 n_best = vec3(0.0, 0.0, -1.0)
         for i in range(n_prims):
@@ -66,6 +72,7 @@ def nearest_kernel(prims: ti.types.ndarray(), points: ti.types.ndarray(), out: t
                 inside = inside or s < 0.0
                 if ti.abs(s) < best:
                     best = ti.abs(s)
+                    side = ti.select(s < 0.0, -1.0, 1.0)
                     q_best = q
                     n_best = n
         signed = best
@@ -75,6 +82,7 @@ def nearest_kernel(prims: ti.types.ndarray(), points: ti.types.ndarray(), out: t
             out[b, k, OUT_Q + j] = q_best[j]
             out[b, k, OUT_N + j] = n_best[j]
         out[b, k, OUT_SIGNED] = signed
+        out[b, k, OUT_SIDE] = side
 
 
 def _query(scene: Scene, pos: torch.Tensor) -> torch.Tensor:
@@ -119,8 +127,10 @@ class ObstacleDistance(torch.autograd.Function):
         out = _query(scene, pos)
         s = out[..., OUT_SIGNED]
         n = out[..., OUT_N:OUT_N + 3]
-        # d|p - q|/dp = sign(s) n;  d s/dp = n.
-        direction = n if signed else n * torch.where(s < 0, -1.0, 1.0).to(n.dtype)[..., None]
+        # d|p - q|/dp = sign(s_j) n_j;  d(signed)/dp = sign(signed) sign(s_j) n_j.
+        direction = n * out[..., OUT_SIDE:OUT_SIDE + 1]
+        if signed:
+            direction = direction * torch.where(s < 0, -1.0, 1.0).to(n.dtype)[..., None]
         ctx.save_for_backward(direction.reshape(pos.shape))
         value = s if signed else s.abs()
         return value.reshape(pos.shape[:-1])
