@@ -424,15 +424,16 @@ def _rotate_yaw(scene_parts: dict, start, goal, yaw):
             scene_parts[key] = v
     # Horizontal cylinders keep their world-y axis (the layout has no other); the point
     # where each crossed the start's y is rotated. Bars that then pass the start closer
-    # than the clearance are removed.
+    # (or the goal) than the clearance are removed.
+    gx, gy = rot(goal[:, 0:1], goal[:, 1:2])
+    goal = torch.cat([gx, gy, goal[:, 2:3]], dim=1)
     hc = scene_parts["cylinders_h"].clone()
     hx, _ = rot(hc[..., 0], start[:, 1:2].expand_as(hc[..., 0]))
     hc[..., 0] = hx
-    gap = torch.hypot(hx - start[:, 0:1], hc[..., 1] - start[:, 2:3]) - hc[..., 2]
-    hc[..., 2] = torch.where(gap < START_CLEARANCE, torch.zeros_like(gap), hc[..., 2])
+    for point in (start, goal):
+        gap = torch.hypot(hx - point[:, 0:1], hc[..., 1] - point[:, 2:3]) - hc[..., 2]
+        hc[..., 2] = torch.where(gap < START_CLEARANCE, torch.zeros_like(gap), hc[..., 2])
     scene_parts["cylinders_h"] = hc
-    gx, gy = rot(goal[:, 0:1], goal[:, 1:2])
-    goal = torch.cat([gx, gy, goal[:, 2:3]], dim=1)
     return scene_parts, goal
 
 
@@ -460,7 +461,7 @@ def random_scenes(batch_size: int, generator: Optional[torch.Generator] = None,
     sphere list; `yaw_rotation` rotates the whole scene about the start by a yaw
     ~ U(-pi, pi): box centres rotate but boxes stay axis-aligned; horizontal cylinders
     keep their world-y axis through their rotated crossing point (any then passing
-    within 1 m of the start are removed).
+    within 1 m of the start or goal are removed).
 
     Returns (scene, start [B, 3], goal [B, 3], max_speed [B]), all in `dtype`; the
     scene also carries start and goal. Deterministic given the generator's state.
