@@ -110,9 +110,39 @@ def bench_train() -> dict:
             "network_naive_s": _timeit(network_naive, 3, warmup=1)}
 
 
+def bench_render(batch_size: int = 64, width: int = 64, height: int = 48) -> dict:
+    """Depth rendering of the paper's training scenes (30 spheres, 30 boxes, 30 vertical
+    and 2 horizontal cylinders, ground, roof in half) at B = 64, 64 x 48: the culled
+    Taichi kernel and the eager-PyTorch caster on the same cameras (on the start-goal
+    line, facing the goal, pitched up 10 degrees); and nearest points, 10 per env."""
+    from taichi_quad import camera_rotation, nearest_point, random_scenes, render_depth
+    from taichi_quad.render import render_depth_eager
+
+    g = torch.Generator().manual_seed(0)
+    scene, start, goal, _ = random_scenes(batch_size, g)
+    frac = 0.8 * torch.rand(batch_size, 1, generator=g)
+    pos = (start + frac * (goal - start)).contiguous()
+    forward = torch.nn.functional.normalize(goal - start, dim=1)
+    left = torch.nn.functional.normalize(torch.cross(torch.tensor([[0.0, 0.0, 1.0]]).expand_as(forward),
+                                                     forward, dim=1), dim=1)
+    R = camera_rotation(torch.stack([forward, left, torch.cross(forward, left, dim=1)], dim=2), 10.0).contiguous()
+    rays = batch_size * width * height
+    taichi_s = _timeit(lambda: render_depth(scene, pos, R, width, height), 50)
+    eager_s = _timeit(lambda: render_depth_eager(scene, pos, R, width, height), 3, warmup=1)
+    points = (pos[:, None] + torch.randn(batch_size, 10, 3, generator=g)).contiguous()
+    nearest_s = _timeit(lambda: nearest_point(scene, points), 200)
+    return {
+        "render_mrays_per_s": rays / taichi_s / 1e6,
+        "render_ms": 1e3 * taichi_s,
+        "render_eager_mrays_per_s": rays / eager_s / 1e6,
+        "nearest_point_ms": 1e3 * nearest_s,
+    }
+
+
 BENCHMARKS = {
     "step": bench_step,
     "train": bench_train,
+    "render": bench_render,
 }
 
 
