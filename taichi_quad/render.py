@@ -16,9 +16,10 @@ Inside an obstacle, surfaces are two-sided: the ray reports the exit surface of 
 obstacle it starts in (or a nearer surface of another one); below the ground looking
 up, the ground plane. It does not report 0.
 
-Culling (exact: never changes a pixel): one kernel launch; per environment and per
-image tile of TILE x TILE pixels it first keeps the primitives that can meet a ray of
-the tile: the tile's rays lie in a cone (axis through the tile's centre, half-angle
+Culling (exact: never changes a pixel), all in one kernel launch: a first pass keeps,
+per environment, the primitives that can meet a ray of the whole image; a second, per
+environment and image tile of TILE x TILE pixels, keeps of those the primitives that
+can meet a ray of the tile: the tile's rays lie in a cone (axis through the tile's centre, half-angle
 theta to its farthest corner ray); a sphere or box is kept if its bounding sphere
 (c, rho) meets the cone, i.e. with V = c - pos, along = V.a, lateral = |V x a|,
     lateral cos(theta) - along sin(theta) <= rho  and  along >= -rho,
@@ -97,24 +98,77 @@ def wedge_keeps_disk(v2, axis2, sin_t, radius):
     return keep
 
 
+@ti.func
+def cull_test(prims: ti.template(), sb, row, o, forward, axis, cos_t, sin_t, d_max):
+    """(keep, t_near) of packed row `row` for the cone (axis, theta) of rays from o:
+    keep = the primitive may meet a ray of the cone; t_near = a lower bound on the
+    depth of any hit of a ray with |d| <= d_max (balls: V.f - rho; cylinders: a hit at
+    depth t is t |d_2d| <= t d_max from o in the plane normal to the axis, so
+    t >= (|V_2d| - r) / d_max)."""
+    kind = ti.cast(prims[sb, row, 0], ti.i32)
+    keep = kind >= 0
+    radius = prims[sb, row, ROW_BOUND]
+    t_near = -INF
+    if kind == PRIM_SPHERE or kind == PRIM_BOX:
+        v = vec3(prims[sb, row, 1], prims[sb, row, 2], prims[sb, row, 3]) - o
+        t_near = v.dot(forward) - radius
+        keep = keep and t_near <= NO_HIT_DEPTH and cone_keeps_ball(v, axis, cos_t, sin_t, radius)
+    elif kind == PRIM_CYLINDER:
+        v2 = vec2(prims[sb, row, 1] - o[0], prims[sb, row, 2] - o[1])
+        t_near = (v2.norm() - radius) / d_max
+        keep = keep and wedge_keeps_disk(v2, vec2(axis[0], axis[1]), sin_t, radius)
+    elif kind == PRIM_CYLINDER_H:
+        v2 = vec2(prims[sb, row, 1] - o[0], prims[sb, row, 2] - o[2])
+        t_near = (v2.norm() - radius) / d_max
+        keep = keep and wedge_keeps_disk(v2, vec2(axis[0], axis[2]), sin_t, radius)
+    return keep, t_near
+
+
+@ti.func
+def load_camera(cams: ti.template(), b):
+    o = vec3(cams[b, 0], cams[b, 1], cams[b, 2])
+    forward = vec3(cams[b, 3], cams[b, 6], cams[b, 9])
+    left = vec3(cams[b, 4], cams[b, 7], cams[b, 10])
+    up = vec3(cams[b, 5], cams[b, 8], cams[b, 11])
+    return o, forward, left, up
+
+
 @ti.kernel
-def render_kernel(prims: ti.types.ndarray(), cams: ti.types.ndarray(), tile_lists: ti.types.ndarray(),
+def render_kernel(prims: ti.types.ndarray(), cams: ti.types.ndarray(), lists: ti.types.ndarray(),
                   depth: ti.types.ndarray(), tan_x: ti.f64, tile: ti.i32, cull: ti.i32):
     """prims [Bs, 1 + N, 8] packed scene (Bs = 1 or B); cams [B, 12]: pos, R row-major;
-    tile_lists [B, T, N, 2] float64 scratch
-    (t_near, row) per kept primitive; depth [B, H, W] out."""
+    lists [B, T + 1, N, 2] float64 scratch: per tile the kept (t_near, row), sorted;
+    slot T holds the whole image's kept rows (column 1; count at [b, T, 0, 0]);
+    depth [B, H, W] out."""
     height = depth.shape[1]
     width = depth.shape[2]
     tan_y = tan_x * height / width
     tiles_u = (height + tile - 1) // tile
     tiles_v = (width + tile - 1) // tile
+    n_tiles = tiles_u * tiles_v
     n_prims = prims.shape[1] - 1
-    for b, tile_id in ti.ndrange(depth.shape[0], tiles_u * tiles_v):
+
+    # Pass 1, per environment: the primitives that can meet any ray of the image (the
+    # image's cone: axis f, half-angle to the corner rays, |d| <= the corner's).
+    for b in range(depth.shape[0]):
         sb = ti.select(prims.shape[0] > 1, b, 0)
-        o = vec3(cams[b, 0], cams[b, 1], cams[b, 2])
-        forward = vec3(cams[b, 3], cams[b, 6], cams[b, 9])
-        left = vec3(cams[b, 4], cams[b, 7], cams[b, 10])
-        up = vec3(cams[b, 5], cams[b, 8], cams[b, 11])
+        o, forward, left, up = load_camera(cams, b)
+        corner = vec3(1.0, pixel_slope(0, width) * tan_x, pixel_slope(0, height) * tan_y)
+        cos_t = 1.0 / corner.norm() - CONE_MARGIN
+        sin_t = ti.sqrt(ti.max(1.0 - cos_t * cos_t, 0.0))
+        count = 0
+        for i in range(n_prims):
+            keep, t_near = cull_test(prims, sb, i + 1, o, forward, forward, cos_t, sin_t, corner.norm())
+            if keep or (cull == 0 and prims[sb, i + 1, 0] >= 0.0):
+                lists[b, n_tiles, count, 1] = i + 1
+                count += 1
+        lists[b, n_tiles, 0, 0] = count
+
+    # Pass 2, per environment and tile: cull the image's list with the tile's cone,
+    # sort by t_near, cast the tile's rays.
+    for b, tile_id in ti.ndrange(depth.shape[0], n_tiles):
+        sb = ti.select(prims.shape[0] > 1, b, 0)
+        o, forward, left, up = load_camera(cams, b)
         ground = prims[sb, 0, HEADER_GROUND]
         ceiling = prims[sb, 0, HEADER_CEILING]
         u0 = (tile_id // tiles_v) * tile
@@ -134,46 +188,25 @@ def render_kernel(prims: ti.types.ndarray(), cams: ti.types.ndarray(), tile_list
                               axis_cam.dot(vec3(1.0, sv1, su1).normalized()))) - CONE_MARGIN
         sin_t = ti.sqrt(ti.max(1.0 - cos_t * cos_t, 0.0))
         axis = axis_cam[0] * forward + axis_cam[1] * left + axis_cam[2] * up
-
         # |d| <= d_max for every ray of the tile (the corners are the longest).
         d_max = ti.sqrt(1.0 + ti.max(sv0 * sv0, sv1 * sv1) + ti.max(su0 * su0, su1 * su1))
 
-        # Keep the primitives that can meet a ray of the tile, sorted by a lower bound
-        # t_near on the depth of any hit (balls: V.f - rho; cylinders: a hit at depth t
-        # is t |d_2d| <= t d_max from the camera in the plane normal to the axis, so
-        # t >= (|V_2d| - r) / d_max), by insertion.
         count = 0
-        for i in range(n_prims):
-            row = i + 1
-            kind = ti.cast(prims[sb, row, 0], ti.i32)
-            keep = kind >= 0
-            radius = prims[sb, row, ROW_BOUND]
-            t_near = -INF
-            if kind == PRIM_SPHERE or kind == PRIM_BOX:
-                v = vec3(prims[sb, row, 1], prims[sb, row, 2], prims[sb, row, 3]) - o
-                t_near = v.dot(forward) - radius
-                if cull != 0:
-                    keep = keep and t_near <= NO_HIT_DEPTH and cone_keeps_ball(v, axis, cos_t, sin_t, radius)
-            elif kind == PRIM_CYLINDER:
-                v2 = vec2(prims[sb, row, 1] - o[0], prims[sb, row, 2] - o[1])
-                t_near = (v2.norm() - radius) / d_max
-                if cull != 0:
-                    keep = keep and wedge_keeps_disk(v2, vec2(axis[0], axis[1]), sin_t, radius)
-            elif kind == PRIM_CYLINDER_H:
-                v2 = vec2(prims[sb, row, 1] - o[0], prims[sb, row, 2] - o[2])
-                t_near = (v2.norm() - radius) / d_max
-                if cull != 0:
-                    keep = keep and wedge_keeps_disk(v2, vec2(axis[0], axis[2]), sin_t, radius)
+        for k in range(ti.cast(lists[b, n_tiles, 0, 0], ti.i32)):
+            row = ti.cast(lists[b, n_tiles, k, 1], ti.i32)
+            keep, t_near = cull_test(prims, sb, row, o, forward, axis, cos_t, sin_t, d_max)
             if cull == 0:
+                keep = True
                 t_near = -INF
             if keep:
+                # Insertion into the list sorted by t_near.
                 slot = count
-                while slot > 0 and tile_lists[b, tile_id, slot - 1, 0] > t_near:
-                    tile_lists[b, tile_id, slot, 0] = tile_lists[b, tile_id, slot - 1, 0]
-                    tile_lists[b, tile_id, slot, 1] = tile_lists[b, tile_id, slot - 1, 1]
+                while slot > 0 and lists[b, tile_id, slot - 1, 0] > t_near:
+                    lists[b, tile_id, slot, 0] = lists[b, tile_id, slot - 1, 0]
+                    lists[b, tile_id, slot, 1] = lists[b, tile_id, slot - 1, 1]
                     slot -= 1
-                tile_lists[b, tile_id, slot, 0] = t_near
-                tile_lists[b, tile_id, slot, 1] = row
+                lists[b, tile_id, slot, 0] = t_near
+                lists[b, tile_id, slot, 1] = row
                 count += 1
 
         # Cast the tile's rays, nearest candidates first, until the next can only be
@@ -184,9 +217,9 @@ def render_kernel(prims: ti.types.ndarray(), cams: ti.types.ndarray(), tile_list
                 d = forward + su * up + pixel_slope(v, width) * tan_x * left
                 t_best = ti.min(ray_plane_z(o, d, ground), ray_plane_z(o, d, ceiling))
                 for k in range(count):
-                    if tile_lists[b, tile_id, k, 0] >= t_best:
+                    if lists[b, tile_id, k, 0] >= t_best:
                         break
-                    row = ti.cast(tile_lists[b, tile_id, k, 1], ti.i32)
+                    row = ti.cast(lists[b, tile_id, k, 1], ti.i32)
                     t_best = ti.min(t_best, ray_primitive(prims, sb, row, o, d))
                 depth[b, u, v] = ti.min(t_best, NO_HIT_DEPTH)
 
@@ -245,7 +278,7 @@ def render_depth(scene: Scene, pos: torch.Tensor, R: torch.Tensor, width: int = 
     prims = scene.packed()
     cams = torch.cat([pos, R.reshape(B, 9)], dim=1)
     num_tiles = ((height + tile - 1) // tile) * ((width + tile - 1) // tile)
-    lists = _tile_lists(B, num_tiles, prims.shape[1] - 1)
+    lists = _tile_lists(B, num_tiles + 1, prims.shape[1] - 1)
     render_kernel(prims, cams, lists, depth, float(fov_x_half_tan), int(tile), int(bool(cull)))
     return depth
 
