@@ -302,8 +302,8 @@ def _first_positive_root(a, h, k):
     s = disc.clamp_min(0).sqrt()
     a_safe = torch.where(ok, a, torch.ones_like(a))
     t_near, t_far = (-h - s) / a_safe, (-h + s) / a_safe
-    t = torch.where(t_near > 0, t_near, torch.where(t_far > 0, t_far, torch.full_like(t_near, INF)))
-    return torch.where(ok, t, torch.full_like(t, INF))
+    t = torch.where(t_near > 0, t_near, torch.where(t_far > 0, t_far, torch.full_like(t_near, math.inf)))
+    return torch.where(ok, t, torch.full_like(t, math.inf))
 
 
 EAGER_CHUNK = 8
@@ -320,8 +320,8 @@ def render_depth_eager(scene: Scene, pos: torch.Tensor, R: torch.Tensor, width: 
                        height: int = DEFAULT_HEIGHT,
                        fov_x_half_tan: float = DEFAULT_FOV_X_HALF_TAN) -> torch.Tensor:
     """The same images as `render_depth` by vectorised eager PyTorch, every ray against
-    every primitive, computed in float64 (EAGER_CHUNK environments at a time, to bound
-    memory); returns [B, H, W] in pos's dtype."""
+    every primitive, computed in pos's dtype (EAGER_CHUNK environments at a time, to
+    bound memory); returns [B, H, W]."""
     B = check_camera(scene, pos, R)
     if scene.batch_size == 1 and B > 1:
         scene = Scene.create(spheres=scene.spheres.expand(B, -1, -1), cylinders=scene.cylinders.expand(B, -1, -1),
@@ -332,13 +332,14 @@ def render_depth_eager(scene: Scene, pos: torch.Tensor, R: torch.Tensor, width: 
         return torch.cat([render_depth_eager(_slice_scene(scene, i, i + EAGER_CHUNK), pos[i:i + EAGER_CHUNK],
                                              R[i:i + EAGER_CHUNK], width, height, fov_x_half_tan)
                           for i in range(0, B, EAGER_CHUNK)])
-    o = pos.double()
-    d = pixel_rays(R.double(), width, height, fov_x_half_tan).reshape(B, -1, 3)   # [B, P, 3]
-    sc = scene.to(torch.float64)
+    dtype = pos.dtype
+    o = pos
+    d = pixel_rays(R, width, height, fov_x_half_tan).reshape(B, -1, 3)   # [B, P, 3]
+    sc = scene.to(dtype)
     expand = lambda x: x.expand(B, *x.shape[1:]) if x.shape[0] == 1 else x
     spheres, cyl, cyl_h, boxes = map(expand, (sc.spheres, sc.cylinders, sc.cylinders_h, sc.boxes))
     ground, ceiling = expand(sc.ground_z), expand(sc.ceiling_z)
-    inf = torch.full(d.shape[:2], INF, dtype=torch.float64)
+    inf = torch.full(d.shape[:2], math.inf, dtype=dtype)
     t_best = inf.clone()
     for z0 in (ground, ceiling):
         dz = d[..., 2]
@@ -349,7 +350,7 @@ def render_depth_eager(scene: Scene, pos: torch.Tensor, R: torch.Tensor, width: 
     oc = o[:, None, :] - spheres[..., :3]                                          # [B, N, 3]
     t = _first_positive_root((d * d).sum(-1)[..., None], torch.einsum("bpi,bni->bpn", d, oc),
                              ((oc * oc).sum(-1) - spheres[..., 3] ** 2)[:, None, :])
-    t = torch.where((spheres[..., 3] > 0)[:, None, :], t, torch.full_like(t, INF))
+    t = torch.where((spheres[..., 3] > 0)[:, None, :], t, torch.full_like(t, math.inf))
     if t.shape[-1]:
         t_best = torch.minimum(t_best, t.amin(-1))
     # Cylinders: the same in the plane normal to the axis.
@@ -358,7 +359,7 @@ def render_depth_eager(scene: Scene, pos: torch.Tensor, R: torch.Tensor, width: 
         oc = o[:, None, [i, j]] - rows[..., :2]
         t = _first_positive_root((d2 * d2).sum(-1)[..., None], torch.einsum("bpi,bni->bpn", d2, oc),
                                  ((oc * oc).sum(-1) - rows[..., 2] ** 2)[:, None, :])
-        t = torch.where((rows[..., 2] > 0)[:, None, :], t, torch.full_like(t, INF))
+        t = torch.where((rows[..., 2] > 0)[:, None, :], t, torch.full_like(t, math.inf))
         if t.shape[-1]:
             t_best = torch.minimum(t_best, t.amin(-1))
     # Boxes, slab method.
@@ -370,13 +371,13 @@ def render_depth_eager(scene: Scene, pos: torch.Tensor, R: torch.Tensor, width: 
         parallel = dd.abs() < PARALLEL_EPS
         d_safe = torch.where(parallel, torch.ones_like(dd), dd)
         t0, t1 = (lo - oo) / d_safe, (hi - oo) / d_safe
-        t_min = torch.where(parallel, torch.full_like(t0, -INF), torch.minimum(t0, t1))
-        t_max = torch.where(parallel, torch.full_like(t0, INF), torch.maximum(t0, t1))
+        t_min = torch.where(parallel, torch.full_like(t0, -math.inf), torch.minimum(t0, t1))
+        t_max = torch.where(parallel, torch.full_like(t0, math.inf), torch.maximum(t0, t1))
         missed = (parallel & ((oo < lo) | (oo > hi))).any(-1)
         t_enter, t_exit = t_min.amax(-1), t_max.amin(-1)
-        t = torch.where(t_enter > 0, t_enter, torch.where(t_exit > 0, t_exit, torch.full_like(t_exit, INF)))
+        t = torch.where(t_enter > 0, t_enter, torch.where(t_exit > 0, t_exit, torch.full_like(t_exit, math.inf)))
         hit = ~missed & (t_enter <= t_exit) & (boxes[..., 3:] > 0).all(-1)[:, None, :]
-        t_best = torch.minimum(t_best, torch.where(hit, t, torch.full_like(t, INF)).amin(-1))
+        t_best = torch.minimum(t_best, torch.where(hit, t, torch.full_like(t, math.inf)).amin(-1))
     return t_best.clamp_max(NO_HIT_DEPTH).reshape(B, height, width).to(pos.dtype)
 
 
