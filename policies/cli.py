@@ -114,6 +114,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser("demo", help="the main job: train the quick preset, evaluate, plot")
     demo.add_argument("--out", default="runs/demo", help="output directory")
+    demo.add_argument("--iters", type=int, help="override the quick preset's iterations")
+    demo.add_argument("--episodes", type=int, default=32, help="evaluation episodes per scene and speed")
+    demo.add_argument("--eval-scenes", default="random,forest,urban", help="scene families to evaluate")
+    demo.add_argument("--eval-speeds", default="2,4", help="target speeds to evaluate (m/s)")
     demo.set_defaults(func=_cmd_demo)
 
     return parser

@@ -1,30 +1,38 @@
-"""`make demo`: the main job."""
+"""`make demo`: the main job. Trains the `quick` preset, evaluates the result on the
+evaluation scene families, writes the table and the figures."""
 from __future__ import annotations
 
-import torch
-
-
-def scripted_rollout(steps: int = 150, batch_size: int = 8) -> dict:
-    """Fly B drones towards a goal 20 m ahead with a proportional thrust command."""
-    from taichi_quad import QuadEnv, SimConfig
-
-    cfg = SimConfig(batch_size=batch_size)
-    env = QuadEnv(cfg, seed=0).reset()
-    gravity = torch.tensor([0.0, 0.0, cfg.gravity])
-    for _ in range(steps):
-        to_goal = env.goal - env.p.detach()
-        v_set = to_goal / to_goal.norm(dim=1, keepdim=True).clamp(min=1e-6) * 3.0
-        action = (2.0 * (v_set - env.v.detach()) + gravity).contiguous()
-        env.step(action)
-    dist = (env.goal - env.p.detach()).norm(dim=1)
-    return {"steps": steps, "batch_size": batch_size,
-            "mean_distance_to_goal": dist.mean().item(),
-            "mean_speed": env.v.detach().norm(dim=1).mean().item()}
+import json
+import os
+import time
 
 
 def run_demo(args) -> int:
-    result = scripted_rollout()
-    print(f"scripted rollout: {result['batch_size']} drones, {result['steps']} steps; "
-          f"mean distance to goal {result['mean_distance_to_goal']:.2f} m, "
-          f"mean final speed {result['mean_speed']:.2f} m/s")
+    from .evaluate import evaluate, format_table, write_json
+    from .train import preset, train
+
+    out = args.out
+    cfg = preset("quick")
+    if args.iters:
+        cfg.iters = args.iters
+    print(f"[1/2] training the quick preset: {cfg.iters} iterations, batch {cfg.batch_size}, "
+          f"{cfg.horizon} steps, into {out}", flush=True)
+    t0 = time.time()
+    metrics = train(cfg, out, progress=True)
+    train_s = time.time() - t0
+    with open(os.path.join(out, "metrics.jsonl")) as f:
+        rows = [json.loads(line) for line in f]
+    k = max(1, min(10, len(rows) // 5))
+    mean = lambda rs, key: sum(r[key] for r in rs) / len(rs)
+    print(f"      {train_s / 60:.1f} min; first {k} iterations: loss {mean(rows[:k], 'loss'):.3f}, "
+          f"success {mean(rows[:k], 'success'):.2f}, speed {mean(rows[:k], 'avg_speed'):.2f} m/s; "
+          f"last {k}: loss {mean(rows[-k:], 'loss'):.3f}, success {mean(rows[-k:], 'success'):.2f}, "
+          f"speed {mean(rows[-k:], 'avg_speed'):.2f} m/s", flush=True)
+    ckpt = os.path.join(out, "checkpoint.pt")
+    print(f"[2/2] evaluating {ckpt}", flush=True)
+    report = evaluate(ckpt, scenes=args.eval_scenes.split(","), speeds=[float(s) for s in args.eval_speeds.split(",")],
+                      episodes=args.episodes, seed=0, plots_dir=os.path.join(out, "plots"), progress=None)
+    print(format_table(report))
+    write_json(report, os.path.join(out, "eval.json"))
+    print(f"results: {out}/eval.json, figures: {out}/plots, TensorBoard: tensorboard --logdir {out}/tb")
     return 0

@@ -180,15 +180,21 @@ def make_optimizer(cfg: TrainConfig, policy: CRNNPolicy):
     return optimizer, scheduler
 
 
-def train_iteration(cfg: TrainConfig, policy: CRNNPolicy, optimizer, iteration: int):
-    """One iteration; returns (metrics dict, trajectory). Raises TrainingDiverged."""
+def episode_losses(cfg: TrainConfig, policy: CRNNPolicy, iteration: int, batched_stem: bool = False):
+    """Roll out the episodes of `iteration` (scenes, dynamics and noise drawn from
+    (seed, iteration)); returns (loss terms, trajectory)."""
     generator = iteration_generator(cfg.seed, iteration)
     scene, start, goal, max_speed, margin = draw_episodes(cfg, generator)
     env = QuadEnv(cfg.sim, seed=int(torch.randint(0, 2**62, (1,), generator=generator)))
     env.reset(start=start, goal=goal, scene=scene)
     traj = rollout(policy, env, cfg.horizon, max_speed, margin, generator,
-                   substeps=cfg.substeps, batched_stem=cfg.batched_stem)
-    terms = compute_losses(cfg, traj)
+                   substeps=cfg.substeps, batched_stem=batched_stem)
+    return compute_losses(cfg, traj), traj
+
+
+def train_iteration(cfg: TrainConfig, policy: CRNNPolicy, optimizer, iteration: int):
+    """One iteration; returns (metrics dict, trajectory). Raises TrainingDiverged."""
+    terms, traj = episode_losses(cfg, policy, iteration, batched_stem=cfg.batched_stem)
     for name, value in terms.items():
         if not torch.isfinite(value):
             raise TrainingDiverged(f"iteration {iteration}: {name} is {value.item()}")

@@ -175,12 +175,13 @@ class QuadEnv:
                                      generator if generator is not None else self.generator)
 
     def obstacle_distance(self, points: torch.Tensor) -> torch.Tensor:
-        """Distance from `points [B, K, 3]` to the nearest obstacle surface, `[B, K]`,
+        """Signed distance from `points [B, K, 3]` to the nearest obstacle surface,
+        `[B, K]` (negative inside an obstacle, so the avoidance loss pushes outwards),
         differentiable in the points (exact derivative)."""
         if self.scene is None:
             return torch.full(points.shape[:2], FAR_DISTANCE, dtype=points.dtype)
         from .distance import obstacle_distance
-        return obstacle_distance(self.scene, points)
+        return obstacle_distance(self.scene, points, signed=True)
 
     # -- views of the packed state (they carry autograd history) -------------------------
     @property

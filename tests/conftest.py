@@ -1,7 +1,15 @@
-import pytest
-import torch
+import os
 
-from taichi_quad import dynamics as dyn
+# Small kernels: one thread each for Taichi and torch keeps the suite fast and immune to
+# oversubscription when something else runs on this 2-core machine.
+os.environ.setdefault("TAICHI_QUAD_THREADS", "1")
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
+
+torch.set_num_threads(1)
+
+from taichi_quad import dynamics as dyn  # noqa: E402
 
 
 def random_rotation(B, generator, dtype):

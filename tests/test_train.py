@@ -1,0 +1,110 @@
+"""The BPTT trainer: learning, bit-for-bit resume, NaN handling, checkpoint errors."""
+import json
+import os
+
+import pytest
+import torch
+
+from policies import losses as L
+from policies import train as T
+from policies.cli import main as cli_main
+
+
+def tiny(**changes):
+    cfg = T.preset("tiny")
+    for k, v in changes.items():
+        setattr(cfg, k, v)
+    cfg.sim = cfg.sim.replace(batch_size=cfg.batch_size)
+    return cfg
+
+
+def read_metrics(out):
+    with open(os.path.join(out, "metrics.jsonl")) as f:
+        return [json.loads(line) for line in f]
+
+
+def test_tiny_training_run_lowers_the_loss(tmp_path):
+    """The loss of a fixed held-out set of episodes falls with training."""
+    cfg = tiny(iters=20, batch_size=8, horizon=30, lr=1e-2)
+    held_out = 10_000
+    torch.manual_seed(cfg.seed)
+    from policies.network import CRNNPolicy
+    with torch.no_grad():
+        before = T.episode_losses(cfg, CRNNPolicy(), held_out)[0]["loss"].item()
+    T.train(cfg, str(tmp_path), progress=False)
+    rows = read_metrics(tmp_path)
+    assert [r["iter"] for r in rows] == list(range(20))
+    policy, _ = T.load_policy(str(tmp_path / "checkpoint.pt"))
+    with torch.no_grad():
+        after = T.episode_losses(cfg, policy, held_out)[0]["loss"].item()
+    assert after < 0.92 * before, (before, after)  # measured: 1.63 -> 1.42
+    for key in ("iter", "loss", "loss_velocity", "loss_obstacle", "loss_acceleration", "loss_jerk",
+                "success", "avg_speed", "max_speed", "grad_norm", "wall_s"):
+        assert key in rows[0]
+    assert os.listdir(tmp_path / "tb")
+    assert T.load_checkpoint(str(tmp_path / "checkpoint.pt"))["iteration"] == 20
+
+
+def test_resume_continues_bit_for_bit(tmp_path):
+    cfg = tiny(iters=4)
+    T.train(cfg, str(tmp_path / "full"), progress=False)
+    T.train(cfg, str(tmp_path / "half"), progress=False, stop_at=2)
+    assert T.load_checkpoint(str(tmp_path / "half" / "checkpoint.pt"))["iteration"] == 2
+    T.train(cfg, str(tmp_path / "half"), progress=False,
+            resume=str(tmp_path / "half" / "checkpoint.pt"))
+    full = T.load_checkpoint(str(tmp_path / "full" / "checkpoint.pt"))
+    half = T.load_checkpoint(str(tmp_path / "half" / "checkpoint.pt"))
+    assert half["iteration"] == full["iteration"] == 4
+    for name, value in full["model"].items():
+        assert torch.equal(value, half["model"][name]), name
+    assert [r["loss"] for r in read_metrics(tmp_path / "full")] == [r["loss"] for r in read_metrics(tmp_path / "half")]
+
+
+def test_nan_loss_stops_with_message_and_keeps_last_good_checkpoint(tmp_path, monkeypatch, capsys):
+    calls = {"n": 0}
+    real = L.velocity_loss
+
+    def poisoned(*args, **kwargs):
+        calls["n"] += 1
+        out = real(*args, **kwargs)
+        return out * float("nan") if calls["n"] == 3 else out
+
+    monkeypatch.setattr(L, "velocity_loss", poisoned)
+    out = tmp_path / "run"
+    code = cli_main(["train", "--preset", "tiny", "--out", str(out), "--iters", "5",
+                     "--checkpoint-every-s", "0", "--no-progress"])
+    assert code != 0
+    err = capsys.readouterr().err
+    assert "iteration 2" in err and "loss_velocity" in err
+    ckpt = T.load_checkpoint(str(out / "checkpoint.pt"))
+    assert ckpt["iteration"] == 2
+    assert all(torch.isfinite(v).all() for v in ckpt["model"].values())
+
+
+def test_corrupt_and_foreign_checkpoints_get_clear_errors(tmp_path):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint at all")
+    with pytest.raises(ValueError, match="corrupt"):
+        T.load_checkpoint(str(bad))
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"weights": torch.zeros(3)}, foreign)
+    with pytest.raises(ValueError, match="not a taichi-quad"):
+        T.load_checkpoint(str(foreign))
+    with pytest.raises(ValueError, match="does not exist"):
+        T.load_checkpoint(str(tmp_path / "missing.pt"))
+
+
+def test_unknown_preset_is_rejected(capsys, tmp_path):
+    assert cli_main(["train", "--preset", "bogus", "--out", str(tmp_path)]) == 2
+    assert "unknown preset" in capsys.readouterr().err
+
+
+def test_config_fields_are_options(tmp_path):
+    from policies.config_cli import add_config_options, apply_config_options
+    import argparse
+    parser = argparse.ArgumentParser()
+    add_config_options(parser)
+    args = parser.parse_args(["--decay-alpha", "0", "--batch-size", "5", "--use-velocity", "false"])
+    cfg = apply_config_options(T.preset("quick"), args)
+    assert cfg.sim.decay_alpha == 0 and cfg.batch_size == 5 and cfg.sim.batch_size == 5
+    assert cfg.use_velocity is False
