@@ -1,0 +1,125 @@
+"""The evaluator's protocol with a scripted policy, its JSON, determinism and plots."""
+import json
+import os
+
+import pytest
+import torch
+
+from policies import evaluate as E
+from policies import train as T
+from policies.eval_plots import first_person_gif, success_speed_figure
+from policies.plots import time_series_figure, trajectories_figure
+from taichi_quad import Scene
+
+
+class ScriptedPolicy(torch.nn.Module):
+    """Tracks the target velocity with a proportional command; sees nothing."""
+    use_velocity = True
+
+    def initial_hidden(self, batch_size):
+        return torch.zeros(batch_size, 1)
+
+    def encode_depth(self, depth_input):
+        return depth_input.new_zeros(depth_input.shape[0], 1)
+
+    def recurrent_step(self, feature, state, hidden):
+        v_set, v = state[:, 0:3], state[:, 7:10]
+        return 3.0 * (v_set - v), v, hidden
+
+
+def fly(scene, goal_x=20.0, speed=4.0, time_limit=None, episodes=3):
+    cfg = T.preset("tiny")
+    start = torch.zeros(episodes, 3)
+    goal = torch.tensor([[goal_x, 0.0, 0.0]]).expand(episodes, 3).contiguous()
+    traj, outcome, _ = E.evaluate_batch(ScriptedPolicy(), cfg, scene, start, goal, speed, seed=0,
+                                        drone_radius=0.15, goal_radius=5.0, time_limit=time_limit)
+    return traj, outcome
+
+
+def empty_scene():
+    return Scene.create(ground_z=-5.0)
+
+
+def test_straight_flight_in_empty_space_succeeds():
+    traj, outcome = fly(empty_scene())
+    assert outcome.success.all() and not outcome.collision.any() and not outcome.timeout.any()
+    row = E.summarize(outcome)
+    assert row["success_rate"] == 1.0
+    assert 2.0 < row["avg_speed"] <= 4.6 and row["peak_speed"] >= row["avg_speed"]
+
+
+def test_wall_across_the_corridor_is_a_collision():
+    wall = Scene.create(boxes=[[8.0, 0.0, 0.0, 0.2, 20.0, 20.0]], ground_z=-5.0)
+    _, outcome = fly(wall)
+    assert outcome.collision.all() and not outcome.success.any()
+    assert E.summarize(outcome)["avg_speed"] is None
+
+
+def test_unreachable_time_limit_is_a_timeout():
+    _, outcome = fly(empty_scene(), goal_x=200.0, time_limit=3.0)
+    assert outcome.timeout.all() and not outcome.success.any() and not outcome.collision.any()
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tiny_run")
+    T.train(T.preset("tiny"), str(out), progress=False)
+    return str(out / "checkpoint.pt")
+
+
+def test_eval_json_schema_and_determinism(tiny_checkpoint, tmp_path):
+    from policies.cli import main
+    args = ["eval", tiny_checkpoint, "--scenes", "random,gate", "--speeds", "2,4",
+            "--episodes", "3", "--time-limit", "2", "--seed", "5"]
+    assert main(args + ["--json", str(tmp_path / "a.json")]) == 0
+    assert main(args + ["--json", str(tmp_path / "b.json")]) == 0
+    a = json.loads((tmp_path / "a.json").read_text())
+    b = json.loads((tmp_path / "b.json").read_text())
+    assert a["results"] == b["results"]
+    assert a["checkpoint"] == tiny_checkpoint and a["seed"] == 5
+    assert [(r["scene"], r["target_speed"]) for r in a["results"]] == [
+        ("random", 2.0), ("gate", 2.0), ("random", 4.0), ("gate", 4.0)]
+    for r in a["results"]:
+        assert set(r) >= {"scene", "target_speed", "episodes", "success_rate", "collision_rate",
+                          "timeout_rate", "avg_speed", "peak_speed"}
+        assert r["episodes"] == 3
+        assert abs(r["success_rate"] + r["collision_rate"] + r["timeout_rate"] - 1) < 1e-9
+
+
+def test_eval_scene_file_and_bad_checkpoint(tiny_checkpoint, tmp_path, capsys):
+    from policies.cli import main
+    import taichi_quad
+    path = os.path.join(os.path.dirname(taichi_quad.__file__), "scenes", "gate_wall.json")
+    assert main(["eval", tiny_checkpoint, "--scene-file", path, "--speeds", "3", "--episodes", "2",
+                 "--time-limit", "1", "--json", str(tmp_path / "f.json")]) == 0
+    rows = json.loads((tmp_path / "f.json").read_text())["results"]
+    assert rows[0]["scene"] == "gate_wall"
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"garbage")
+    assert main(["eval", str(bad)]) == 2
+    assert "corrupt" in capsys.readouterr().err
+
+
+def _png_ok(fig, path):
+    fig.savefig(path)
+    return os.path.getsize(path) > 1000
+
+
+def test_each_plot_writes_a_non_empty_image(tmp_path, tiny_checkpoint):
+    wall = Scene.create(spheres=[[8.0, 0.5, 0.0, 1.0]], ground_z=-1.0)
+    cfg = T.preset("tiny")
+    start, goal = torch.zeros(2, 3), torch.tensor([[20.0, 0, 0]] * 2)
+    traj, _, _ = E.evaluate_batch(ScriptedPolicy(), cfg, wall, start, goal, 4.0, 0, 0.15, 5.0,
+                                  time_limit=2.0, record_depth=True)
+    assert _png_ok(trajectories_figure(traj, wall), tmp_path / "map.png")
+    assert _png_ok(time_series_figure(traj), tmp_path / "ts.png")
+    report = {"results": [{"scene": "x", "target_speed": s, "success_rate": 0.5, "avg_speed": s * 0.8}
+                          for s in (2.0, 4.0)]}
+    assert _png_ok(success_speed_figure(report), tmp_path / "succ.png")
+    gif = first_person_gif(str(tmp_path / "fp.gif"), traj, wall)
+    assert os.path.getsize(gif) > 1000
+    # The evaluator's --plots writes them all.
+    report = E.evaluate(tiny_checkpoint, scenes=["random"], speeds=[2.0], episodes=2, time_limit=1.0,
+                        plots_dir=str(tmp_path / "plots"), progress=None)
+    assert len(report["plots"]) >= 4
+    assert all(os.path.getsize(p) > 1000 for p in report["plots"])
