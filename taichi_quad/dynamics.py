@@ -2,8 +2,9 @@
 hand-written backward kernel (where the temporal gradient decay lives), and the
 `torch.autograd.Function` that joins them to PyTorch.
 
-Packed layouts (one row per environment, so a step launches one kernel with three
-tensor arguments forward and four backward):
+Packed layouts (one row per environment; the kernels see [state | action | params] as
+one tensor, so a step launches one kernel with two tensor arguments forward and three
+backward):
 
 state  [B, 24]: p(0:3) v(3:6) a(6:9) u_hat(9:12) u_delayed(12:15) R(15:24, row-major;
                 columns are the body's forward, left and up axes in world coordinates)
@@ -45,6 +46,9 @@ PARAM_HEADING = 12       # 3: desired forward direction h_k (unit, horizontal)
 PARAM_YAW_RATE = 15      # yaw rate (1/s)
 PARAM_GRAVITY = 16       # 3: gravity vector g (m/s^2)
 PARAM_DIM = 19
+
+IN_ACTION = STATE_DIM               # offsets in the packed kernel input [state | action | params]
+IN_PARAMS = STATE_DIM + 3
 
 DECAY_MODE_STATE = 0
 DECAY_MODE_POSITION_VELOCITY = 1
@@ -115,68 +119,69 @@ def attitude(u_hat, forward, heading, w):
 
 
 @ti.kernel
-def step_forward_kernel(state: ti.types.ndarray(), action: ti.types.ndarray(),
-                        params: ti.types.ndarray(), out: ti.types.ndarray()):
-    for b in range(state.shape[0]):
-        p = load3(state, b, P)
-        v = load3(state, b, V)
-        a = load3(state, b, A)
-        u_hat = load3(state, b, U_HAT)
-        u_delayed = load3(state, b, U_DELAYED)
-        e0 = load_axis(state, b, 0)
-        e1 = load_axis(state, b, 1)
-        e2 = load_axis(state, b, 2)
-        dt = params[b, PARAM_DT]
-        e_lambda = ti.exp(-params[b, PARAM_LAMBDA] * dt)
-        w_yaw = 1.0 - ti.exp(-params[b, PARAM_YAW_RATE] * dt)
+def step_forward_kernel(inputs: ti.types.ndarray(), out: ti.types.ndarray()):
+    """`inputs [B, 46]` = [state | action | params] (one tensor argument: launches are
+    paid per argument), `out [B, 24]` the next state."""
+    for b in range(inputs.shape[0]):
+        p = load3(inputs, b, P)
+        v = load3(inputs, b, V)
+        a = load3(inputs, b, A)
+        u_hat = load3(inputs, b, U_HAT)
+        u_delayed = load3(inputs, b, U_DELAYED)
+        e0 = load_axis(inputs, b, 0)
+        e1 = load_axis(inputs, b, 1)
+        e2 = load_axis(inputs, b, 2)
+        dt = inputs[b, IN_PARAMS + PARAM_DT]
+        e_lambda = ti.exp(-inputs[b, IN_PARAMS + PARAM_LAMBDA] * dt)
+        w_yaw = 1.0 - ti.exp(-inputs[b, IN_PARAMS + PARAM_YAW_RATE] * dt)
 
-        u_hat_next = params[b, PARAM_THRUST_SCALE] * u_delayed * (1.0 - e_lambda) + u_hat * e_lambda
-        v_rel = v - load3(params, b, PARAM_WIND)
-        a_drag = drag_acc(v_rel, e0, e1, e2, params[b, PARAM_DRAG_QUAD],
-                          params[b, PARAM_DRAG_LIN], params[b, PARAM_DRAG_LIN_UP])
-        a_next = (u_hat_next + load3(params, b, PARAM_GRAVITY)
-                  + load3(params, b, PARAM_DISTURBANCE) + a_drag)
+        u_hat_next = inputs[b, IN_PARAMS + PARAM_THRUST_SCALE] * u_delayed * (1.0 - e_lambda) + u_hat * e_lambda
+        v_rel = v - load3(inputs, b, IN_PARAMS + PARAM_WIND)
+        a_drag = drag_acc(v_rel, e0, e1, e2, inputs[b, IN_PARAMS + PARAM_DRAG_QUAD],
+                          inputs[b, IN_PARAMS + PARAM_DRAG_LIN], inputs[b, IN_PARAMS + PARAM_DRAG_LIN_UP])
+        a_next = (u_hat_next + load3(inputs, b, IN_PARAMS + PARAM_GRAVITY)
+                  + load3(inputs, b, IN_PARAMS + PARAM_DISTURBANCE) + a_drag)
         v_next = v + 0.5 * (a + a_next) * dt
         p_next = p + v * dt + 0.5 * a * dt * dt
-        x, y, z = attitude(u_hat_next, e0, load3(params, b, PARAM_HEADING), w_yaw)
+        x, y, z = attitude(u_hat_next, e0, load3(inputs, b, IN_PARAMS + PARAM_HEADING), w_yaw)
 
         store3(out, b, P, p_next)
         store3(out, b, V, v_next)
         store3(out, b, A, a_next)
         store3(out, b, U_HAT, u_hat_next)
-        store3(out, b, U_DELAYED, load3(action, b, 0))
+        store3(out, b, U_DELAYED, load3(inputs, b, IN_ACTION))
         store_axis(out, b, 0, x)
         store_axis(out, b, 1, y)
         store_axis(out, b, 2, z)
 
 
 @ti.kernel
-def step_backward_kernel(state: ti.types.ndarray(), params: ti.types.ndarray(),
-                         grad_out: ti.types.ndarray(), grad_in: ti.types.ndarray(), decay_alpha: ti.f64,
+def step_backward_kernel(inputs: ti.types.ndarray(), grad_out: ti.types.ndarray(),
+                         grad_in: ti.types.ndarray(), decay_alpha: ti.f64,
                          decay_mode: ti.i32):
     """Vector-Jacobian product of `step_forward_kernel`, reverse line by line; then the
     temporal gradient decay (paper: dx_{k+1}/dx_k scaled by e^{-alpha dt}).
     `grad_in [B, 27]` receives the state gradient (0:24) and the action gradient (24:27)
     in one tensor: one argument fewer per launch."""
-    for b in range(state.shape[0]):
+    for b in range(inputs.shape[0]):
         # Recompute the forward's intermediates.
-        v = load3(state, b, V)
-        a = load3(state, b, A)
-        u_hat = load3(state, b, U_HAT)
-        u_delayed = load3(state, b, U_DELAYED)
-        e0 = load_axis(state, b, 0)
-        e1 = load_axis(state, b, 1)
-        e2 = load_axis(state, b, 2)
-        dt = params[b, PARAM_DT]
-        e_lambda = ti.exp(-params[b, PARAM_LAMBDA] * dt)
-        w_yaw = 1.0 - ti.exp(-params[b, PARAM_YAW_RATE] * dt)
-        thrust_scale = params[b, PARAM_THRUST_SCALE]
-        quad = params[b, PARAM_DRAG_QUAD]
-        lin = params[b, PARAM_DRAG_LIN]
-        lin_up = params[b, PARAM_DRAG_LIN_UP]
-        heading = load3(params, b, PARAM_HEADING)
+        v = load3(inputs, b, V)
+        a = load3(inputs, b, A)
+        u_hat = load3(inputs, b, U_HAT)
+        u_delayed = load3(inputs, b, U_DELAYED)
+        e0 = load_axis(inputs, b, 0)
+        e1 = load_axis(inputs, b, 1)
+        e2 = load_axis(inputs, b, 2)
+        dt = inputs[b, IN_PARAMS + PARAM_DT]
+        e_lambda = ti.exp(-inputs[b, IN_PARAMS + PARAM_LAMBDA] * dt)
+        w_yaw = 1.0 - ti.exp(-inputs[b, IN_PARAMS + PARAM_YAW_RATE] * dt)
+        thrust_scale = inputs[b, IN_PARAMS + PARAM_THRUST_SCALE]
+        quad = inputs[b, IN_PARAMS + PARAM_DRAG_QUAD]
+        lin = inputs[b, IN_PARAMS + PARAM_DRAG_LIN]
+        lin_up = inputs[b, IN_PARAMS + PARAM_DRAG_LIN_UP]
+        heading = load3(inputs, b, IN_PARAMS + PARAM_HEADING)
         u_hat_next = thrust_scale * u_delayed * (1.0 - e_lambda) + u_hat * e_lambda
-        v_rel = v - load3(params, b, PARAM_WIND)
+        v_rel = v - load3(inputs, b, IN_PARAMS + PARAM_WIND)
 
         g_p_next = load3(grad_out, b, P)
         g_v_next = load3(grad_out, b, V)
@@ -248,19 +253,19 @@ class DynamicsStep(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, state, action, params, decay_alpha: float, decay_mode: int):
-        state, action, params = state.detach(), action.detach(), params.detach()
+        inputs = torch.cat([state.detach(), action.detach(), params.detach()], dim=1)
         out = torch.empty_like(state)
-        step_forward_kernel(state, action, params, out)
-        ctx.save_for_backward(state, params)
+        step_forward_kernel(inputs, out)
+        ctx.save_for_backward(inputs)
         ctx.decay = (float(decay_alpha), int(decay_mode))
         return out
 
     @staticmethod
     def backward(ctx, grad_out):
-        state, params = ctx.saved_tensors
+        (inputs,) = ctx.saved_tensors
         grad_out = grad_out.detach().contiguous()
-        grad_in = torch.empty(state.shape[0], STATE_DIM + 3, dtype=state.dtype)
-        step_backward_kernel(state, params, grad_out, grad_in, *ctx.decay)
+        grad_in = torch.empty(inputs.shape[0], STATE_DIM + 3, dtype=inputs.dtype)
+        step_backward_kernel(inputs, grad_out, grad_in, *ctx.decay)
         return grad_in[:, :STATE_DIM], grad_in[:, STATE_DIM:], None, None, None
 
 
