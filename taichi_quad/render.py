@@ -391,14 +391,71 @@ def camera_rotation(R: torch.Tensor, pitch_deg: float) -> torch.Tensor:
     return R @ pitch
 
 
+# Counter-based Gaussian noise: pixel (b, u, v) of a frame drawn with `seed` gets
+#   h_i = hash32(seed, b, u, v, i), U_i = (h_i + 1/2) / 2^32,
+#   n = sqrt(-2 ln U_1) cos(2 pi U_2)            (Box-Muller)
+# Deterministic whatever the thread schedule; the seed comes from a torch.Generator.
+@ti.func
+def hash32(x: ti.u32) -> ti.u32:
+    """A 32-bit integer mixer (Wellons' lowbias32)."""
+    x ^= x >> 16
+    x *= ti.u32(0x7FEB352D)
+    x ^= x >> 15
+    x *= ti.u32(0x846CA68B)
+    x ^= x >> 16
+    return x
+
+
+@ti.func
+def gaussian_noise(seed: ti.u32, counter: ti.u32) -> ti.f64:
+    h1 = hash32(seed ^ hash32(counter * ti.u32(2)))
+    h2 = hash32(seed ^ hash32(counter * ti.u32(2) + ti.u32(1)))
+    u1 = (ti.cast(h1, ti.f64) + 0.5) / 4294967296.0
+    u2 = (ti.cast(h2, ti.f64) + 0.5) / 4294967296.0
+    return ti.sqrt(-2.0 * ti.log(u1)) * ti.cos(2.0 * math.pi * u2)
+
+
+@ti.kernel
+def policy_input_kernel(depth: ti.types.ndarray(), out: ti.types.ndarray(), seed: ti.u32,
+                        noise_std: ti.f64):
+    """out[b, i, j] = max over the 4 x 4 block of 3 / clamp(depth, 0.3, 24) - 0.6 + noise."""
+    H, W = depth.shape[1], depth.shape[2]
+    for b, i, j in ti.ndrange(out.shape[0], out.shape[1], out.shape[2]):
+        best = -INF
+        for di, dj in ti.static(ti.ndrange(POLICY_POOL, POLICY_POOL)):
+            u, v = i * POLICY_POOL + di, j * POLICY_POOL + dj
+            d = ti.min(ti.max(ti.cast(depth[b, u, v], ti.f64), DEPTH_CLAMP[0]), DEPTH_CLAMP[1])
+            x = DEPTH_INPUT_SCALE / d - DEPTH_INPUT_OFFSET
+            if noise_std > 0.0:
+                x += noise_std * gaussian_noise(seed, ti.cast((b * H + u) * W + v, ti.u32))
+            best = ti.max(best, x)
+        out[b, i, j] = best
+
+
 def depth_to_policy_input(depth: torch.Tensor, noise_std: float = DEPTH_NOISE_STD,
                           generator: torch.Generator = None) -> torch.Tensor:
     """[B, H, W] depth -> [B, H/4, W/4] policy input (64 x 48 -> 16 x 12):
-    x = 3 / clamp(depth, 0.3, 24) - 0.6 + N(0, noise_std^2), then max-pool 4 x 4."""
+    x = 3 / clamp(depth, 0.3, 24) - 0.6 + N(0, noise_std^2), then max-pool 4 x 4.
+    One fused kernel; the noise is counter-based, seeded by one draw from `generator`."""
+    _check_policy_depth(depth)
+    seed = int(torch.randint(0, 2**32 - 1, (1,), generator=generator)) if noise_std > 0 else 0
+    depth = depth.detach().contiguous()
+    out = torch.empty(depth.shape[0], depth.shape[1] // POLICY_POOL, depth.shape[2] // POLICY_POOL,
+                      dtype=depth.dtype)
+    policy_input_kernel(depth, out, seed, float(noise_std))
+    return out
+
+
+def _check_policy_depth(depth: torch.Tensor) -> None:
     if depth.dim() != 3 or depth.shape[1] % POLICY_POOL or depth.shape[2] % POLICY_POOL:
         raise ValueError(f"depth must be [B, H, W] with H and W multiples of {POLICY_POOL}, "
                          f"got {list(depth.shape)}")
+
+
+def depth_to_policy_input_eager(depth: torch.Tensor, noise: torch.Tensor | None = None) -> torch.Tensor:
+    """Eager twin of `depth_to_policy_input` with explicit per-pixel `noise` (tests)."""
+    _check_policy_depth(depth)
     x = DEPTH_INPUT_SCALE / depth.clamp(*DEPTH_CLAMP) - DEPTH_INPUT_OFFSET
-    if noise_std > 0:
-        x = x + noise_std * torch.randn(x.shape, generator=generator, dtype=x.dtype)
+    if noise is not None:
+        x = x + noise
     return F.max_pool2d(x[:, None], POLICY_POOL)[:, 0]

@@ -188,3 +188,16 @@ def test_policy_input_noise_is_seeded_with_std_0_02():
     # The max of 16 N(0, 0.02^2) draws has mean 0.02 x 1.766.
     shift = (a - (3 / 5 - 0.6)).mean().item()
     assert shift == pytest.approx(0.02 * 1.766, rel=0.05)
+
+
+def test_fused_policy_input_kernel_matches_eager_twin_and_noise_varies_with_seed():
+    from taichi_quad.render import depth_to_policy_input_eager
+    g = torch.Generator().manual_seed(3)
+    depth = 0.1 + 30 * torch.rand(5, 48, 64, generator=g, dtype=torch.float64)
+    torch.testing.assert_close(depth_to_policy_input(depth, noise_std=0.0),
+                               depth_to_policy_input_eager(depth), rtol=1e-12, atol=1e-12)
+    a = depth_to_policy_input(depth, generator=torch.Generator().manual_seed(1))
+    c = depth_to_policy_input(depth, generator=torch.Generator().manual_seed(2))
+    assert not torch.equal(a, c)
+    # noise never moves a pooled value by more than a few std
+    assert (a - depth_to_policy_input_eager(depth)).abs().max() < 0.02 * 6
