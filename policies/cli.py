@@ -124,6 +124,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    import matplotlib
+    matplotlib.use("Agg")  # files only, no display
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

@@ -1,11 +1,9 @@
-"""Matplotlib figures of flights: used by the trainer (TensorBoard) and the evaluator."""
+"""Matplotlib figures of flights: used by the trainer (TensorBoard) and the evaluator.
+The backend is left to the caller (the CLI selects Agg; notebooks keep theirs)."""
 from __future__ import annotations
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
 
 def _np(x):
