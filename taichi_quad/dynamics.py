@@ -118,6 +118,25 @@ def attitude(u_hat, forward, heading, w):
     return x, y, z
 
 
+@ti.func
+def param(inputs: ti.template(), b, i):
+    return inputs[b, IN_PARAMS + i]
+
+
+@ti.func
+def step_rates(inputs: ti.template(), b):
+    """(dt, e^{-lambda dt}, w = 1 - e^{-yaw_rate dt}) of environment b."""
+    dt = param(inputs, b, PARAM_DT)
+    return dt, ti.exp(-param(inputs, b, PARAM_LAMBDA) * dt), 1.0 - ti.exp(-param(inputs, b, PARAM_YAW_RATE) * dt)
+
+
+# u_hat_{k+1} = (1 + eps_thrust) u_delayed_k (1 - e_lambda) + u_hat_k e_lambda
+@ti.func
+def filtered_thrust(inputs: ti.template(), b, e_lambda):
+    return (param(inputs, b, PARAM_THRUST_SCALE) * load3(inputs, b, U_DELAYED) * (1.0 - e_lambda)
+            + load3(inputs, b, U_HAT) * e_lambda)
+
+
 @ti.kernel
 def step_forward_kernel(inputs: ti.types.ndarray(), out: ti.types.ndarray()):
     """`inputs [B, 46]` = [state | action | params] (one tensor argument: launches are
@@ -126,19 +145,14 @@ def step_forward_kernel(inputs: ti.types.ndarray(), out: ti.types.ndarray()):
         p = load3(inputs, b, P)
         v = load3(inputs, b, V)
         a = load3(inputs, b, A)
-        u_hat = load3(inputs, b, U_HAT)
-        u_delayed = load3(inputs, b, U_DELAYED)
         e0 = load_axis(inputs, b, 0)
-        e1 = load_axis(inputs, b, 1)
-        e2 = load_axis(inputs, b, 2)
-        dt = inputs[b, IN_PARAMS + PARAM_DT]
-        e_lambda = ti.exp(-inputs[b, IN_PARAMS + PARAM_LAMBDA] * dt)
-        w_yaw = 1.0 - ti.exp(-inputs[b, IN_PARAMS + PARAM_YAW_RATE] * dt)
+        dt, e_lambda, w_yaw = step_rates(inputs, b)
 
-        u_hat_next = inputs[b, IN_PARAMS + PARAM_THRUST_SCALE] * u_delayed * (1.0 - e_lambda) + u_hat * e_lambda
+        u_hat_next = filtered_thrust(inputs, b, e_lambda)
         v_rel = v - load3(inputs, b, IN_PARAMS + PARAM_WIND)
-        a_drag = drag_acc(v_rel, e0, e1, e2, inputs[b, IN_PARAMS + PARAM_DRAG_QUAD],
-                          inputs[b, IN_PARAMS + PARAM_DRAG_LIN], inputs[b, IN_PARAMS + PARAM_DRAG_LIN_UP])
+        a_drag = drag_acc(v_rel, e0, load_axis(inputs, b, 1), load_axis(inputs, b, 2),
+                          param(inputs, b, PARAM_DRAG_QUAD), param(inputs, b, PARAM_DRAG_LIN),
+                          param(inputs, b, PARAM_DRAG_LIN_UP))
         a_next = (u_hat_next + load3(inputs, b, IN_PARAMS + PARAM_GRAVITY)
                   + load3(inputs, b, IN_PARAMS + PARAM_DISTURBANCE) + a_drag)
         v_next = v + 0.5 * (a + a_next) * dt
@@ -166,21 +180,16 @@ def step_backward_kernel(inputs: ti.types.ndarray(), grad_out: ti.types.ndarray(
     for b in range(inputs.shape[0]):
         # Recompute the forward's intermediates.
         v = load3(inputs, b, V)
-        a = load3(inputs, b, A)
-        u_hat = load3(inputs, b, U_HAT)
-        u_delayed = load3(inputs, b, U_DELAYED)
         e0 = load_axis(inputs, b, 0)
         e1 = load_axis(inputs, b, 1)
         e2 = load_axis(inputs, b, 2)
-        dt = inputs[b, IN_PARAMS + PARAM_DT]
-        e_lambda = ti.exp(-inputs[b, IN_PARAMS + PARAM_LAMBDA] * dt)
-        w_yaw = 1.0 - ti.exp(-inputs[b, IN_PARAMS + PARAM_YAW_RATE] * dt)
-        thrust_scale = inputs[b, IN_PARAMS + PARAM_THRUST_SCALE]
-        quad = inputs[b, IN_PARAMS + PARAM_DRAG_QUAD]
-        lin = inputs[b, IN_PARAMS + PARAM_DRAG_LIN]
-        lin_up = inputs[b, IN_PARAMS + PARAM_DRAG_LIN_UP]
+        dt, e_lambda, w_yaw = step_rates(inputs, b)
+        thrust_scale = param(inputs, b, PARAM_THRUST_SCALE)
+        quad = param(inputs, b, PARAM_DRAG_QUAD)
+        lin = param(inputs, b, PARAM_DRAG_LIN)
+        lin_up = param(inputs, b, PARAM_DRAG_LIN_UP)
         heading = load3(inputs, b, IN_PARAMS + PARAM_HEADING)
-        u_hat_next = thrust_scale * u_delayed * (1.0 - e_lambda) + u_hat * e_lambda
+        u_hat_next = filtered_thrust(inputs, b, e_lambda)
         v_rel = v - load3(inputs, b, IN_PARAMS + PARAM_WIND)
 
         g_p_next = load3(grad_out, b, P)
