@@ -30,7 +30,7 @@ def bench_step(batch_size: int = 64) -> dict:
     from taichi_quad import dynamics as dyn
     from taichi_quad import QuadEnv, SimConfig
 
-    env = QuadEnv(SimConfig(batch_size=batch_size), seed=0).reset()
+    env = QuadEnv(SimConfig(batch_size=batch_size), seed=0).reset(scene=None)
     state = env.state.clone().requires_grad_(True)
     action = torch.zeros(batch_size, 3)
     action[:, 2] = 9.81

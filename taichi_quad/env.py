@@ -82,11 +82,24 @@ class QuadEnv:
 
     # -- episode --------------------------------------------------------------------------
     def reset(self, start: torch.Tensor | None = None, goal: torch.Tensor | None = None,
-              velocity: torch.Tensor | None = None, scene=None) -> "QuadEnv":
-        """Start a new episode: hover at `start [B, 3]` (default origin) facing `goal
-        [B, 3]` (default 20 m ahead along x), with optional initial `velocity [B, 3]`,
-        among the obstacles of `scene` (a `Scene` of batch 1 or B; None: empty space)."""
+              velocity: torch.Tensor | None = None, scene="random") -> "QuadEnv":
+        """Start a new episode: hover at `start [B, 3]` facing `goal [B, 3]`, with optional
+        initial `velocity [B, 3]`, among the obstacles of `scene`:
+        - "random" (default): a fresh training scene per environment (`random_scenes`,
+          drawn from this env's generator), with its start, goal and maximum speed
+          (`self.max_speed [B]`) unless `start`/`goal` are given;
+        - a `Scene` of batch 1 or B;
+        - None: empty space (start default origin, goal 20 m ahead along x).
+        Dynamics parameters are redrawn per environment (see SimConfig)."""
         B, dt = self.batch_size, self.dtype
+        self.max_speed = None
+        if isinstance(scene, str):
+            if scene != "random":
+                raise ValueError(f"scene must be a Scene, None or 'random', got {scene!r}")
+            from .scene import random_scenes
+            scene, scene_start, scene_goal, self.max_speed = random_scenes(B, self.generator, dtype=dt)
+            start = scene_start if start is None else start
+            goal = scene_goal if goal is None else goal
         self.scene = scene
         start = torch.zeros(B, 3, dtype=dt) if start is None else check_tensor("start", start, (B, 3), dt)
         if goal is None:

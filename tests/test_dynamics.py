@@ -65,7 +65,7 @@ def test_env_rollout_gradcheck_with_randomisation():
     heading = torch.tensor([[1.0, 0.0, 0.0], [0.6, 0.8, 0.0], [0.0, -1.0, 0.0]], dtype=torch.float64)
 
     def rollout(actions):
-        env = QuadEnv(cfg, seed=7, dtype=torch.float64).reset()
+        env = QuadEnv(cfg, seed=7, dtype=torch.float64).reset(scene=None)
         for k in range(actions.shape[0]):
             env.step(actions[k], heading=heading)
         return torch.cat([env.p, env.v, env.a, env.R.reshape(3, 9)], dim=1)
@@ -76,7 +76,7 @@ def test_env_rollout_gradcheck_with_randomisation():
 
 def _final_position_grads(decay_alpha, decay_mode, steps=30):
     cfg = SimConfig(batch_size=2, dt_jitter=0.0, decay_alpha=decay_alpha, decay_mode=decay_mode)
-    env = QuadEnv(cfg, seed=8, dtype=torch.float64).reset()
+    env = QuadEnv(cfg, seed=8, dtype=torch.float64).reset(scene=None)
     actions = (torch.randn(steps, 2, 3, generator=torch.Generator().manual_seed(9), dtype=torch.float64)
                + torch.tensor([2.0, 0.0, 9.8], dtype=torch.float64)).requires_grad_(True)
     for k in range(steps):
@@ -126,18 +126,33 @@ def test_forward_is_unchanged_by_decay():
 
 def test_env_is_deterministic_given_seed_and_actions():
     def run(seed):
-        env = QuadEnv(SimConfig(batch_size=4), seed=seed).reset()
+        env = QuadEnv(SimConfig(batch_size=4), seed=seed).reset()  # fresh random scenes
         for k in range(20):
             env.step(torch.tensor([[1.0, 0.0, 9.8]] * 4))
-        return env.state.clone()
+        return env.state.clone(), env.render_depth()
 
-    assert torch.equal(run(3), run(3))
-    assert not torch.equal(run(3), run(4))
+    (state_a, depth_a), (state_b, depth_b) = run(3), run(3)
+    assert torch.equal(state_a, state_b) and torch.equal(depth_a, depth_b)
+    assert not torch.equal(run(3)[0], run(4)[0])
+
+
+def test_reset_draws_a_fresh_scene_per_environment():
+    env = QuadEnv(SimConfig(batch_size=3), seed=0).reset()
+    assert env.scene.batch_size == 3 and env.max_speed.shape == (3,)
+    torch.testing.assert_close(env.p, env.scene.start)
+    torch.testing.assert_close(env.goal, env.scene.goal)
+    first = env.scene.spheres.clone()
+    env.reset()
+    assert not torch.equal(first, env.scene.spheres)
+    # starts clear: obstacles >= 1 m away, the ground (z = -1) >= 0.5 m below
+    assert (env.obstacle_distance(env.p[:, None])[:, 0] >= 0.5 - 1e-6).all()
+    with pytest.raises(ValueError, match="scene"):
+        env.reset(scene="forest")
 
 
 def test_float32_follows_float64():
     def run(dtype):
-        env = QuadEnv(SimConfig(batch_size=4), seed=11, dtype=dtype).reset()
+        env = QuadEnv(SimConfig(batch_size=4), seed=11, dtype=dtype).reset(scene=None)
         for k in range(50):
             env.step(torch.tensor([[1.0, 0.5, 9.8]] * 4, dtype=dtype))
         return env.state.double()
@@ -147,7 +162,7 @@ def test_float32_follows_float64():
 
 def test_hover_command_holds_position_without_noise():
     cfg = SimConfig(batch_size=2, randomize=False, dt_jitter=0.0)
-    env = QuadEnv(cfg, dtype=torch.float64).reset()
+    env = QuadEnv(cfg, dtype=torch.float64).reset(scene=None)
     hover = torch.tensor([[0.0, 0.0, cfg.gravity]] * 2, dtype=torch.float64)
     for _ in range(100):
         env.step(hover)
@@ -157,7 +172,7 @@ def test_hover_command_holds_position_without_noise():
 
 def test_attitude_up_axis_follows_thrust_and_forward_follows_heading():
     cfg = SimConfig(batch_size=1, randomize=False, dt_jitter=0.0)
-    env = QuadEnv(cfg, dtype=torch.float64).reset(goal=torch.tensor([[0.0, 1000.0, 0.0]], dtype=torch.float64))
+    env = QuadEnv(cfg, dtype=torch.float64).reset(goal=torch.tensor([[0.0, 1000.0, 0.0]], dtype=torch.float64), scene=None)
     thrust = torch.tensor([[0.0, 3.0, 9.8]], dtype=torch.float64)
     for _ in range(60):
         env.step(thrust)
@@ -174,7 +189,7 @@ def test_attitude_up_axis_follows_thrust_and_forward_follows_heading():
 def test_constant_command_reaches_drag_limited_speed():
     """With linear drag only, a constant horizontal thrust a_x settles at v = a_x / theta_2."""
     cfg = SimConfig(batch_size=1, randomize=False, dt_jitter=0.0, drag_quadratic=0.0)
-    env = QuadEnv(cfg, dtype=torch.float64).reset()
+    env = QuadEnv(cfg, dtype=torch.float64).reset(scene=None)
     cmd = torch.tensor([[1.5, 0.0, cfg.gravity]], dtype=torch.float64)
     for _ in range(600):
         env.step(cmd)
