@@ -45,6 +45,9 @@ class TrainConfig:
     seed: int = 0
     speed_multiplier: float = 1.0
     """The episode's maximum speed is drawn in [0.75, 3.25] x this (m/s)."""
+    gate_probability: float = 0.0
+    """Probability that an iteration's scenes each get a gate wall (`random_scenes(gates=True)`:
+    a wall across the corridor with a square opening); 0 = the published default."""
     margin_min: float = 0.1
     margin_max: float = 0.3
     """r_q, the drone's radius/margin in the avoidance loss, drawn from U(min, max)."""
@@ -133,8 +136,9 @@ def iteration_generator(seed: int, iteration: int) -> torch.Generator:
 def draw_episodes(cfg: TrainConfig, generator: torch.Generator):
     """Random training scenes with start, goal, maximum speed and margin per env."""
     from taichi_quad import random_scenes
+    gates = cfg.gate_probability > 0 and bool(torch.rand(1, generator=generator) < cfg.gate_probability)
     scene, start, goal, max_speed = random_scenes(
-        cfg.batch_size, generator, speed_multiplier=cfg.speed_multiplier)
+        cfg.batch_size, generator, speed_multiplier=cfg.speed_multiplier, gates=gates)
     margin = cfg.margin_min + (cfg.margin_max - cfg.margin_min) * torch.rand(
         cfg.batch_size, generator=generator, dtype=torch.float64)
     return scene, start.float(), goal.float(), max_speed.float(), margin.float()

@@ -108,3 +108,11 @@ def test_config_fields_are_options(tmp_path):
     cfg = apply_config_options(T.preset("quick"), args)
     assert cfg.sim.decay_alpha == 0 and cfg.batch_size == 5 and cfg.sim.batch_size == 5
     assert cfg.use_velocity is False
+
+
+def test_gate_probability_adds_gate_walls_to_an_iterations_scenes():
+    cfg = tiny(gate_probability=1.0)
+    with_gates = T.draw_episodes(cfg, T.iteration_generator(0, 0))[0]
+    cfg.gate_probability = 0.0
+    without = T.draw_episodes(cfg, T.iteration_generator(0, 0))[0]
+    assert with_gates.boxes.shape[1] == without.boxes.shape[1] + 4
