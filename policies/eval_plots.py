@@ -94,7 +94,8 @@ def write_eval_plots(plots_dir: str, report: dict, examples: dict, policy, cfg, 
         goal = traj.goal[:1].expand(MAP_EPISODES, 3).contiguous()
         map_traj, outcome, _ = evaluate_batch(policy, cfg, one, start, goal, speed, seed,
                                               drone_radius, goal_radius)
-        fig = trajectories_figure(map_traj, one, drone_radius, max_envs=MAP_EPISODES)
+        fig = trajectories_figure(map_traj, one, drone_radius, max_envs=MAP_EPISODES,
+                                  end_steps=outcome.end_step)
         fig.axes[0].set_title(f"{name}, target {speed:g} m/s: {int(outcome.success.sum())}/{MAP_EPISODES} "
                               f"reached the goal, {int(outcome.collision.sum())} collided")
         save(fig, f"map_{name}_{speed:g}ms.png")

@@ -68,16 +68,22 @@ def episode_steps(start, goal, speed: float, dt: float, time_limit: float | None
 def evaluate_batch(policy, cfg: TrainConfig, scene, start, goal, speed: float, seed: int,
                    drone_radius: float, goal_radius: float, time_limit: float | None = None,
                    margin: float | None = None, record_depth: bool = False):
-    """Fly one batch of episodes; returns (Trajectory, EpisodeOutcome)."""
+    """Fly one batch of episodes until each has collided or reached the goal, or the time
+    limit; returns (Trajectory, EpisodeOutcome, env)."""
     B = start.shape[0]
     sim = cfg.sim.replace(batch_size=B)
     generator = torch.Generator().manual_seed(seed)
     env = QuadEnv(sim, seed=seed).reset(start=start.float().contiguous(), goal=goal.float().contiguous(), scene=scene)
     margin_value = 0.5 * (cfg.margin_min + cfg.margin_max) if margin is None else margin
     T = episode_steps(start, goal, speed, sim.dt, time_limit)
+    goal_f = goal.to(env.dtype)
+
+    def done(p, distance):
+        return ((p - goal_f).norm(dim=1) < goal_radius) | (distance < drone_radius)
+
     with torch.no_grad():
         traj = rollout(policy, env, T, torch.full((B,), float(speed)), torch.full((B,), margin_value),
-                       generator, substeps=cfg.substeps, record_depth=record_depth)
+                       generator, substeps=cfg.substeps, record_depth=record_depth, done_fn=done)
     return traj, classify(traj, drone_radius, goal_radius), env
 
 

@@ -29,8 +29,10 @@ def time_series_figure(traj, env_index: int = 0):
     return fig
 
 
-def trajectories_figure(traj, scene=None, collision_radius: float = 0.15, max_envs: int = 16, ax=None):
-    """Top-down (x-y) paths coloured by speed, collisions marked with a red x."""
+def trajectories_figure(traj, scene=None, collision_radius: float = 0.15, max_envs: int = 16, ax=None,
+                        end_steps=None):
+    """Top-down (x-y) paths coloured by speed, collisions marked with a red x; with
+    `end_steps [B]`, each path is drawn up to its episode's end."""
     from .scene_plot import draw_scene_top_down
     own = ax is None
     if own:
@@ -43,10 +45,11 @@ def trajectories_figure(traj, scene=None, collision_radius: float = 0.15, max_en
     dist = _np(traj.distance)
     vmax = max(float(speed.max()), 1e-3)
     for b in range(min(p.shape[1], max_envs)):
-        pts = np.concatenate([_np(traj.start[b])[None], p[:, b]], axis=0)
-        seg = ax.scatter(pts[1:, 0], pts[1:, 1], c=speed[:, b], s=4, cmap="viridis", vmin=0, vmax=vmax)
+        end = p.shape[0] if end_steps is None else int(end_steps[b]) + 1
+        pts = np.concatenate([_np(traj.start[b])[None], p[:end, b]], axis=0)
+        seg = ax.scatter(pts[1:, 0], pts[1:, 1], c=speed[:end, b], s=4, cmap="viridis", vmin=0, vmax=vmax)
         ax.plot(pts[:, 0], pts[:, 1], color="0.6", lw=0.5, zorder=0)
-        hit = np.nonzero(dist[:, b] < collision_radius)[0]
+        hit = np.nonzero(dist[:end, b] < collision_radius)[0]
         if len(hit):
             ax.plot(p[hit[0], b, 0], p[hit[0], b, 1], "rx", ms=9, mew=2)
         g = _np(traj.goal[b])

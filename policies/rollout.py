@@ -40,8 +40,10 @@ class Trajectory:
 
 def rollout(policy: CRNNPolicy, env, horizon: int, max_speed: torch.Tensor, margin: torch.Tensor,
             generator: torch.Generator, substeps: int = 10, batched_stem: bool = False,
-            record_depth: bool = False) -> Trajectory:
-    """Fly `policy` for `horizon` steps in `env` (already reset).
+            record_depth: bool = False, done_fn=None) -> Trajectory:
+    """Fly `policy` for `horizon` steps in `env` (already reset). With `done_fn(p [B, 3],
+    distance [B]) -> [B] bool` (evaluation), stop early once every environment has been
+    done at some step.
 
     With `batched_stem` (training), the CNN stem runs without gradient at each step and
     its features become leaves; after `loss.backward()`, `replay_stem` runs the stem
@@ -55,6 +57,7 @@ def rollout(policy: CRNNPolicy, env, horizon: int, max_speed: torch.Tensor, marg
     traj_extra = {"depth": [], "stem_inputs": [], "stem_features": []}
     fractions = torch.arange(1, substeps + 1, dtype=env.dtype) / substeps
     gravity = env.config.gravity
+    done = torch.zeros(B, dtype=torch.bool)
     for _ in range(horizon):
         depth_input = env.depth_input(generator)
         if record_depth:
@@ -83,6 +86,10 @@ def rollout(policy: CRNNPolicy, env, horizon: int, max_speed: torch.Tensor, marg
         records["v_estimate"].append(torch.einsum("bij,bj->bi", frame, v_est_local))
         records["distance"].append(distance)
         records["dt"].append(env.last_dt.to(env.dtype))
+        if done_fn is not None:
+            done |= done_fn(env.p.detach(), distance.detach())
+            if done.all():
+                break
     stacked = {k: torch.stack(v) for k, v in records.items()}
     return Trajectory(goal=env.goal, max_speed=max_speed, margin=margin, start=start,
                       **stacked, **traj_extra)
