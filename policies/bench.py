@@ -106,8 +106,12 @@ def bench_train() -> dict:
             loss = loss + (cmd ** 2).sum() + (v_est ** 2).sum()
         loss.backward()
 
-    return {"train_iter_s": train_s, "train_iter_unbatched_stem_s": naive_stem_s,
+    rows = {"train_iter_s": train_s, "train_iter_unbatched_stem_s": naive_stem_s,
             "network_naive_s": _timeit(network_naive, 3, warmup=1)}
+    # The paper's stride-1 stem (4x more conv work): the same naive network loop.
+    policy = CRNNPolicy(first_stride=1)
+    rows["network_naive_stride1_s"] = _timeit(network_naive, 2, warmup=1)
+    return rows
 
 
 def bench_render(batch_size: int = 64, width: int = 64, height: int = 48) -> dict:
