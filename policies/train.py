@@ -110,19 +110,26 @@ class TrainConfig:
 
 
 def preset(name: str) -> TrainConfig:
-    """`paper`: Table S1. `quick`: a CPU-sized run that learns visibly in minutes."""
+    """`paper`: Table S1. `quick`: a CPU-sized run that learns visibly in minutes.
+    `odometry-free`: the paper's variant without velocity input, its velocity-estimate
+    head trained by MSE (weight 2, as in the code). `bptt`: the paper's ablation without
+    gradient decay (alpha = 0). `tiny`: seconds, for tests."""
     if name == "paper":
         return TrainConfig()
+    if name == "odometry-free":
+        return TrainConfig(use_velocity=False, loss_velocity_estimate=2.0)
+    if name == "bptt":
+        return TrainConfig(sim=SimConfig(decay_alpha=0.0))
     if name == "quick":
         return TrainConfig(iters=300, batch_size=32, horizon=90, lr=2e-3,
                            sim=SimConfig(batch_size=32))
     if name == "tiny":  # for tests: seconds
         return TrainConfig(iters=4, batch_size=4, horizon=12, substeps=2,
                            sim=SimConfig(batch_size=4, depth_width=64, depth_height=48))
-    raise ValueError(f"unknown preset {name!r}; known presets: paper, quick, tiny")
+    raise ValueError(f"unknown preset {name!r}; known presets: {', '.join(PRESETS)}")
 
 
-PRESETS = ("paper", "quick", "tiny")
+PRESETS = ("paper", "quick", "odometry-free", "bptt", "tiny")
 
 
 class TrainingDiverged(RuntimeError):

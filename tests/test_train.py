@@ -116,3 +116,19 @@ def test_gate_probability_adds_gate_walls_to_an_iterations_scenes():
     cfg.gate_probability = 0.0
     without = T.draw_episodes(cfg, T.iteration_generator(0, 0))[0]
     assert with_gates.boxes.shape[1] == without.boxes.shape[1] + 4
+
+
+def test_variant_presets():
+    assert T.preset("odometry-free").use_velocity is False
+    assert T.preset("odometry-free").loss_velocity_estimate == 2.0
+    assert T.preset("bptt").sim.decay_alpha == 0.0
+    for name in T.PRESETS:
+        T.preset(name).validate()
+
+
+def test_odometry_free_policy_trains_without_velocity_input(tmp_path):
+    cfg = tiny(use_velocity=False, loss_velocity_estimate=2.0, iters=2)
+    metrics = T.train(cfg, str(tmp_path), progress=False)
+    assert metrics["loss_velocity_estimate"] > 0
+    policy, loaded = T.load_policy(str(tmp_path / "checkpoint.pt"))
+    assert loaded.use_velocity is False and policy.state_proj.in_features == 7
