@@ -100,6 +100,8 @@ class QuadEnv:
             scene, scene_start, scene_goal, self.max_speed = random_scenes(B, self.generator, dtype=dt)
             start = scene_start if start is None else start
             goal = scene_goal if goal is None else goal
+        if scene is not None and scene.has_motion and scene.batch_size == 1 and B > 1:
+            scene = scene.repeat(B)  # each environment's dt differs: its obstacles move on their own
         self.scene = scene
         start = torch.zeros(B, 3, dtype=dt) if start is None else check_tensor("start", start, (B, 3), dt)
         if goal is None:

@@ -183,6 +183,14 @@ class Scene:
         return dataclasses.replace(self, **{f.name: sl(getattr(self, f.name))
                                             for f in dataclasses.fields(self) if f.name != "name"})
 
+    def repeat(self, batch_size: int) -> "Scene":
+        """A batch of one repeated `batch_size` times (so each copy can move on its own)."""
+        if self.batch_size != 1:
+            raise ValueError(f"repeat needs a scene batch of 1, got {self.batch_size}")
+        rep = lambda x: None if x is None else x.expand(batch_size, *x.shape[1:]).clone()
+        return dataclasses.replace(self, **{f.name: rep(getattr(self, f.name))
+                                            for f in dataclasses.fields(self) if f.name != "name"})
+
     # -- moving obstacles ----------------------------------------------------------------
     def advance(self, dt: TensorOrFloat) -> "Scene":
         """The scene dt seconds later: sphere centres += sphere_velocities * dt, vertical

@@ -226,3 +226,14 @@ def test_action_on_other_device_is_rejected():
 def test_invalid_config_raises_value_error_naming_field(field, value):
     with pytest.raises(ValueError, match=field):
         SimConfig(**{field: value})
+
+
+def test_a_moving_scene_of_batch_one_is_shared_by_every_environment():
+    from taichi_quad import Scene
+    scene = Scene.create(spheres=[[5.0, 0.0, 0.0, 0.5]], sphere_velocities=[[0.0, 1.0, 0.0]])
+    env = QuadEnv(SimConfig(batch_size=3), seed=0).reset(scene=scene)
+    for _ in range(15):
+        env.step(torch.tensor([[0.0, 0.0, 9.80665]] * 3))
+    assert env.scene.batch_size == 3
+    moved = env.scene.spheres[:, 0, 1]
+    torch.testing.assert_close(moved, env.time.to(moved.dtype))  # y = v t, each env its own clock
