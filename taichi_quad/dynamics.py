@@ -54,6 +54,10 @@ DECAY_MODE_STATE = 0
 DECAY_MODE_POSITION_VELOCITY = 1
 DECAY_MODE_IDS = {"state": DECAY_MODE_STATE, "position_velocity": DECAY_MODE_POSITION_VELOCITY}
 
+SERIAL_BELOW = 2048
+"""Batches smaller than this run the step on one thread: a few microseconds of work per
+environment do not pay for the thread pool's dispatch (~0.13 ms per launch here)."""
+
 NORM_EPS = 1e-12
 """Regulariser inside every normalisation: n(w) = w / sqrt(w.w + NORM_EPS)."""
 
@@ -138,9 +142,11 @@ def filtered_thrust(inputs: ti.template(), b, e_lambda):
 
 
 @ti.kernel
-def step_forward_kernel(inputs: ti.types.ndarray(), out: ti.types.ndarray()):
+def step_forward_kernel(inputs: ti.types.ndarray(), out: ti.types.ndarray(), serial: ti.template()):
     """`inputs [B, 46]` = [state | action | params] (one tensor argument: launches are
-    paid per argument), `out [B, 24]` the next state."""
+    paid per argument), `out [B, 24]` the next state. `serial`: run the loop on the
+    calling thread (a parallel launch costs ~0.13 ms more here; see SERIAL_BELOW)."""
+    ti.loop_config(serialize=serial)
     for b in range(inputs.shape[0]):
         p = load3(inputs, b, P)
         v = load3(inputs, b, V)
@@ -172,11 +178,12 @@ def step_forward_kernel(inputs: ti.types.ndarray(), out: ti.types.ndarray()):
 @ti.kernel
 def step_backward_kernel(inputs: ti.types.ndarray(), grad_out: ti.types.ndarray(),
                          grad_in: ti.types.ndarray(), decay_alpha: ti.f64,
-                         decay_mode: ti.i32):
+                         decay_mode: ti.i32, serial: ti.template()):
     """Vector-Jacobian product of `step_forward_kernel`, reverse line by line; then the
     temporal gradient decay (paper: dx_{k+1}/dx_k scaled by e^{-alpha dt}).
     `grad_in [B, 27]` receives the state gradient (0:24) and the action gradient (24:27)
     in one tensor: one argument fewer per launch."""
+    ti.loop_config(serialize=serial)
     for b in range(inputs.shape[0]):
         # Recompute the forward's intermediates.
         v = load3(inputs, b, V)
@@ -264,7 +271,7 @@ class DynamicsStep(torch.autograd.Function):
     def forward(ctx, state, action, params, decay_alpha: float, decay_mode: int):
         inputs = torch.cat([state.detach(), action.detach(), params.detach()], dim=1)
         out = torch.empty_like(state)
-        step_forward_kernel(inputs, out)
+        step_forward_kernel(inputs, out, inputs.shape[0] < SERIAL_BELOW)
         ctx.save_for_backward(inputs)
         ctx.decay = (float(decay_alpha), int(decay_mode))
         return out
@@ -274,7 +281,7 @@ class DynamicsStep(torch.autograd.Function):
         (inputs,) = ctx.saved_tensors
         grad_out = grad_out.detach().contiguous()
         grad_in = torch.empty(inputs.shape[0], STATE_DIM + 3, dtype=inputs.dtype)
-        step_backward_kernel(inputs, grad_out, grad_in, *ctx.decay)
+        step_backward_kernel(inputs, grad_out, grad_in, *ctx.decay, inputs.shape[0] < SERIAL_BELOW)
         return grad_in[:, :STATE_DIM], grad_in[:, STATE_DIM:], None, None, None
 
 
