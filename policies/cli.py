@@ -44,13 +44,13 @@ def _cmd_train(args) -> int:
 
 
 def _cmd_eval(args) -> int:
-    from .evaluate import evaluate, format_table, write_json
+    from .evaluate import DEFAULT_SCENES, evaluate, format_table, write_json
 
     try:
         speeds = [float(s) for s in args.speeds.split(",") if s.strip()]
         scenes = [s.strip() for s in args.scenes.split(",") if s.strip()] if args.scenes else []
         if args.scenes is None and not args.scene_file:
-            scenes = ["random", "forest", "urban", "dynamic", "gate"]
+            scenes = list(DEFAULT_SCENES)
         report = evaluate(args.checkpoint, scenes=scenes, scene_files=args.scene_file or [],
                           speeds=speeds, episodes=args.episodes, seed=args.seed,
                           drone_radius=args.drone_radius, goal_radius=args.goal_radius,

@@ -18,7 +18,7 @@ def run_demo(args) -> int:
     print(f"[1/2] training the quick preset: {cfg.iters} iterations, batch {cfg.batch_size}, "
           f"{cfg.horizon} steps, into {out}", flush=True)
     t0 = time.time()
-    metrics = train(cfg, out, progress=True)
+    train(cfg, out, progress=True)
     train_s = time.time() - t0
     with open(os.path.join(out, "metrics.jsonl")) as f:
         rows = [json.loads(line) for line in f]

@@ -109,15 +109,3 @@ def write_eval_plots(plots_dir: str, report: dict, examples: dict, policy, cfg, 
     save(time_series_figure(traj), f"time_series_{name}_{speed:g}ms.png")
     return written
 
-
-def _select(traj, idx):
-    """A Trajectory restricted to environments `idx`."""
-    import dataclasses
-    fields = {}
-    for f in dataclasses.fields(traj):
-        v = getattr(traj, f.name)
-        if hasattr(v, "dim"):
-            fields[f.name] = v[:, idx] if v.dim() >= 2 and f.name not in ("goal", "start") else v[idx]
-        else:
-            fields[f.name] = [x[idx] for x in v] if isinstance(v, list) else v
-    return type(traj)(**fields)

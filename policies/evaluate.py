@@ -107,15 +107,14 @@ def _scene_batches(scenes, scene_files, episodes: int, speed: float, seed: int):
         yield name, scene, start, goal
     for path in scene_files:
         scene = load_scene(path)
-        d = scene.to_dict()
-        if d.get("start") is None or d.get("goal") is None:
+        if scene.start is None or scene.goal is None:
             raise ValueError(f"scene file {path!r} needs 'start' and 'goal' for evaluation")
-        start = torch.tensor(d["start"], dtype=torch.float32).expand(episodes, 3).clone()
-        goal = torch.tensor(d["goal"], dtype=torch.float32).expand(episodes, 3).clone()
+        start = scene.start.float().expand(episodes, 3).clone()
+        goal = scene.goal.float().expand(episodes, 3).clone()
         # Episodes differ in a small initial position perturbation and the dynamics drawn.
         g = torch.Generator().manual_seed(seed + int(round(speed * 1000)))
         start = start + 0.1 * torch.randn(episodes, 3, generator=g)
-        yield d.get("name") or os.path.splitext(os.path.basename(path))[0], scene.to(torch.float32), start, goal
+        yield scene.name or os.path.splitext(os.path.basename(path))[0], scene.to(torch.float32), start, goal
 
 
 def evaluate(checkpoint: str, scenes=DEFAULT_SCENES, scene_files=(), speeds=DEFAULT_SPEEDS,

@@ -11,7 +11,6 @@ resumed run continues bit for bit.
 from __future__ import annotations
 
 import dataclasses
-import io
 import json
 import math
 import os

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 DECAY_MODES = ("state", "position_velocity")
 GRAVITY = 9.80665

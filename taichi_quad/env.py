@@ -1,7 +1,6 @@
 """`QuadEnv`: the batched, differentiable quadrotor environment (state as torch tensors)."""
 from __future__ import annotations
 
-import math
 
 import torch
 

@@ -2,7 +2,6 @@
 and the gradient-decay properties that notebooks/gradient_decay.ipynb illustrates, checked
 directly on the simulator (no notebook needed)."""
 import glob
-import math
 import os
 
 import pytest

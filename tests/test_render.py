@@ -2,7 +2,6 @@
 with known answers; the camera helpers."""
 import math
 
-import numpy as np
 import pytest
 import torch
 
