@@ -77,10 +77,36 @@ def bench_step(batch_size: int = 64) -> dict:
     }
 
 
+def _rendering_of_one_iteration(cfg, policy, iteration: int) -> float:
+    """Seconds spent rendering depth and making the policy input (`QuadEnv.depth_input`)
+    inside one iteration's rollout: the part of `train_iter_s` no network organisation
+    can remove."""
+    from taichi_quad import QuadEnv
+    from policies.rollout import rollout
+    from policies.train import draw_episodes, iteration_generator
+
+    class TimedEnv(QuadEnv):
+        seconds = 0.0
+
+        def depth_input(self, generator=None):
+            t0 = time.perf_counter()
+            out = super().depth_input(generator)
+            TimedEnv.seconds += time.perf_counter() - t0
+            return out
+
+    generator = iteration_generator(cfg.seed, iteration)
+    scene, start, goal, max_speed, margin = draw_episodes(cfg, generator)
+    env = TimedEnv(cfg.sim, seed=iteration).reset(start=start, goal=goal, scene=scene)
+    with torch.no_grad():
+        rollout(policy, env, cfg.horizon, max_speed, margin, generator, substeps=cfg.substeps)
+    return TimedEnv.seconds
+
+
 def bench_train() -> dict:
     """One `paper` iteration (B = 64, T = 150, simulation, rendering, loss, backward,
-    AdamW step), and the bare network over the same rollout written the naive way
-    (one forward call per step, one backward), for comparison."""
+    AdamW step), with the stem replayed in batches and with per-step autograd; the
+    rendering inside one such rollout; and the bare network over the same rollout
+    written the naive way (one forward call per step, one backward), for comparison."""
     from policies.network import CRNNPolicy, state_dim
     from policies.train import make_optimizer, preset, train_iteration
 
@@ -91,7 +117,8 @@ def bench_train() -> dict:
     train_s = _timeit(lambda: train_iteration(cfg, policy, optimizer, next(iteration)), 3, warmup=1)
     cfg_naive = preset("paper")
     cfg_naive.batched_stem = False
-    naive_stem_s = _timeit(lambda: train_iteration(cfg_naive, policy, optimizer, next(iteration)), 2, warmup=1)
+    naive_stem_s = _timeit(lambda: train_iteration(cfg_naive, policy, optimizer, next(iteration)), 3, warmup=1)
+    render_s = _timeit(lambda: _rendering_of_one_iteration(cfg, policy, next(iteration)), 3, warmup=0)
 
     B, T = cfg.batch_size, cfg.horizon
     depth = torch.randn(T, B, 12, 16)
@@ -107,8 +134,9 @@ def bench_train() -> dict:
         loss.backward()
 
     rows = {"train_iter_s": train_s, "train_iter_unbatched_stem_s": naive_stem_s,
+            "train_iter_render_s": render_s,
             "network_naive_s": _timeit(network_naive, 3, warmup=1)}
-    # The paper's stride-1 stem (4x more conv work): the same naive network loop.
+    # The paper's stride-1 stem (8x the multiply-adds of stride 2): the same naive loop.
     policy = CRNNPolicy(first_stride=1)
     rows["network_naive_stride1_s"] = _timeit(network_naive, 2, warmup=1)
     return rows

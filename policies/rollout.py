@@ -95,10 +95,18 @@ def rollout(policy: CRNNPolicy, env, horizon: int, max_speed: torch.Tensor, marg
                       **stacked, **traj_extra)
 
 
-def replay_stem(policy: CRNNPolicy, traj: Trajectory) -> None:
-    """Backpropagate the stored stem features' gradients through one batched stem call."""
+REPLAY_CHUNK = 256
+"""Samples per batched stem call in `replay_stem`: oneDNN's convolutions run fastest
+here at a few hundred samples (measured on 2 cores: 256 -> 0.62 s for all 9600 samples
+of a `paper` iteration, 9600 at once -> 0.97 s)."""
+
+
+def replay_stem(policy: CRNNPolicy, traj: Trajectory, chunk: int = REPLAY_CHUNK) -> None:
+    """Backpropagate the stored stem features' gradients through batched stem calls of
+    `chunk` samples each (the parameter gradients add up over chunks)."""
     if not traj.stem_features:
         return
-    grads = [f.grad if f.grad is not None else torch.zeros_like(f) for f in traj.stem_features]
+    grads = torch.cat([f.grad if f.grad is not None else torch.zeros_like(f) for f in traj.stem_features])
     inputs = torch.cat(traj.stem_inputs)
-    policy.encode_depth(inputs).backward(torch.cat(grads))
+    for i in range(0, inputs.shape[0], chunk):
+        policy.encode_depth(inputs[i:i + chunk]).backward(grads[i:i + chunk])

@@ -2,6 +2,12 @@
 import os as _os
 
 _os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")  # keep stdout for our own output
+# torch's OpenMP workers (libgomp) busy-wait after each parallel op, by default long
+# enough to take a core from the Taichi kernel that follows; a simulation step alternates
+# the two. A short spin keeps both fast (a `paper` training iteration on 2 cores:
+# 3.9-4.4 s -> 3.2-3.7 s). Takes effect only when this package is imported before torch;
+# GOMP_SPINCOUNT set by the user wins.
+_os.environ.setdefault("GOMP_SPINCOUNT", "30000")
 from .config import SimConfig
 from .env import QuadEnv
 from .scene import Scene, load_scene, random_scenes, scene_family

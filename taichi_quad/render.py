@@ -392,9 +392,18 @@ def camera_rotation(R: torch.Tensor, pitch_deg: float) -> torch.Tensor:
 
 
 # Counter-based Gaussian noise: pixel (b, u, v) of a frame drawn with `seed` gets
-#   h_i = hash32(seed, b, u, v, i), U_i = (h_i + 1/2) / 2^32,
-#   n = sqrt(-2 ln U_1) cos(2 pi U_2)            (Box-Muller)
-# Deterministic whatever the thread schedule; the seed comes from a torch.Generator.
+#   n = G[hash32(seed ^ hash32(c)) >> (32 - NOISE_TABLE_BITS)],   c = (b H + u) W + v,
+# where G is a fixed table of 2^NOISE_TABLE_BITS standard normal draws: one integer hash
+# and one load per pixel (Box-Muller's log and cos cost 10x more here, and the policy's
+# 16 x 12 input is then most of a training step's rendering time). Deterministic
+# whatever the thread schedule; the seed comes from a torch.Generator.
+NOISE_TABLE_BITS = 16
+NOISE_TABLE_SEED = 20240402
+_noise_table = ti.field(ti.f32, shape=1 << NOISE_TABLE_BITS)
+_noise_table.from_torch(torch.randn(1 << NOISE_TABLE_BITS,
+                                    generator=torch.Generator().manual_seed(NOISE_TABLE_SEED)))
+
+
 @ti.func
 def hash32(x: ti.u32) -> ti.u32:
     """A 32-bit integer mixer (Wellons' lowbias32)."""
@@ -408,11 +417,23 @@ def hash32(x: ti.u32) -> ti.u32:
 
 @ti.func
 def gaussian_noise(seed: ti.u32, counter: ti.u32) -> ti.f64:
-    h1 = hash32(seed ^ hash32(counter * ti.u32(2)))
-    h2 = hash32(seed ^ hash32(counter * ti.u32(2) + ti.u32(1)))
-    u1 = (ti.cast(h1, ti.f64) + 0.5) / 4294967296.0
-    u2 = (ti.cast(h2, ti.f64) + 0.5) / 4294967296.0
-    return ti.sqrt(-2.0 * ti.log(u1)) * ti.cos(2.0 * math.pi * u2)
+    index = hash32(seed ^ hash32(counter)) >> ti.u32(32 - NOISE_TABLE_BITS)
+    return ti.cast(_noise_table[ti.cast(index, ti.i32)], ti.f64)
+
+
+@ti.kernel
+def pixel_noise_kernel(out: ti.types.ndarray(), seed: ti.u32):
+    H, W = out.shape[1], out.shape[2]
+    for b, u, v in out:
+        out[b, u, v] = gaussian_noise(seed, ti.cast((b * H + u) * W + v, ti.u32))
+
+
+def pixel_noise(batch_size: int, height: int, width: int, seed: int) -> torch.Tensor:
+    """The standard normal noise [B, H, W] that `depth_to_policy_input` adds (times its
+    std) to a frame drawn with `seed`."""
+    out = torch.empty(batch_size, height, width, dtype=torch.float64)
+    pixel_noise_kernel(out, int(seed))
+    return out
 
 
 @ti.kernel

@@ -200,3 +200,25 @@ def test_fused_policy_input_kernel_matches_eager_twin_and_noise_varies_with_seed
     assert not torch.equal(a, c)
     # noise never moves a pooled value by more than a few std
     assert (a - depth_to_policy_input_eager(depth)).abs().max() < 0.02 * 6
+
+
+def test_pixel_noise_is_standard_normal_and_uncorrelated_and_is_what_the_input_adds():
+    from taichi_quad.render import depth_to_policy_input_eager, pixel_noise
+    n = pixel_noise(16, 48, 64, seed=7)
+    assert torch.equal(n, pixel_noise(16, 48, 64, seed=7))
+    assert not torch.equal(n, pixel_noise(16, 48, 64, seed=8))
+    flat = n.flatten()
+    assert abs(flat.mean().item()) < 0.01 and flat.std().item() == pytest.approx(1.0, abs=0.01)
+    # quantiles of N(0, 1)
+    q = torch.quantile(flat[:100_000], torch.tensor([0.025, 0.16, 0.5, 0.84, 0.975], dtype=flat.dtype))
+    torch.testing.assert_close(q, torch.tensor([-1.96, -0.994, 0.0, 0.994, 1.96], dtype=flat.dtype),
+                               atol=0.03, rtol=0)
+    # neighbouring pixels and the same pixel in two frames are uncorrelated
+    for a, b in [(n[:, :, 1:], n[:, :, :-1]), (n[:, 1:], n[:, :-1]), (n[1:], n[:-1])]:
+        assert abs(torch.corrcoef(torch.stack([a.flatten(), b.flatten()]))[0, 1].item()) < 0.01
+    # the fused kernel adds exactly std * pixel_noise before pooling
+    depth = 0.5 + 20 * torch.rand(3, 48, 64, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    seed = int(torch.randint(0, 2**32 - 1, (1,), generator=torch.Generator().manual_seed(5)))
+    fused = depth_to_policy_input(depth, 0.02, torch.Generator().manual_seed(5))
+    twin = depth_to_policy_input_eager(depth, noise=0.02 * pixel_noise(3, 48, 64, seed))
+    torch.testing.assert_close(fused, twin, rtol=1e-12, atol=1e-12)
