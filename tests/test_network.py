@@ -1,4 +1,5 @@
 """The CRNN policy's shapes and frames, and the batched stem replay."""
+import pytest
 import torch
 
 from policies.network import CRNNPolicy, state_dim
@@ -68,3 +69,25 @@ def test_batched_stem_replay_gives_the_same_gradients_as_per_step_autograd():
 
     for g_naive, g_batched in zip(run(False), run(True)):
         torch.testing.assert_close(g_batched, g_naive, rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.parametrize("chunk", [5, 256])
+def test_replay_stem_in_chunks_matches_per_step_autograd_through_a_real_rollout(chunk):
+    from policies.rollout import replay_stem
+    from policies.train import episode_losses, preset
+
+    cfg = preset("tiny")  # 12 steps x 4 environments = 48 stem inputs
+
+    def gradients(batched):
+        torch.manual_seed(0)
+        policy = CRNNPolicy()
+        terms, traj = episode_losses(cfg, policy, iteration=3, batched_stem=batched)
+        terms["loss"].backward()
+        if batched:
+            assert len(traj.stem_inputs) == cfg.horizon
+            replay_stem(policy, traj, chunk=chunk)
+        return [p.grad.clone() for p in policy.parameters()]
+
+    for g_naive, g_batched in zip(gradients(False), gradients(True)):
+        assert g_naive.abs().max() > 0
+        torch.testing.assert_close(g_batched, g_naive, rtol=1e-4, atol=1e-7)
