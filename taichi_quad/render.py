@@ -394,9 +394,9 @@ def camera_rotation(R: torch.Tensor, pitch_deg: float) -> torch.Tensor:
 # Counter-based Gaussian noise: pixel (b, u, v) of a frame drawn with `seed` gets
 #   n = G[hash32(seed ^ hash32(c)) >> (32 - NOISE_TABLE_BITS)],   c = (b H + u) W + v,
 # where G is a fixed table of 2^NOISE_TABLE_BITS standard normal draws: one integer hash
-# and one load per pixel (Box-Muller's log and cos cost 10x more here, and the policy's
-# 16 x 12 input is then most of a training step's rendering time). Deterministic
-# whatever the thread schedule; the seed comes from a torch.Generator.
+# and one load per pixel (for a frame of 64 x 48 x 64 pixels on 2 cores, 0.9 ms; a log
+# and a cos per pixel, Box-Muller, took 5.6 ms). Deterministic whatever the thread
+# schedule; the seed comes from a torch.Generator.
 NOISE_TABLE_BITS = 16
 NOISE_TABLE_SEED = 20240402
 _noise_table = ti.field(ti.f32, shape=1 << NOISE_TABLE_BITS)
