@@ -83,7 +83,7 @@ def _rendering_of_one_iteration(cfg, policy, iteration: int) -> float:
     can remove."""
     from taichi_quad import QuadEnv
     from policies.rollout import rollout
-    from policies.train import draw_episodes, iteration_generator
+    from policies.train import episode_env
 
     class TimedEnv(QuadEnv):
         seconds = 0.0
@@ -94,9 +94,7 @@ def _rendering_of_one_iteration(cfg, policy, iteration: int) -> float:
             TimedEnv.seconds += time.perf_counter() - t0
             return out
 
-    generator = iteration_generator(cfg.seed, iteration)
-    scene, start, goal, max_speed, margin = draw_episodes(cfg, generator)
-    env = TimedEnv(cfg.sim, seed=iteration).reset(start=start, goal=goal, scene=scene)
+    env, max_speed, margin, generator = episode_env(cfg, iteration, env_type=TimedEnv)
     with torch.no_grad():
         rollout(policy, env, cfg.horizon, max_speed, margin, generator, substeps=cfg.substeps)
     return TimedEnv.seconds

@@ -47,9 +47,9 @@ def rollout(policy: CRNNPolicy, env, horizon: int, max_speed: torch.Tensor, marg
 
     With `batched_stem` (training), the CNN stem runs without gradient at each step and
     its features become leaves; after `loss.backward()`, `replay_stem` runs the stem
-    once on all T*B stored inputs and backpropagates the features' gradients: the same
-    parameter gradients as per-step autograd (the depth input needs no gradient), in
-    one large backward instead of T small ones."""
+    on the T*B stored inputs in chunks and backpropagates the features' gradients: the
+    same parameter gradients as per-step autograd (the depth input needs no gradient),
+    keeping the activations of one chunk instead of all T steps."""
     B = env.batch_size
     hidden = policy.initial_hidden(B).to(env.dtype)
     start = env.p.detach().clone()

@@ -69,7 +69,8 @@ class TrainConfig:
     loss_velocity_estimate: float = 0.0
     """lambda for the velocity-estimate MSE; the odometry-free variant uses 2."""
     batched_stem: bool = True
-    """Replay the CNN stem once on all T*B inputs in the backward pass (same gradients)."""
+    """Replay the CNN stem on the T*B stored inputs, in chunks, in the backward pass
+    (same gradients as per-step autograd, less memory)."""
     checkpoint_every_s: float = 120.0
     figure_every: int = 0
     """Write TensorBoard figures every this many iterations (0 = only at the end)."""
@@ -190,13 +191,19 @@ def make_optimizer(cfg: TrainConfig, policy: CRNNPolicy):
     return optimizer, scheduler
 
 
-def episode_losses(cfg: TrainConfig, policy: CRNNPolicy, iteration: int, batched_stem: bool = False):
-    """Roll out the episodes of `iteration` (scenes, dynamics and noise drawn from
-    (seed, iteration)); returns (loss terms, trajectory)."""
+def episode_env(cfg: TrainConfig, iteration: int, env_type=QuadEnv):
+    """The environments of `iteration`, reset (scenes, dynamics and noise drawn from
+    (seed, iteration)); returns (env, max_speed, margin, generator for the rollout)."""
     generator = iteration_generator(cfg.seed, iteration)
     scene, start, goal, max_speed, margin = draw_episodes(cfg, generator)
-    env = QuadEnv(cfg.sim, seed=int(torch.randint(0, 2**62, (1,), generator=generator)))
+    env = env_type(cfg.sim, seed=int(torch.randint(0, 2**62, (1,), generator=generator)))
     env.reset(start=start, goal=goal, scene=scene)
+    return env, max_speed, margin, generator
+
+
+def episode_losses(cfg: TrainConfig, policy: CRNNPolicy, iteration: int, batched_stem: bool = False):
+    """Roll out the episodes of `iteration`; returns (loss terms, trajectory)."""
+    env, max_speed, margin, generator = episode_env(cfg, iteration)
     traj = rollout(policy, env, cfg.horizon, max_speed, margin, generator,
                    substeps=cfg.substeps, batched_stem=batched_stem)
     return compute_losses(cfg, traj), traj
