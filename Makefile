@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install test demo bench clean
+.PHONY: install test demo bench lint clean
 
 install: $(STAMP)
 
@@ -29,3 +29,6 @@ bench: install
 
 clean:
 	rm -rf $(VENV) runs
+
+lint: install
+	$(VENV)/bin/ruff check .

@@ -27,8 +27,8 @@ def _timeit(fn, repeats: int, warmup: int = 3) -> float:
 
 def bench_step(batch_size: int = 64) -> dict:
     """Forward + backward of one dynamics step at B = 64, float32."""
-    from taichi_quad import dynamics as dyn
     from taichi_quad import QuadEnv, SimConfig
+    from taichi_quad import dynamics as dyn
 
     env = QuadEnv(SimConfig(batch_size=batch_size), seed=0).reset(scene=None)
     state = env.state.clone().requires_grad_(True)
@@ -81,9 +81,9 @@ def _rendering_of_one_iteration(cfg, policy, iteration: int) -> float:
     """Seconds spent rendering depth and making the policy input (`QuadEnv.depth_input`)
     inside one iteration's rollout: the part of `train_iter_s` no network organisation
     can remove."""
-    from taichi_quad import QuadEnv
     from policies.rollout import rollout
     from policies.train import episode_env
+    from taichi_quad import QuadEnv
 
     class TimedEnv(QuadEnv):
         seconds = 0.0
@@ -143,10 +143,9 @@ def bench_train() -> dict:
 def bench_render(batch_size: int = 64, width: int = 64, height: int = 48) -> dict:
     """Depth rendering of the paper's training scenes (30 spheres, 30 boxes, 30 vertical
     and 2 horizontal cylinders, ground, roof in half) at B = 64, 64 x 48: the culled
-    Taichi kernel and the eager-PyTorch caster on the same cameras (on the start-goal
-    line, facing the goal, pitched up 10 degrees); and nearest points, 10 per env."""
+    Taichi kernel on cameras on the start-goal line, facing the goal, pitched up 10
+    degrees; and nearest points, 10 per env."""
     from taichi_quad import camera_rotation, nearest_point, random_scenes, render_depth
-    from taichi_quad.render import render_depth_eager
 
     g = torch.Generator().manual_seed(0)
     scene, start, goal, _ = random_scenes(batch_size, g)
@@ -158,13 +157,11 @@ def bench_render(batch_size: int = 64, width: int = 64, height: int = 48) -> dic
     R = camera_rotation(torch.stack([forward, left, torch.cross(forward, left, dim=1)], dim=2), 10.0).contiguous()
     rays = batch_size * width * height
     taichi_s = _timeit(lambda: render_depth(scene, pos, R, width, height), 50)
-    eager_s = _timeit(lambda: render_depth_eager(scene, pos, R, width, height), 3, warmup=1)
     points = (pos[:, None] + torch.randn(batch_size, 10, 3, generator=g)).contiguous()
     nearest_s = _timeit(lambda: nearest_point(scene, points), 200)
     return {
         "render_mrays_per_s": rays / taichi_s / 1e6,
         "render_ms": 1e3 * taichi_s,
-        "render_eager_mrays_per_s": rays / eager_s / 1e6,
         "nearest_point_ms": 1e3 * nearest_s,
     }
 

@@ -9,7 +9,6 @@ import torch
 
 from .plots import plt, time_series_figure, trajectories_figure
 
-
 MAP_EPISODES = 12
 
 

@@ -140,7 +140,8 @@ def evaluate(checkpoint: str, scenes=DEFAULT_SCENES, scene_files=(), speeds=DEFA
     return report
 
 
-HEADER = f"{'scene':>10s} {'speed':>6s} {'episodes':>8s} {'success':>8s} {'collision':>9s} {'timeout':>8s} {'avg_v':>7s} {'peak_v':>7s}"
+HEADER = (f"{'scene':>10s} {'speed':>6s} {'episodes':>8s} {'success':>8s} {'collision':>9s} "
+          f"{'timeout':>8s} {'avg_v':>7s} {'peak_v':>7s}")
 
 
 def format_row(r: dict) -> str:

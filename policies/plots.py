@@ -15,7 +15,7 @@ def time_series_figure(traj, env_index: int = 0):
     t = np.cumsum(_np(traj.dt[:, env_index]))
     fig, axes = plt.subplots(3, 1, figsize=(7, 6.5), sharex=True)
     for ax, name, data, unit in zip(axes, ("velocity", "acceleration", "thrust command"),
-                                    (traj.v, traj.a, traj.action), ("m/s", "m/s²", "m/s²")):
+                                    (traj.v, traj.a, traj.action), ("m/s", "m/s²", "m/s²"), strict=False):
         d = _np(data[:, env_index])
         for i, axis in enumerate("xyz"):
             ax.plot(t, d[:, i], label=axis)

@@ -21,9 +21,9 @@ def draw_scene_top_down(ax, scene, index: int = 0, z_slice: float | None = None)
     for x, y, r in scene.cylinders[b].tolist():
         if r > 0:
             ax.add_patch(Circle((x, y), r, color="tab:brown", alpha=0.7, lw=0))
-    for cx, cy, cz, hx, hy, hz in scene.boxes[b].tolist():
+    for cx, cy, _cz, hx, hy, hz in scene.boxes[b].tolist():
         if min(hx, hy, hz) > 0:
             ax.add_patch(Rectangle((cx - hx, cy - hy), 2 * hx, 2 * hy, color="tab:blue", alpha=0.5, lw=0))
-    for x, z, r in scene.cylinders_h[b].tolist():
+    for x, _z, r in scene.cylinders_h[b].tolist():
         if r > 0:
             ax.axvspan(x - r, x + r, color="tab:purple", alpha=0.15, lw=0)

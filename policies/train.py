@@ -83,7 +83,7 @@ class TrainConfig:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "TrainConfig":
+    def from_dict(cls, d: dict) -> TrainConfig:
         d = dict(d)
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - known
@@ -221,8 +221,9 @@ def train_iteration(cfg: TrainConfig, policy: CRNNPolicy, optimizer, iteration: 
     grad_norm = torch.nn.utils.clip_grad_norm_(
         policy.parameters(), cfg.grad_clip if cfg.grad_clip > 0 else float("inf"))
     if not torch.isfinite(grad_norm):
+        finite = ", ".join(f"{k}={v.item():.4g}" for k, v in terms.items())
         raise TrainingDiverged(f"iteration {iteration}: gradient norm is {grad_norm.item()} "
-                               f"(loss terms were finite: {', '.join(f'{k}={v.item():.4g}' for k, v in terms.items())})")
+                               f"(loss terms were finite: {finite})")
     optimizer.step()
     metrics = {k: v.item() for k, v in terms.items()}
     metrics.update(flight_metrics(traj, cfg.collision_radius))
@@ -306,7 +307,7 @@ def train(cfg: TrainConfig, out_dir: str, resume: str | None = None, progress: b
     metrics_path = os.path.join(out_dir, "metrics.jsonl")
     if resume and os.path.exists(metrics_path):  # drop lines past the resumed iteration
         with open(metrics_path) as f:
-            kept = [l for l in f if l.strip() and json.loads(l)["iter"] < start_iter]
+            kept = [line for line in f if line.strip() and json.loads(line)["iter"] < start_iter]
         with open(metrics_path, "w") as f:
             f.writelines(kept)
     elif not resume and os.path.exists(metrics_path):

@@ -9,10 +9,10 @@ _os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")  # keep stdout for our
 # GOMP_SPINCOUNT set by the user wins.
 _os.environ.setdefault("GOMP_SPINCOUNT", "30000")
 from .config import SimConfig
-from .env import QuadEnv
-from .scene import Scene, load_scene, random_scenes, scene_family
-from .render import NO_HIT_DEPTH, camera_rotation, depth_to_policy_input, render_depth
 from .distance import nearest_point, obstacle_distance
+from .env import QuadEnv
+from .render import NO_HIT_DEPTH, camera_rotation, depth_to_policy_input, render_depth
+from .scene import Scene, load_scene, random_scenes, scene_family
 
 __version__ = "0.1.0"
 __all__ = ["SimConfig", "QuadEnv", "__version__",

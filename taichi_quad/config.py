@@ -116,7 +116,7 @@ class SimConfig:
         if self.gravity < 0:
             raise bad("gravity", "must be >= 0")
 
-    def replace(self, **changes) -> "SimConfig":
+    def replace(self, **changes) -> SimConfig:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict:
@@ -125,7 +125,7 @@ class SimConfig:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "SimConfig":
+    def from_dict(cls, d: dict) -> SimConfig:
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - known
         if unknown:

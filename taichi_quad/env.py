@@ -1,12 +1,10 @@
 """`QuadEnv`: the batched, differentiable quadrotor environment (state as torch tensors)."""
 from __future__ import annotations
 
-
 import torch
 
 from . import dynamics as dyn
 from .config import SimConfig
-
 
 FAR_DISTANCE = 100.0
 """Distance reported in empty space (no scene)."""
@@ -63,7 +61,8 @@ class QuadEnv:
     def _randomize_dynamics(self) -> None:
         c, B = self.config, self.batch_size
         on = 1.0 if c.randomize else 0.0
-        self.latency_lambda = (c.latency_lambda + on * c.latency_lambda_std * self._randn(B)).clamp(min=0.25 * c.latency_lambda)
+        self.latency_lambda = (c.latency_lambda + on * c.latency_lambda_std * self._randn(B)).clamp(
+            min=0.25 * c.latency_lambda)
         self.thrust_scale = 1.0 + on * c.thrust_error_std * self._randn(B)
         self.drag_quadratic = (c.drag_quadratic + on * c.drag_quadratic_spread * (2 * self._rand(B) - 1)).clamp(min=0.0)
         self.drag_linear = c.drag_linear + on * c.drag_linear_spread * (2 * self._rand(B) - 1)
@@ -81,7 +80,7 @@ class QuadEnv:
 
     # -- episode --------------------------------------------------------------------------
     def reset(self, start: torch.Tensor | None = None, goal: torch.Tensor | None = None,
-              velocity: torch.Tensor | None = None, scene="random") -> "QuadEnv":
+              velocity: torch.Tensor | None = None, scene="random") -> QuadEnv:
         """Start a new episode: hover at `start [B, 3]` facing `goal [B, 3]`, with optional
         initial `velocity [B, 3]`, among the obstacles of `scene`:
         - "random" (default): a fresh training scene per environment (`random_scenes`,
@@ -142,7 +141,7 @@ class QuadEnv:
         keep = torch.exp(-dt / c.disturbance_tau)[:, None]
         self.disturbance = self.disturbance * keep + c.disturbance_std * torch.sqrt(1 - keep ** 2) * noise
 
-    def step(self, action: torch.Tensor, heading: torch.Tensor | None = None) -> "QuadEnv":
+    def step(self, action: torch.Tensor, heading: torch.Tensor | None = None) -> QuadEnv:
         """Advance every environment one control step with thrust command `action [B, 3]`.
         `heading [B, 3]` (unit, horizontal; default: towards the goal) is where the
         forward axis turns to."""
@@ -150,7 +149,10 @@ class QuadEnv:
             raise RuntimeError("call reset() before step()")
         B = self.batch_size
         check_tensor("action", action, (B, 3), self.dtype)
-        heading = self.heading_to_goal(self.p) if heading is None else check_tensor("heading", heading, (B, 3), self.dtype)
+        if heading is None:
+            heading = self.heading_to_goal(self.p)
+        else:
+            heading = check_tensor("heading", heading, (B, 3), self.dtype)
         dt = self._draw_dt()
         self._advance_disturbance(dt)
         params = torch.cat([dt[:, None], self._static_params, self.disturbance,

@@ -1,7 +1,6 @@
 """Ray-cast depth images of a scene batch: a culled, fused Taichi kernel
-(`render_depth`), a straightforward eager-PyTorch caster of the same images
-(`render_depth_eager`, the speed baseline and a test twin), and the camera helpers the
-environment uses (`camera_rotation`, `depth_to_policy_input`).
+(`render_depth`) and the camera helpers the environment uses (`camera_rotation`,
+`depth_to_policy_input`). The tests' eager-PyTorch twins live in `tests/reference/render.py`.
 
 Camera model (REFERENCE.md "Sensor"): R's columns are the camera's forward f, left l
 and up u axes in the world. Pixel (row u from the top, column v from the left) of an
@@ -34,12 +33,19 @@ import math
 
 import taichi as ti
 import torch
-import torch.nn.functional as F
 
 from . import _ti
-from .geometry import INF, PARALLEL_EPS, ray_plane_z, ray_primitive, vec2, vec3
-from .scene import (HEADER_CEILING, HEADER_GROUND, PRIM_BOX, PRIM_CYLINDER, PRIM_CYLINDER_H,
-                    PRIM_SPHERE, ROW_BOUND, Scene)
+from .geometry import INF, ray_plane_z, ray_primitive, vec2, vec3
+from .scene import (
+    HEADER_CEILING,
+    HEADER_GROUND,
+    PRIM_BOX,
+    PRIM_CYLINDER,
+    PRIM_CYLINDER_H,
+    PRIM_SPHERE,
+    ROW_BOUND,
+    Scene,
+)
 
 _ti.init()
 
@@ -283,104 +289,6 @@ def render_depth(scene: Scene, pos: torch.Tensor, R: torch.Tensor, width: int = 
     return depth
 
 
-def pixel_rays(R: torch.Tensor, width: int, height: int, fov_x_half_tan: float) -> torch.Tensor:
-    """[B, H, W, 3] ray directions d (unit component along the optical axis)."""
-    tan_y = fov_x_half_tan * height / width
-    dtype = R.dtype
-    s_up = (1.0 - 2.0 * (torch.arange(height, dtype=dtype) + 0.5) / height) * tan_y
-    s_left = (1.0 - 2.0 * (torch.arange(width, dtype=dtype) + 0.5) / width) * fov_x_half_tan
-    cam = torch.stack([torch.ones(height, width, dtype=dtype),
-                       s_left[None, :].expand(height, width),
-                       s_up[:, None].expand(height, width)], dim=-1)
-    return torch.einsum("bij,hwj->bhwi", R, cam)
-
-
-def _first_positive_root(a, h, k):
-    """Eager twin of geometry.ray_quadric (broadcasting tensors)."""
-    disc = h * h - a * k
-    ok = (a > PARALLEL_EPS * PARALLEL_EPS) & (disc >= 0)
-    s = disc.clamp_min(0).sqrt()
-    a_safe = torch.where(ok, a, torch.ones_like(a))
-    t_near, t_far = (-h - s) / a_safe, (-h + s) / a_safe
-    t = torch.where(t_near > 0, t_near, torch.where(t_far > 0, t_far, torch.full_like(t_near, math.inf)))
-    return torch.where(ok, t, torch.full_like(t, math.inf))
-
-
-EAGER_CHUNK = 8
-
-
-def _slice_scene(scene: Scene, i: int, j: int) -> Scene:
-    return Scene.create(spheres=scene.spheres[i:j], cylinders=scene.cylinders[i:j],
-                        cylinders_h=scene.cylinders_h[i:j], boxes=scene.boxes[i:j],
-                        ground_z=scene.ground_z[i:j], ceiling_z=scene.ceiling_z[i:j],
-                        batch_size=scene.spheres[i:j].shape[0], dtype=scene.dtype)
-
-
-def render_depth_eager(scene: Scene, pos: torch.Tensor, R: torch.Tensor, width: int = DEFAULT_WIDTH,
-                       height: int = DEFAULT_HEIGHT,
-                       fov_x_half_tan: float = DEFAULT_FOV_X_HALF_TAN) -> torch.Tensor:
-    """The same images as `render_depth` by vectorised eager PyTorch, every ray against
-    every primitive, computed in pos's dtype (EAGER_CHUNK environments at a time, to
-    bound memory); returns [B, H, W]."""
-    B = check_camera(scene, pos, R)
-    if scene.batch_size == 1 and B > 1:
-        scene = Scene.create(spheres=scene.spheres.expand(B, -1, -1), cylinders=scene.cylinders.expand(B, -1, -1),
-                             cylinders_h=scene.cylinders_h.expand(B, -1, -1), boxes=scene.boxes.expand(B, -1, -1),
-                             ground_z=scene.ground_z.expand(B), ceiling_z=scene.ceiling_z.expand(B),
-                             batch_size=B, dtype=scene.dtype)
-    if B > EAGER_CHUNK:
-        return torch.cat([render_depth_eager(_slice_scene(scene, i, i + EAGER_CHUNK), pos[i:i + EAGER_CHUNK],
-                                             R[i:i + EAGER_CHUNK], width, height, fov_x_half_tan)
-                          for i in range(0, B, EAGER_CHUNK)])
-    dtype = pos.dtype
-    o = pos
-    d = pixel_rays(R, width, height, fov_x_half_tan).reshape(B, -1, 3)   # [B, P, 3]
-    sc = scene.to(dtype)
-    expand = lambda x: x.expand(B, *x.shape[1:]) if x.shape[0] == 1 else x
-    spheres, cyl, cyl_h, boxes = map(expand, (sc.spheres, sc.cylinders, sc.cylinders_h, sc.boxes))
-    ground, ceiling = expand(sc.ground_z), expand(sc.ceiling_z)
-    inf = torch.full(d.shape[:2], math.inf, dtype=dtype)
-    t_best = inf.clone()
-    for z0 in (ground, ceiling):
-        dz = d[..., 2]
-        ok = (dz.abs() >= PARALLEL_EPS) & torch.isfinite(z0)[:, None]
-        t = (z0[:, None] - o[:, 2:3]) / torch.where(ok, dz, torch.ones_like(dz))
-        t_best = torch.minimum(t_best, torch.where(ok & (t > 0), t, inf))
-    # Spheres: a t^2 + 2 h t + k = 0.
-    oc = o[:, None, :] - spheres[..., :3]                                          # [B, N, 3]
-    t = _first_positive_root((d * d).sum(-1)[..., None], torch.einsum("bpi,bni->bpn", d, oc),
-                             ((oc * oc).sum(-1) - spheres[..., 3] ** 2)[:, None, :])
-    t = torch.where((spheres[..., 3] > 0)[:, None, :], t, torch.full_like(t, math.inf))
-    if t.shape[-1]:
-        t_best = torch.minimum(t_best, t.amin(-1))
-    # Cylinders: the same in the plane normal to the axis.
-    for rows, (i, j) in ((cyl, (0, 1)), (cyl_h, (0, 2))):
-        d2 = d[..., [i, j]]
-        oc = o[:, None, [i, j]] - rows[..., :2]
-        t = _first_positive_root((d2 * d2).sum(-1)[..., None], torch.einsum("bpi,bni->bpn", d2, oc),
-                                 ((oc * oc).sum(-1) - rows[..., 2] ** 2)[:, None, :])
-        t = torch.where((rows[..., 2] > 0)[:, None, :], t, torch.full_like(t, math.inf))
-        if t.shape[-1]:
-            t_best = torch.minimum(t_best, t.amin(-1))
-    # Boxes, slab method.
-    if boxes.shape[1]:
-        lo = (boxes[..., :3] - boxes[..., 3:])[:, None]                              # [B, 1, N, 3]
-        hi = (boxes[..., :3] + boxes[..., 3:])[:, None]
-        dd = d[:, :, None, :]                                                        # [B, P, 1, 3]
-        oo = o[:, None, None, :]
-        parallel = dd.abs() < PARALLEL_EPS
-        d_safe = torch.where(parallel, torch.ones_like(dd), dd)
-        t0, t1 = (lo - oo) / d_safe, (hi - oo) / d_safe
-        t_min = torch.where(parallel, torch.full_like(t0, -math.inf), torch.minimum(t0, t1))
-        t_max = torch.where(parallel, torch.full_like(t0, math.inf), torch.maximum(t0, t1))
-        missed = (parallel & ((oo < lo) | (oo > hi))).any(-1)
-        t_enter, t_exit = t_min.amax(-1), t_max.amin(-1)
-        t = torch.where(t_enter > 0, t_enter, torch.where(t_exit > 0, t_exit, torch.full_like(t_exit, math.inf)))
-        hit = ~missed & (t_enter <= t_exit) & (boxes[..., 3:] > 0).all(-1)[:, None, :]
-        t_best = torch.minimum(t_best, torch.where(hit, t, torch.full_like(t, math.inf)).amin(-1))
-    return t_best.clamp_max(NO_HIT_DEPTH).reshape(B, height, width).to(pos.dtype)
-
-
 def camera_rotation(R: torch.Tensor, pitch_deg: float) -> torch.Tensor:
     """Camera axes [..., 3, 3] of a camera mounted pitched up by pitch_deg about the
     body's left axis: forward_c = cos(p) f + sin(p) u, left_c = l, up_c = -sin(p) f + cos(p) u,
@@ -471,12 +379,3 @@ def _check_policy_depth(depth: torch.Tensor) -> None:
     if depth.dim() != 3 or depth.shape[1] % POLICY_POOL or depth.shape[2] % POLICY_POOL:
         raise ValueError(f"depth must be [B, H, W] with H and W multiples of {POLICY_POOL}, "
                          f"got {list(depth.shape)}")
-
-
-def depth_to_policy_input_eager(depth: torch.Tensor, noise: torch.Tensor | None = None) -> torch.Tensor:
-    """Eager twin of `depth_to_policy_input` with explicit per-pixel `noise` (tests)."""
-    _check_policy_depth(depth)
-    x = DEPTH_INPUT_SCALE / depth.clamp(*DEPTH_CLAMP) - DEPTH_INPUT_OFFSET
-    if noise is not None:
-        x = x + noise
-    return F.max_pool2d(x[:, None], POLICY_POOL)[:, 0]

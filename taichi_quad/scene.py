@@ -31,7 +31,6 @@ import json
 import math
 import os
 from dataclasses import dataclass
-from typing import Optional, Union
 
 import torch
 
@@ -56,7 +55,7 @@ ROW_WIDTHS = {"spheres": 4, "cylinders": 3, "cylinders_h": 3, "boxes": 6, "spher
 ROW_FIELDS = {"spheres": "[x, y, z, r]", "cylinders": "[x, y, r]", "cylinders_h": "[x, z, r]",
               "boxes": "[cx, cy, cz, hx, hy, hz]", "sphere_velocities": "[vx, vy, vz]"}
 
-TensorOrFloat = Union[torch.Tensor, float]
+TensorOrFloat = torch.Tensor | float
 
 
 def _per_env(value, batch_size: int, dtype: torch.dtype, fill: float) -> torch.Tensor:
@@ -88,22 +87,22 @@ class Scene:
     ceiling_z: torch.Tensor
     sphere_velocities: torch.Tensor
     cylinder_velocities: torch.Tensor
-    start: Optional[torch.Tensor] = None
-    goal: Optional[torch.Tensor] = None
+    start: torch.Tensor | None = None
+    goal: torch.Tensor | None = None
     name: str = ""
 
     @staticmethod
     def create(spheres=None, cylinders=None, cylinders_h=None, boxes=None, ground_z=None,
                ceiling_z=None, sphere_velocities=None, cylinder_velocities=None, start=None,
-               goal=None, name: str = "", batch_size: Optional[int] = None,
-               dtype: torch.dtype = torch.float64) -> "Scene":
+               goal=None, name: str = "", batch_size: int | None = None,
+               dtype: torch.dtype = torch.float64) -> Scene:
         """Assemble a scene batch; tensors given with a leading batch dim B (or without,
         for B = 1). ground_z / ceiling_z: None (absent), a float, or [B]."""
         given = {"spheres": (spheres, 4), "cylinders": (cylinders, 3),
                  "cylinders_h": (cylinders_h, 3), "boxes": (boxes, 6)}
         if batch_size is None:
             batch_size = 1
-            for value, width in given.values():
+            for value, _width in given.values():
                 if value is not None and torch.as_tensor(value).dim() == 3:
                     batch_size = torch.as_tensor(value).shape[0]
                     break
@@ -172,18 +171,18 @@ class Scene:
         """True if any sphere or vertical cylinder has a non-zero velocity."""
         return bool(self.sphere_velocities.any()) or bool(self.cylinder_velocities.any())
 
-    def to(self, dtype: torch.dtype) -> "Scene":
+    def to(self, dtype: torch.dtype) -> Scene:
         conv = lambda x: None if x is None else x.to(dtype)
         return dataclasses.replace(self, **{f.name: conv(getattr(self, f.name))
                                             for f in dataclasses.fields(self) if f.name != "name"})
 
-    def index(self, i: int) -> "Scene":
+    def index(self, i: int) -> Scene:
         """Scene i of the batch, as a batch of one."""
         sl = lambda x: None if x is None else x[i:i + 1].clone()
         return dataclasses.replace(self, **{f.name: sl(getattr(self, f.name))
                                             for f in dataclasses.fields(self) if f.name != "name"})
 
-    def repeat(self, batch_size: int) -> "Scene":
+    def repeat(self, batch_size: int) -> Scene:
         """A batch of one repeated `batch_size` times (so each copy can move on its own)."""
         if self.batch_size != 1:
             raise ValueError(f"repeat needs a scene batch of 1, got {self.batch_size}")
@@ -192,7 +191,7 @@ class Scene:
                                             for f in dataclasses.fields(self) if f.name != "name"})
 
     # -- moving obstacles ----------------------------------------------------------------
-    def advance(self, dt: TensorOrFloat) -> "Scene":
+    def advance(self, dt: TensorOrFloat) -> Scene:
         """The scene dt seconds later: sphere centres += sphere_velocities * dt, vertical
         cylinder axes += cylinder_velocities * dt. dt: a float or a [B] tensor."""
         dt = torch.as_tensor(dt, dtype=self.dtype)
@@ -239,7 +238,7 @@ class Scene:
 
     # -- files ----------------------------------------------------------------------------
     @staticmethod
-    def from_dict(d: dict, dtype: torch.dtype = torch.float64) -> "Scene":
+    def from_dict(d: dict, dtype: torch.dtype = torch.float64) -> Scene:
         """A batch of one scene from a scene-file dict. Raises ValueError naming the key
         (and row) of anything malformed."""
         if not isinstance(d, dict):
@@ -445,8 +444,8 @@ def _rotate_yaw(scene_parts: dict, start, goal, yaw):
     return scene_parts, goal
 
 
-def random_scenes(batch_size: int, generator: Optional[torch.Generator] = None,
-                  max_speed: Optional[TensorOrFloat] = None, speed_multiplier: float = 1.0,
+def random_scenes(batch_size: int, generator: torch.Generator | None = None,
+                  max_speed: TensorOrFloat | None = None, speed_multiplier: float = 1.0,
                   gates: bool = False, ground_bumps: int = 0, yaw_rotation: bool = False,
                   roof_probability: float = ROOF_PROBABILITY,
                   num_spheres: int = NUM_SPHERES, num_boxes: int = NUM_BOXES,
@@ -527,13 +526,17 @@ def _clear_around(centre, radius, spheres, boxes, cylinders, cylinders_h):
     `centre` [B, 3]."""
     r = radius[:, None]
     near = (spheres[..., :3] - centre[:, None]).norm(dim=-1) < r
-    spheres = spheres.clone(); spheres[..., 3][near] = 0.0
+    spheres = spheres.clone()
+    spheres[..., 3][near] = 0.0
     near = (boxes[..., :3] - centre[:, None]).norm(dim=-1) < r
-    boxes = boxes.clone(); boxes[..., 3:][near] = 0.0
+    boxes = boxes.clone()
+    boxes[..., 3:][near] = 0.0
     near = (cylinders[..., :2] - centre[:, None, :2]).norm(dim=-1) < r
-    cylinders = cylinders.clone(); cylinders[..., 2][near] = 0.0
+    cylinders = cylinders.clone()
+    cylinders[..., 2][near] = 0.0
     near = torch.hypot(cylinders_h[..., 0] - centre[:, 0:1], cylinders_h[..., 1] - centre[:, 2:3]) < r
-    cylinders_h = cylinders_h.clone(); cylinders_h[..., 2][near] = 0.0
+    cylinders_h = cylinders_h.clone()
+    cylinders_h[..., 2][near] = 0.0
     return spheres, boxes, cylinders, cylinders_h
 
 
@@ -684,8 +687,8 @@ SCENE_FAMILIES = {"random": _random_family, "forest": _forest, "urban": _urban,
                   "dynamic": _dynamic, "gate": _gate}
 
 
-def scene_family(name: str, batch_size: int, generator: Optional[torch.Generator] = None,
-                 max_speed: Optional[TensorOrFloat] = None, speed_multiplier: float = 1.0,
+def scene_family(name: str, batch_size: int, generator: torch.Generator | None = None,
+                 max_speed: TensorOrFloat | None = None, speed_multiplier: float = 1.0,
                  dtype: torch.dtype = torch.float32):
     """B evaluation scenes of family `name` (see SCENE_FAMILIES; each generator's
     docstring says how it differs from training). Returns the same as `random_scenes`:

@@ -8,7 +8,7 @@ import torch
 from taichi_quad import Scene, nearest_point, obstacle_distance, random_scenes
 from taichi_quad.distance import signed_obstacle_distance_and_normal
 
-from reference_geometry import reference_nearest
+from reference.geometry import reference_nearest
 
 
 def random_points(B, K, seed):

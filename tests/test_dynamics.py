@@ -8,7 +8,7 @@ from taichi_quad import QuadEnv, SimConfig
 from taichi_quad import dynamics as dyn
 
 from conftest import random_state_and_params
-from reference_dynamics import reference_step
+from reference.dynamics import reference_step
 
 
 def test_forward_matches_twin_over_150_random_steps():
@@ -127,7 +127,7 @@ def test_forward_is_unchanged_by_decay():
 def test_env_is_deterministic_given_seed_and_actions():
     def run(seed):
         env = QuadEnv(SimConfig(batch_size=4), seed=seed).reset()  # fresh random scenes
-        for k in range(20):
+        for _k in range(20):
             env.step(torch.tensor([[1.0, 0.0, 9.8]] * 4))
         return env.state.clone(), env.render_depth()
 
@@ -153,7 +153,7 @@ def test_reset_draws_a_fresh_scene_per_environment():
 def test_float32_follows_float64():
     def run(dtype):
         env = QuadEnv(SimConfig(batch_size=4), seed=11, dtype=dtype).reset(scene=None)
-        for k in range(50):
+        for _k in range(50):
             env.step(torch.tensor([[1.0, 0.5, 9.8]] * 4, dtype=dtype))
         return env.state.double()
 
@@ -172,7 +172,8 @@ def test_hover_command_holds_position_without_noise():
 
 def test_attitude_up_axis_follows_thrust_and_forward_follows_heading():
     cfg = SimConfig(batch_size=1, randomize=False, dt_jitter=0.0)
-    env = QuadEnv(cfg, dtype=torch.float64).reset(goal=torch.tensor([[0.0, 1000.0, 0.0]], dtype=torch.float64), scene=None)
+    goal = torch.tensor([[0.0, 1000.0, 0.0]], dtype=torch.float64)
+    env = QuadEnv(cfg, dtype=torch.float64).reset(goal=goal, scene=None)
     thrust = torch.tensor([[0.0, 3.0, 9.8]], dtype=torch.float64)
     for _ in range(60):
         env.step(thrust)

@@ -87,8 +87,8 @@ def test_eval_json_schema_and_determinism(tiny_checkpoint, tmp_path):
 
 
 def test_eval_scene_file_and_bad_checkpoint(tiny_checkpoint, tmp_path, capsys):
-    from policies.cli import main
     import taichi_quad
+    from policies.cli import main
     path = os.path.join(os.path.dirname(taichi_quad.__file__), "scenes", "gate_wall.json")
     assert main(["eval", tiny_checkpoint, "--scene-file", path, "--speeds", "3", "--episodes", "2",
                  "--time-limit", "1", "--json", str(tmp_path / "f.json")]) == 0

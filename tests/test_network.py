@@ -67,7 +67,7 @@ def test_batched_stem_replay_gives_the_same_gradients_as_per_step_autograd():
             policy.encode_depth(depth.reshape(T * B, 12, 16)).backward(torch.cat([f.grad for f in feats]))
         return [p.grad.clone() for p in policy.parameters()]
 
-    for g_naive, g_batched in zip(run(False), run(True)):
+    for g_naive, g_batched in zip(run(False), run(True), strict=False):
         torch.testing.assert_close(g_batched, g_naive, rtol=1e-5, atol=1e-7)
 
 
@@ -88,6 +88,6 @@ def test_replay_stem_in_chunks_matches_per_step_autograd_through_a_real_rollout(
             replay_stem(policy, traj, chunk=chunk)
         return [p.grad.clone() for p in policy.parameters()]
 
-    for g_naive, g_batched in zip(gradients(False), gradients(True)):
+    for g_naive, g_batched in zip(gradients(False), gradients(True), strict=False):
         assert g_naive.abs().max() > 0
         torch.testing.assert_close(g_batched, g_naive, rtol=1e-4, atol=1e-7)

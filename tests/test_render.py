@@ -6,10 +6,10 @@ import pytest
 import torch
 
 from taichi_quad import NO_HIT_DEPTH, Scene, camera_rotation, depth_to_policy_input, random_scenes, render_depth
-from taichi_quad.render import render_depth_eager
 
 from conftest import random_rotation
-from reference_geometry import reference_depth, reference_rays
+from reference.geometry import reference_depth, reference_rays
+from reference.render import render_depth_eager
 
 EYE = torch.eye(3, dtype=torch.float64)[None]
 ORIGIN = torch.zeros(1, 3, dtype=torch.float64)
@@ -190,7 +190,7 @@ def test_policy_input_noise_is_seeded_with_std_0_02():
 
 
 def test_fused_policy_input_kernel_matches_eager_twin_and_noise_varies_with_seed():
-    from taichi_quad.render import depth_to_policy_input_eager
+    from reference.render import depth_to_policy_input_eager
     g = torch.Generator().manual_seed(3)
     depth = 0.1 + 30 * torch.rand(5, 48, 64, generator=g, dtype=torch.float64)
     torch.testing.assert_close(depth_to_policy_input(depth, noise_std=0.0),
@@ -203,7 +203,9 @@ def test_fused_policy_input_kernel_matches_eager_twin_and_noise_varies_with_seed
 
 
 def test_pixel_noise_is_standard_normal_and_uncorrelated_and_is_what_the_input_adds():
-    from taichi_quad.render import depth_to_policy_input_eager, pixel_noise
+    from taichi_quad.render import pixel_noise
+
+    from reference.render import depth_to_policy_input_eager
     n = pixel_noise(16, 48, 64, seed=7)
     assert torch.equal(n, pixel_noise(16, 48, 64, seed=7))
     assert not torch.equal(n, pixel_noise(16, 48, 64, seed=8))

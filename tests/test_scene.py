@@ -87,7 +87,8 @@ def test_advance_moves_spheres_and_cylinders_by_velocity_times_dt():
                                                                  dtype=torch.float64))
     torch.testing.assert_close(moved.cylinders[:, 0], torch.tensor([[5.05, 0.0, 0.2], [5.0, 0.1, 0.2]],
                                                                    dtype=torch.float64))
-    torch.testing.assert_close(scene.advance(0.1).spheres[1, 0, :3], torch.tensor([0.0, -0.1, 0.0], dtype=torch.float64))
+    torch.testing.assert_close(scene.advance(0.1).spheres[1, 0, :3],
+                               torch.tensor([0.0, -0.1, 0.0], dtype=torch.float64))
     assert scene.spheres[0, 0, 0].item() == 0.0, "advance must not modify the scene"
     with pytest.raises(ValueError, match="dt must be"):
         scene.advance(torch.ones(3))
@@ -163,7 +164,7 @@ def test_scene_families_are_deterministic_and_start_clear(family):
     a = scene_family(family, 6, torch.Generator().manual_seed(6), dtype=torch.float64)
     b = scene_family(family, 6, torch.Generator().manual_seed(6), dtype=torch.float64)
     c = scene_family(family, 6, torch.Generator().manual_seed(7), dtype=torch.float64)
-    for x, y in zip(a[1:], b[1:]):
+    for x, y in zip(a[1:], b[1:], strict=False):
         assert torch.equal(x, y)
     for key in ("spheres", "cylinders", "cylinders_h", "boxes", "ceiling_z", "sphere_velocities"):
         assert torch.equal(getattr(a[0], key), getattr(b[0], key))

@@ -100,8 +100,9 @@ def test_unknown_preset_is_rejected(capsys, tmp_path):
 
 
 def test_config_fields_are_options(tmp_path):
-    from policies.config_cli import add_config_options, apply_config_options
     import argparse
+
+    from policies.config_cli import add_config_options, apply_config_options
     parser = argparse.ArgumentParser()
     add_config_options(parser)
     args = parser.parse_args(["--decay-alpha", "0", "--batch-size", "5", "--use-velocity", "false"])

@@ -21,8 +21,8 @@ def reference_rays(R, width, height, tan_x):
     tan_y = tan_x * height / width
     su = (1 - 2 * (np.arange(height) + 0.5) / height) * tan_y
     sv = (1 - 2 * (np.arange(width) + 0.5) / width) * tan_x
-    f, l, u = R[:, None, None, :, 0], R[:, None, None, :, 1], R[:, None, None, :, 2]
-    return f + su[None, :, None, None] * u + sv[None, None, :, None] * l
+    forward, left, up = R[:, None, None, :, 0], R[:, None, None, :, 1], R[:, None, None, :, 2]
+    return forward + su[None, :, None, None] * up + sv[None, None, :, None] * left
 
 
 def _sphere_t(o, d, c, r):
