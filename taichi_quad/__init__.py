@@ -11,11 +11,14 @@ _os.environ.setdefault("GOMP_SPINCOUNT", "30000")
 from .config import SimConfig
 from .distance import nearest_point, obstacle_distance
 from .env import QuadEnv
+from .eval_scenes import SCENE_FAMILIES, scene_family, scene_family_names
 from .render import NO_HIT_DEPTH, camera_rotation, depth_to_policy_input, render_depth
-from .scene import Scene, load_scene, random_scenes, scene_family
+from .scene import Scene, load_scene, save_scene
+from .training_scenes import random_scenes
 
 __version__ = "0.1.0"
 __all__ = ["SimConfig", "QuadEnv", "__version__",
-           "Scene", "load_scene", "random_scenes", "scene_family",
+           "Scene", "load_scene", "save_scene", "random_scenes",
+           "SCENE_FAMILIES", "scene_family", "scene_family_names",
            "NO_HIT_DEPTH", "camera_rotation", "depth_to_policy_input", "render_depth",
            "nearest_point", "obstacle_distance"]

@@ -94,7 +94,7 @@ class QuadEnv:
         if isinstance(scene, str):
             if scene != "random":
                 raise ValueError(f"scene must be a Scene, None or 'random', got {scene!r}")
-            from .scene import random_scenes
+            from .training_scenes import random_scenes
             scene, scene_start, scene_goal, self.max_speed = random_scenes(B, self.generator, dtype=dt)
             start = scene_start if start is None else start
             goal = scene_goal if goal is None else goal

@@ -11,6 +11,7 @@ import torch
 import taichi_quad
 from taichi_quad import Scene, load_scene, obstacle_distance, random_scenes, scene_family
 from taichi_quad import scene as sc
+from taichi_quad.eval_scenes import SCENE_FAMILIES, scene_family_names
 
 SCENE_DIR = os.path.join(os.path.dirname(taichi_quad.__file__), "scenes")
 
@@ -159,7 +160,7 @@ def test_yaw_rotation_preserves_distances_from_the_start():
     torch.testing.assert_close(plain[0].boxes[..., 3:], turned[0].boxes[..., 3:])
 
 
-@pytest.mark.parametrize("family", sorted(sc.SCENE_FAMILIES))
+@pytest.mark.parametrize("family", sorted(SCENE_FAMILIES))
 def test_scene_families_are_deterministic_and_start_clear(family):
     a = scene_family(family, 6, torch.Generator().manual_seed(6), dtype=torch.float64)
     b = scene_family(family, 6, torch.Generator().manual_seed(6), dtype=torch.float64)
@@ -207,3 +208,19 @@ def test_packed_layout_marks_empty_slots_and_types():
     assert packed.shape == (1, 1 + 4, sc.PACK_WIDTH)
     assert packed[0, 0, sc.HEADER_GROUND] == -2.0 and math.isinf(packed[0, 0, sc.HEADER_CEILING])
     assert packed[0, 1:, sc.ROW_TYPE].tolist() == [sc.PRIM_SPHERE, sc.PRIM_EMPTY, sc.PRIM_CYLINDER, sc.PRIM_EMPTY]
+
+
+def test_family_names_come_from_the_registry():
+    assert scene_family_names() == tuple(SCENE_FAMILIES) and scene_family_names()[0] == "random"
+    assert taichi_quad.scene_family_names() == scene_family_names()
+
+
+@pytest.mark.parametrize("module", ["render", "distance", "geometry"])
+def test_kernels_import_only_the_scene_batch_not_the_generators(module):
+    import ast
+    path = os.path.join(os.path.dirname(taichi_quad.__file__), module + ".py")
+    with open(path) as f:
+        tree = ast.parse(f.read())
+    imported = {node.module for node in ast.walk(tree)
+                if isinstance(node, ast.ImportFrom) and node.module}
+    assert not {m for m in imported if m.split(".")[-1] in ("training_scenes", "eval_scenes")}

@@ -1,0 +1,175 @@
+"""Evaluation scene families: scenes that differ from the training distribution on
+purpose (forest, urban, dynamic, gate), plus "random" (the training distribution). The
+registry `SCENE_FAMILIES` is the one list of family names."""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import torch
+
+from .scene import Scene, TensorOrFloat
+from .training_scenes import (
+    CEILING_Z,
+    CORRIDOR_HALF_WIDTH,
+    GATE_SIZE,
+    GROUND_Z,
+    NUM_BOXES,
+    NUM_CYLINDERS,
+    NUM_SPHERES,
+    OBSTACLE_TOP_Z,
+    ROOF_PROBABILITY,
+    START_CLEARANCE,
+    _corridor_xy,
+    _draw_max_speed,
+    _start_goal,
+    _uniform,
+    corridor_length,
+    gate_wall_boxes,
+    random_scenes,
+)
+
+FOREST_TRUNKS = 45
+FOREST_TRUNK_RADIUS = (0.1, 0.3)
+FOREST_HALF_WIDTH = 6.0
+FOREST_BRANCHES = 30
+FOREST_BRANCH_RADIUS = (0.2, 0.35)
+FOREST_BRANCH_Z = (-0.6, 1.0)
+URBAN_BUILDINGS = 12
+URBAN_BUILDING_HALF_XY = (0.8, 2.0)
+URBAN_BUILDING_HALF_Z = (2.0, 5.0)
+URBAN_POLES = 20
+URBAN_POLE_RADIUS = (0.05, 0.12)
+URBAN_BARS = 6
+URBAN_BAR_RADIUS = (0.05, 0.15)
+URBAN_BAR_Z = (0.8, 2.0)
+DYNAMIC_MOVERS = 10
+DYNAMIC_MOVER_RADIUS = (0.3, 0.6)
+DYNAMIC_MOVER_SPEED = (0.5, 1.5)
+DYNAMIC_CROSSING_TIME = (0.3, 1.0)
+"""A mover crosses the start-goal line at this fraction of the nominal flight time
+distance / v_max."""
+
+
+def _forest(B, g, v_max, dtype):
+    """Dense vertical trunks (45 in 8 m x 12 m, r 0.1-0.3: twice the training density)
+    and low branches (30 spheres hugging the trunks at z -0.6..1.0); no boxes, no roof."""
+    length = corridor_length(v_max)
+    start, goal, x0 = _start_goal(B, g, length)
+    x = x0 + length[:, None] * torch.rand(B, FOREST_TRUNKS, generator=g, dtype=torch.float64)
+    y = _uniform(g, (B, FOREST_TRUNKS), -FOREST_HALF_WIDTH, FOREST_HALF_WIDTH)
+    trunk_r = _uniform(g, (B, FOREST_TRUNKS), *FOREST_TRUNK_RADIUS)
+    cylinders = torch.stack([x, y, trunk_r], -1)
+    host = torch.randint(0, FOREST_TRUNKS, (B, FOREST_BRANCHES), generator=g)
+    r = _uniform(g, (B, FOREST_BRANCHES), *FOREST_BRANCH_RADIUS)
+    angle = _uniform(g, (B, FOREST_BRANCHES), -math.pi, math.pi)
+    offset = trunk_r.gather(1, host) + 0.5 * r
+    bx = x.gather(1, host) + offset * torch.cos(angle)
+    by = y.gather(1, host) + offset * torch.sin(angle)
+    spheres = torch.stack([bx, by, _uniform(g, (B, FOREST_BRANCHES), *FOREST_BRANCH_Z), r], -1)
+    # Branches may hang out of the corridor towards the start: keep the clearance.
+    gap = (spheres[..., :3] - start[:, None]).norm(dim=-1) - r
+    spheres[..., 3] = torch.where(gap < START_CLEARANCE, torch.zeros_like(r), r)
+    scene = Scene.create(spheres=spheres, cylinders=cylinders, ground_z=GROUND_Z, start=start,
+                         goal=goal, name="forest", batch_size=B, dtype=dtype)
+    return scene, start, goal
+
+
+def _urban(B, g, v_max, dtype):
+    """Large box buildings standing on the ground (half extents 0.8-2 m, 4-10 m tall),
+    thin poles (r 0.05-0.12) and overhead bars (horizontal cylinders at z 0.8-2):
+    obstacles far larger and far thinner than in training."""
+    length = corridor_length(v_max)
+    start, goal, x0 = _start_goal(B, g, length)
+    half_xy = _uniform(g, (B, URBAN_BUILDINGS, 2), *URBAN_BUILDING_HALF_XY)
+    half_z = _uniform(g, (B, URBAN_BUILDINGS, 1), *URBAN_BUILDING_HALF_Z)
+    x = START_CLEARANCE + half_xy[..., 0] + length[:, None] * torch.rand(B, URBAN_BUILDINGS, generator=g,
+                                                                        dtype=torch.float64)
+    y = _uniform(g, (B, URBAN_BUILDINGS), -CORRIDOR_HALF_WIDTH, CORRIDOR_HALF_WIDTH)
+    boxes = torch.cat([torch.stack([x, y], -1), GROUND_Z + half_z, half_xy, half_z], -1)
+    # The goal must stay clear: drop buildings within the clearance of it.
+    lo, hi = boxes[..., :3] - boxes[..., 3:], boxes[..., :3] + boxes[..., 3:]
+    goal_gap = (goal[:, None] - goal[:, None].clamp(lo, hi)).norm(dim=-1)
+    boxes[..., 3:][goal_gap < START_CLEARANCE] = 0.0
+    x, y = _corridor_xy(g, B, URBAN_POLES, x0, length)
+    cylinders = torch.stack([x, y, _uniform(g, (B, URBAN_POLES), *URBAN_POLE_RADIUS)], -1)
+    x, _ = _corridor_xy(g, B, URBAN_BARS, x0, length)
+    cylinders_h = torch.stack([x, _uniform(g, (B, URBAN_BARS), *URBAN_BAR_Z),
+                               _uniform(g, (B, URBAN_BARS), *URBAN_BAR_RADIUS)], -1)
+    scene = Scene.create(boxes=boxes, cylinders=cylinders, cylinders_h=cylinders_h, ground_z=GROUND_Z,
+                         start=start, goal=goal, name="urban", batch_size=B, dtype=dtype)
+    return scene, start, goal
+
+
+def _dynamic(B, g, v_max, dtype):
+    """Half the training obstacles, static, plus 10 moving spheres (r 0.3-0.6) that
+    cross the start-goal line sideways (along +-y at 0.5-1.5 m/s) at 30-100 % of the
+    nominal flight time: the path is blocked at times, not places. Needs
+    `Scene.advance(dt)` every step."""
+    static, start, goal, _ = random_scenes(B, g, max_speed=v_max, num_spheres=NUM_SPHERES // 2,
+                                           num_boxes=NUM_BOXES // 2, num_cylinders=NUM_CYLINDERS // 2,
+                                           dtype=torch.float64)
+    start, goal = start.double(), goal.double()
+    flight_time = (goal - start).norm(dim=1) / v_max
+    frac = _uniform(g, (B, DYNAMIC_MOVERS), 0.2, 0.9)
+    crossing = start[:, None] + frac[..., None] * (goal - start)[:, None]
+    t_cross = flight_time[:, None] * _uniform(g, (B, DYNAMIC_MOVERS), *DYNAMIC_CROSSING_TIME)
+    direction = torch.where(torch.rand(B, DYNAMIC_MOVERS, generator=g) < 0.5, -1.0, 1.0).double()
+    speed = direction * _uniform(g, (B, DYNAMIC_MOVERS), *DYNAMIC_MOVER_SPEED)
+    velocity = torch.zeros(B, DYNAMIC_MOVERS, 3, dtype=torch.float64)
+    velocity[..., 1] = speed
+    centre = crossing - velocity * t_cross[..., None]
+    movers = torch.cat([centre, _uniform(g, (B, DYNAMIC_MOVERS, 1), *DYNAMIC_MOVER_RADIUS)], -1)
+    spheres = torch.cat([static.spheres, movers], dim=1)
+    velocities = torch.cat([static.sphere_velocities, velocity], dim=1)
+    scene = dataclasses.replace(static, spheres=spheres, sphere_velocities=velocities, name="dynamic").to(dtype)
+    return scene, start, goal
+
+
+def _gate(B, g, v_max, dtype):
+    """One wall across the corridor (y -9..9, ground to roof or 3 m) with a single
+    square opening of 1-1.5 m on the start-goal line, nothing else: everything but one
+    hole is blocked, unlike the scattered training obstacles."""
+    length = corridor_length(v_max)
+    start, goal, x0 = _start_goal(B, g, length)
+    has_roof = torch.rand(B, generator=g, dtype=torch.float64) < ROOF_PROBABILITY
+    ceiling = torch.where(has_roof, _uniform(g, (B,), *CEILING_Z), torch.full((B,), math.inf, dtype=torch.float64))
+    top = torch.where(has_roof, ceiling, torch.full((B,), OBSTACLE_TOP_Z, dtype=torch.float64))
+    wall_x = x0 + length * _uniform(g, (B,), 0.3, 0.7)
+    frac = (wall_x - start[:, 0]) / (goal[:, 0] - start[:, 0])
+    centre = start + frac[:, None] * (goal - start)
+    side = _uniform(g, (B,), *GATE_SIZE)
+    boxes = gate_wall_boxes(wall_x, centre[:, 1], centre[:, 2], side, GROUND_Z, top)
+    scene = Scene.create(boxes=boxes, ground_z=GROUND_Z, ceiling_z=ceiling, start=start, goal=goal,
+                         name="gate", batch_size=B, dtype=dtype)
+    return scene, start, goal
+
+
+def _random_family(B, g, v_max, dtype):
+    scene, start, goal, _ = random_scenes(B, g, max_speed=v_max, dtype=dtype)
+    return scene, start, goal
+
+
+SCENE_FAMILIES = {"random": _random_family, "forest": _forest, "urban": _urban,
+                  "dynamic": _dynamic, "gate": _gate}
+"""Family name -> generator (B, generator, v_max [B], dtype) -> (scene, start, goal).
+The one list of family names: the CLI and the evaluator read it via `scene_family_names`."""
+
+
+def scene_family_names() -> tuple[str, ...]:
+    """The evaluation families' names, in registry order ("random" first)."""
+    return tuple(SCENE_FAMILIES)
+
+
+def scene_family(name: str, batch_size: int, generator: torch.Generator | None = None,
+                 max_speed: TensorOrFloat | None = None, speed_multiplier: float = 1.0,
+                 dtype: torch.dtype = torch.float32):
+    """B evaluation scenes of family `name` (see SCENE_FAMILIES; each generator's
+    docstring says how it differs from training). Returns the same as `random_scenes`:
+    (scene, start [B, 3], goal [B, 3], max_speed [B]). Deterministic given the generator."""
+    if name not in SCENE_FAMILIES:
+        raise ValueError(f"unknown scene family {name!r}; known: {sorted(SCENE_FAMILIES)}")
+    g = generator if generator is not None else torch.Generator().manual_seed(0)
+    v_max = _draw_max_speed(batch_size, g, max_speed, speed_multiplier)
+    scene, start, goal = SCENE_FAMILIES[name](batch_size, g, v_max, dtype)
+    return scene.to(dtype), start.to(dtype), goal.to(dtype), v_max.to(dtype)
