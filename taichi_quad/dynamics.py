@@ -99,11 +99,21 @@ def normalize_vjp(w, g):
     return g / s - w * (w.dot(g) / (s * s * s))
 
 
+@ti.func
+def speed_of(v):
+    """|v|, with the derivative v / |v| for v != 0 and 0 at v = 0: the square root's own
+    derivative is infinite at 0, so it only sees a safe argument (1) there and the
+    outer select hands it a zero gradient."""
+    vv = v.dot(v)
+    moving = vv > 0.0
+    return ti.select(moving, ti.sqrt(ti.select(moving, vv, 1.0)), 0.0)
+
+
 # Drag, relative to the wind, quadratic (paper) plus linear per body axis (code):
 #   a_drag = -theta_1 |v_rel| v_rel - sum_i c_i (e_i . v_rel) e_i
 @ti.func
 def drag_acc(v_rel, e0, e1, e2, quad, lin, lin_up):
-    speed = ti.sqrt(v_rel.dot(v_rel))
+    speed = speed_of(v_rel)
     return (-quad * speed * v_rel
             - lin * e0.dot(v_rel) * e0
             - lin * e1.dot(v_rel) * e1
@@ -142,7 +152,8 @@ def filtered_thrust(inputs: ti.template(), b, e_lambda):
 
 
 @ti.kernel
-def step_forward_kernel(inputs: ti.types.ndarray(), out: ti.types.ndarray(), serial: ti.template()):
+def step_kernel(inputs: ti.types.ndarray(needs_grad=True), out: ti.types.ndarray(needs_grad=True),
+                serial: ti.template()):
     """`inputs [B, 46]` = [state | action | params] (one tensor argument: launches are
     paid per argument), `out [B, 24]` the next state. `serial`: run the loop on the
     calling thread (a parallel launch costs ~0.13 ms more here; see SERIAL_BELOW)."""
@@ -264,6 +275,45 @@ def step_backward_kernel(inputs: ti.types.ndarray(), grad_out: ti.types.ndarray(
         store_axis(grad_in, b, 2, g_e2 * decay_rest)
 
 
+# Temporal gradient decay (paper): the gradient carried back through one transition is
+# scaled, dL/dx_k <- e^{-alpha dt_k} (dx_{k+1}/dx_k)^T dL/dx_{k+1}; the action's is not.
+# decay_mode "state" scales the whole state gradient, "position_velocity" (published
+# code) only p and v.
+def decay_state_gradient(grad_state: torch.Tensor, dt: torch.Tensor, decay_alpha: float, decay_mode: int) -> None:
+    """Scale `grad_state [B, 24]` in place by e^{-alpha dt} (`dt [B, 1]`)."""
+    if decay_alpha == 0.0:
+        return
+    decayed = grad_state if decay_mode == DECAY_MODE_STATE else grad_state[:, P:V + 3]
+    decayed.mul_(torch.exp(-decay_alpha * dt))
+
+
+def step_vjp(inputs: torch.Tensor, grad_out: torch.Tensor, decay_alpha: float, decay_mode: int):
+    """(grad_state [B, 24], grad_action [B, 3]) for the packed `inputs [B, 46]` of a step
+    and the gradient `grad_out [B, 24]` of its next state: Taichi's reverse-mode
+    derivative of `step_kernel`, then the decay.
+
+    `kernel.grad` reads the output's gradient from `out.grad` (and zeroes it) and
+    accumulates the inputs' gradient into `inputs.grad`, both torch tensors bound
+    zero-copy: so both are fresh tensors here, the seed a copy of `grad_out`."""
+    B = inputs.shape[0]
+    primal_in = inputs.detach().requires_grad_(True)
+    primal_in.grad = torch.zeros_like(inputs)
+    primal_out = torch.empty(B, STATE_DIM, dtype=inputs.dtype).requires_grad_(True)
+    primal_out.grad = grad_out.detach().clone(memory_format=torch.contiguous_format)
+    step_kernel.grad(primal_in, primal_out, B < SERIAL_BELOW)
+    grad_in = primal_in.grad
+    grad_state = grad_in[:, :STATE_DIM]
+    decay_state_gradient(grad_state, inputs[:, IN_PARAMS + PARAM_DT:IN_PARAMS + PARAM_DT + 1], decay_alpha, decay_mode)
+    return grad_state, grad_in[:, IN_ACTION:IN_PARAMS]
+
+
+def step_vjp_hand_written(inputs, grad_out, decay_alpha, decay_mode):
+    grad_in = torch.empty(inputs.shape[0], STATE_DIM + 3, dtype=inputs.dtype)
+    step_backward_kernel(inputs, grad_out.contiguous(), grad_in, decay_alpha, decay_mode,
+                         inputs.shape[0] < SERIAL_BELOW)
+    return grad_in[:, :STATE_DIM], grad_in[:, STATE_DIM:]
+
+
 class DynamicsStep(torch.autograd.Function):
     """state_{k+1} = f(state_k, action_k; params_k), with a decayed backward."""
 
@@ -271,7 +321,7 @@ class DynamicsStep(torch.autograd.Function):
     def forward(ctx, state, action, params, decay_alpha: float, decay_mode: int):
         inputs = torch.cat([state.detach(), action.detach(), params.detach()], dim=1)
         out = torch.empty_like(state)
-        step_forward_kernel(inputs, out, inputs.shape[0] < SERIAL_BELOW)
+        step_kernel(inputs, out, inputs.shape[0] < SERIAL_BELOW)
         ctx.save_for_backward(inputs)
         ctx.decay = (float(decay_alpha), int(decay_mode))
         return out
@@ -279,10 +329,8 @@ class DynamicsStep(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_out):
         (inputs,) = ctx.saved_tensors
-        grad_out = grad_out.detach().contiguous()
-        grad_in = torch.empty(inputs.shape[0], STATE_DIM + 3, dtype=inputs.dtype)
-        step_backward_kernel(inputs, grad_out, grad_in, *ctx.decay, inputs.shape[0] < SERIAL_BELOW)
-        return grad_in[:, :STATE_DIM], grad_in[:, STATE_DIM:], None, None, None
+        grad_state, grad_action = step_vjp(inputs, grad_out, *ctx.decay)
+        return grad_state, grad_action, None, None, None
 
 
 def dynamics_step(state: torch.Tensor, action: torch.Tensor, params: torch.Tensor,

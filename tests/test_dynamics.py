@@ -45,6 +45,21 @@ def test_backward_matches_twin_autograd_over_rollout(decay_alpha, decay_mode):
     torch.testing.assert_close(grads[0][1], grads[1][1], rtol=1e-9, atol=1e-9)
 
 
+@pytest.mark.parametrize("batch", [64, dyn.SERIAL_BELOW])  # the serial and the parallel loop
+@pytest.mark.parametrize("decay_alpha, decay_mode", [(0.0, "state"), (0.92, "state"),
+                                                     (0.92, "position_velocity")])
+def test_autodiff_backward_equals_hand_written_vjp(batch, decay_alpha, decay_mode):
+    state, action, params = random_state_and_params(batch, seed=12)
+    state[0, dyn.V:dyn.V + 3] = params[0, dyn.PARAM_WIND:dyn.PARAM_WIND + 3]  # v_rel = 0: |v_rel| has a kink
+    inputs = torch.cat([state, action, params], dim=1)
+    grad_out = torch.randn(batch, dyn.STATE_DIM, generator=torch.Generator().manual_seed(13), dtype=torch.float64)
+    mode = dyn.DECAY_MODE_IDS[decay_mode]
+    new = dyn.step_vjp(inputs, grad_out, decay_alpha, mode)
+    old = dyn.step_vjp_hand_written(inputs, grad_out, decay_alpha, mode)
+    for got, want in zip(new, old, strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+
+
 def test_gradcheck_float64_several_steps_decay_off():
     state, action, params = random_state_and_params(3, seed=6)
     actions = torch.stack([action, action.flip(0), action * 0.9]).requires_grad_(True)
