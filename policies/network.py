@@ -4,30 +4,29 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from .observation import depth_input_hw, state_dim
+
 FEATURE_DIM = 192
 """Width of the image feature, the state projection and the GRU (paper: 192)."""
 LEAKY_SLOPE = 0.05
 HEAD_INIT_SCALE = 0.01
 """The published code scales the head's initial weights by 0.01: the first commands
 are close to hover."""
-DEPTH_INPUT_HW = (12, 16)
-"""The policy sees the depth image max-pooled to 16x12 (width x height)."""
 ACTION_DIM = 3
 VELOCITY_ESTIMATE_DIM = 3
 
 
-def state_dim(use_velocity: bool) -> int:
-    """target velocity (3) + up axis (3) + margin (1) [+ velocity (3)]."""
-    return 10 if use_velocity else 7
-
-
 class DepthStem(nn.Module):
     """conv 32(k2) - 64(k3) - 128(k3), LeakyReLU(0.05), flatten, linear to 192.
-    `first_stride` 2 follows the published code (the paper states stride 1)."""
+    `first_stride` 2 follows the published code (the paper states stride 1). `input_hw`:
+    the depth input's (height, width), from the observation contract."""
 
-    def __init__(self, first_stride: int = 2):
+    def __init__(self, first_stride: int = 2, input_hw: tuple[int, int] = (12, 16)):
         super().__init__()
-        h, w = DEPTH_INPUT_HW
+        h, w = input_hw
+        if (h - 2) // first_stride + 1 < 5 or (w - 2) // first_stride + 1 < 5:
+            raise ValueError(f"depth input {h}x{w} is too small for the stem with first stride {first_stride} "
+                             "(the two 3x3 convolutions need at least 5x5 after the first)")
         h, w = (h - 2) // first_stride + 1, (w - 2) // first_stride + 1
         h, w = h - 4, w - 4
         self.layers = nn.Sequential(
@@ -37,7 +36,7 @@ class DepthStem(nn.Module):
             nn.Flatten(), nn.Linear(128 * h * w, FEATURE_DIM, bias=False))
 
     def forward(self, depth_input: torch.Tensor) -> torch.Tensor:
-        """`depth_input [N, 12, 16]` -> features `[N, 192]`."""
+        """`depth_input [N, H, W]` -> features `[N, 192]`."""
         return self.layers(depth_input.unsqueeze(1))
 
 
@@ -46,11 +45,12 @@ class CRNNPolicy(nn.Module):
     net acceleration command (3) and a velocity estimate (3), both in the yaw-aligned
     frame. `policies.rollout` turns them into the environment's world-frame action."""
 
-    def __init__(self, use_velocity: bool = True, first_stride: int = 2):
+    def __init__(self, use_velocity: bool = True, first_stride: int = 2, input_hw: tuple[int, int] = (12, 16)):
         super().__init__()
         self.use_velocity = use_velocity
         self.first_stride = first_stride
-        self.stem = DepthStem(first_stride)
+        self.input_hw = tuple(input_hw)
+        self.stem = DepthStem(first_stride, self.input_hw)
         self.state_proj = nn.Linear(state_dim(use_velocity), FEATURE_DIM, bias=False)
         self.gru = nn.GRUCell(FEATURE_DIM, FEATURE_DIM)
         self.head = nn.Linear(FEATURE_DIM, ACTION_DIM + VELOCITY_ESTIMATE_DIM, bias=False)
@@ -75,3 +75,10 @@ class CRNNPolicy(nn.Module):
 
     def forward(self, depth_input, state, hidden):
         return self.recurrent_step(self.encode_depth(depth_input), state, hidden)
+
+
+def policy_for(cfg) -> CRNNPolicy:
+    """The CRNN a TrainConfig describes: its state and depth-input sizes come from the
+    observation contract of `cfg.sim`'s camera."""
+    return CRNNPolicy(use_velocity=cfg.use_velocity, first_stride=cfg.first_stride,
+                      input_hw=depth_input_hw(cfg.sim))

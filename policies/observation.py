@@ -15,7 +15,27 @@ from __future__ import annotations
 
 import torch
 
-from .losses import target_velocity
+from taichi_quad.render import POLICY_POOL
+
+
+def depth_input_hw(sim) -> tuple[int, int]:
+    """(height, width) of the policy's depth input for a SimConfig's camera: the image
+    max-pooled POLICY_POOL x POLICY_POOL (64x48 -> 16x12)."""
+    return sim.depth_height // POLICY_POOL, sim.depth_width // POLICY_POOL
+
+
+def state_dim(use_velocity: bool) -> int:
+    """target velocity (3) + up axis (3) + margin (1) [+ velocity (3)]."""
+    return 10 if use_velocity else 7
+
+
+def target_velocity(p: torch.Tensor, goal: torch.Tensor, max_speed: torch.Tensor) -> torch.Tensor:
+    """v_set: towards the goal, magnitude min(|goal - p|, max_speed); no gradient.
+    p [..., B, 3], goal [B, 3], max_speed [B]."""
+    with torch.no_grad():
+        to_goal = goal - p
+        dist = to_goal.norm(dim=-1, keepdim=True)
+        return to_goal / dist.clamp(min=1e-6) * torch.minimum(dist, max_speed[..., None])
 
 
 def yaw_frame(R: torch.Tensor) -> torch.Tensor:

@@ -2,8 +2,8 @@
 import pytest
 import torch
 
-from policies.network import CRNNPolicy, state_dim
-from policies.observation import from_frame, thrust_action, to_frame, yaw_frame
+from policies.network import CRNNPolicy
+from policies.observation import from_frame, state_dim, thrust_action, to_frame, yaw_frame
 
 
 def test_policy_shapes_with_and_without_velocity():
@@ -73,8 +73,9 @@ def test_batched_stem_replay_gives_the_same_gradients_as_per_step_autograd():
 
 @pytest.mark.parametrize("chunk", [5, 256])
 def test_replay_stem_in_chunks_matches_per_step_autograd_through_a_real_rollout(chunk):
+    from policies.bptt.config import preset
+    from policies.bptt.trainer import episode_losses
     from policies.rollout import replay_stem
-    from policies.train import episode_losses, preset
 
     cfg = preset("tiny")  # 12 steps x 4 environments = 48 stem inputs
 

@@ -81,7 +81,7 @@ def command_gradients(alpha, mode="state", drag=True, scene=None, loss="obstacle
     if loss == "linear":
         env.p[0, 0].backward()
     else:
-        from policies.losses import obstacle_loss
+        from policies.bptt.losses import obstacle_loss
         clearance = env.obstacle_distance(env.p[:, None, :])
         obstacle_loss(clearance, torch.ones_like(clearance)).sum().backward()
     return torch.stack([u.grad[0] for u in commands]).norm(dim=1).flip(0)

@@ -16,12 +16,15 @@ from dataclasses import dataclass
 
 import torch
 
-from taichi_quad import QuadEnv, load_scene, scene_family
+from taichi_quad import QuadEnv, load_scene, scene_family, scene_family_names
 
-from .rollout import Trajectory, rollout
-from .train import TrainConfig, load_policy
+from ..bptt.config import TrainConfig
+from ..checkpoint import load_policy
+from ..rollout import Trajectory, rollout
+from . import figures
 
-DEFAULT_SCENES = ("random", "forest", "urban", "dynamic", "gate")
+DEFAULT_SCENES = scene_family_names()
+"""Every evaluation family of the registry."""
 DEFAULT_SPEEDS = (4.0, 7.0, 10.0, 13.0)
 
 
@@ -134,10 +137,50 @@ def evaluate(checkpoint: str, scenes=DEFAULT_SCENES, scene_files=(), speeds=DEFA
     report = {"results": results, "checkpoint": checkpoint, "seed": seed,
               "drone_radius": drone_radius, "goal_radius": goal_radius}
     if plots_dir:
-        from .eval_plots import write_eval_plots
-        report["plots"] = write_eval_plots(plots_dir, report, examples, policy, cfg, seed,
-                                           drone_radius, goal_radius)
+        report["plots"] = write_plots(plots_dir, report, examples, policy, cfg, seed, drone_radius, goal_radius)
     return report
+
+
+MAP_EPISODES = 12
+"""Episodes drawn on each top-down map."""
+
+
+def write_plots(plots_dir: str, report: dict, examples: dict, policy, cfg, seed: int,
+                drone_radius: float, goal_radius: float) -> list[str]:
+    """Fly the episodes the figures show and write them into `plots_dir`; returns the paths."""
+    os.makedirs(plots_dir, exist_ok=True)
+    written = []
+
+    def save(fig, name):
+        path = os.path.join(plots_dir, name)
+        fig.savefig(path, dpi=110, bbox_inches="tight")
+        figures.plt.close(fig)
+        written.append(path)
+
+    save(figures.success_speed_figure(report), "success_speed.png")
+    for (name, speed), (scene, traj, _) in examples.items():
+        # The first scene of the batch, flown MAP_EPISODES times from starts perturbed
+        # by up to 1 m, so that every path is drawn over the obstacles it met.
+        one = scene.index(0)
+        g = torch.Generator().manual_seed(seed)
+        start = traj.start[:1] + torch.randn(MAP_EPISODES, 3, generator=g) * torch.tensor([0.0, 0.5, 0.2])
+        goal = traj.goal[:1].expand(MAP_EPISODES, 3).contiguous()
+        map_traj, outcome, _ = evaluate_batch(policy, cfg, one, start, goal, speed, seed,
+                                              drone_radius, goal_radius)
+        fig = figures.trajectories_figure(map_traj, one, drone_radius, max_envs=MAP_EPISODES,
+                                          end_steps=outcome.end_step)
+        fig.axes[0].set_title(f"{name}, target {speed:g} m/s: {int(outcome.success.sum())}/{MAP_EPISODES} "
+                              f"reached the goal, {int(outcome.collision.sum())} collided")
+        save(fig, f"map_{name}_{speed:g}ms.png")
+    # First-person animation and time series of the first family at the lowest speed.
+    (name, speed), (scene, first, _) = next(iter(examples.items()))
+    one = scene.index(0)
+    traj, _, _ = evaluate_batch(policy, cfg, one, first.start[:1], first.goal[:1], speed, seed, drone_radius,
+                                goal_radius, record_depth=True)
+    gif = os.path.join(plots_dir, f"first_person_{name}_{speed:g}ms.gif")
+    written.append(figures.first_person_gif(gif, traj, one))
+    save(figures.time_series_figure(traj), f"time_series_{name}_{speed:g}ms.png")
+    return written
 
 
 HEADER = (f"{'scene':>10s} {'speed':>6s} {'episodes':>8s} {'success':>8s} {'collision':>9s} "

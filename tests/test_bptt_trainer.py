@@ -5,13 +5,15 @@ import os
 import pytest
 import torch
 
-from policies import losses as L
-from policies import train as T
+from policies import checkpoint as C
+from policies.bptt import config as TC
+from policies.bptt import losses as L
+from policies.bptt import trainer as T
 from policies.cli import main as cli_main
 
 
 def tiny(**changes):
-    cfg = T.preset("tiny")
+    cfg = TC.preset("tiny")
     for k, v in changes.items():
         setattr(cfg, k, v)
     cfg.sim = cfg.sim.replace(batch_size=cfg.batch_size)
@@ -34,7 +36,7 @@ def test_tiny_training_run_lowers_the_loss(tmp_path):
     T.train(cfg, str(tmp_path), progress=False)
     rows = read_metrics(tmp_path)
     assert [r["iter"] for r in rows] == list(range(20))
-    policy, _ = T.load_policy(str(tmp_path / "checkpoint.pt"))
+    policy, _ = C.load_policy(str(tmp_path / "checkpoint.pt"))
     with torch.no_grad():
         after = T.episode_losses(cfg, policy, held_out)[0]["loss"].item()
     assert after < 0.92 * before, (before, after)  # measured: 1.63 -> 1.42
@@ -42,18 +44,18 @@ def test_tiny_training_run_lowers_the_loss(tmp_path):
                 "success", "avg_speed", "max_speed", "grad_norm", "wall_s"):
         assert key in rows[0]
     assert os.listdir(tmp_path / "tb")
-    assert T.load_checkpoint(str(tmp_path / "checkpoint.pt"))["iteration"] == 20
+    assert C.load_checkpoint(str(tmp_path / "checkpoint.pt"))["iteration"] == 20
 
 
 def test_resume_continues_bit_for_bit(tmp_path):
     cfg = tiny(iters=4)
     T.train(cfg, str(tmp_path / "full"), progress=False)
     T.train(cfg, str(tmp_path / "half"), progress=False, stop_at=2)
-    assert T.load_checkpoint(str(tmp_path / "half" / "checkpoint.pt"))["iteration"] == 2
+    assert C.load_checkpoint(str(tmp_path / "half" / "checkpoint.pt"))["iteration"] == 2
     T.train(cfg, str(tmp_path / "half"), progress=False,
             resume=str(tmp_path / "half" / "checkpoint.pt"))
-    full = T.load_checkpoint(str(tmp_path / "full" / "checkpoint.pt"))
-    half = T.load_checkpoint(str(tmp_path / "half" / "checkpoint.pt"))
+    full = C.load_checkpoint(str(tmp_path / "full" / "checkpoint.pt"))
+    half = C.load_checkpoint(str(tmp_path / "half" / "checkpoint.pt"))
     assert half["iteration"] == full["iteration"] == 4
     for name, value in full["model"].items():
         assert torch.equal(value, half["model"][name]), name
@@ -76,7 +78,7 @@ def test_nan_loss_stops_with_message_and_keeps_last_good_checkpoint(tmp_path, mo
     assert code != 0
     err = capsys.readouterr().err
     assert "iteration 2" in err and "loss_velocity" in err
-    ckpt = T.load_checkpoint(str(out / "checkpoint.pt"))
+    ckpt = C.load_checkpoint(str(out / "checkpoint.pt"))
     assert ckpt["iteration"] == 2
     assert all(torch.isfinite(v).all() for v in ckpt["model"].values())
 
@@ -85,28 +87,31 @@ def test_corrupt_and_foreign_checkpoints_get_clear_errors(tmp_path):
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a checkpoint at all")
     with pytest.raises(ValueError, match="corrupt"):
-        T.load_checkpoint(str(bad))
+        C.load_checkpoint(str(bad))
     foreign = tmp_path / "foreign.pt"
     torch.save({"weights": torch.zeros(3)}, foreign)
     with pytest.raises(ValueError, match="not a taichi-quad"):
-        T.load_checkpoint(str(foreign))
+        C.load_checkpoint(str(foreign))
     with pytest.raises(ValueError, match="does not exist"):
-        T.load_checkpoint(str(tmp_path / "missing.pt"))
+        C.load_checkpoint(str(tmp_path / "missing.pt"))
 
 
 def test_unknown_preset_is_rejected(capsys, tmp_path):
-    assert cli_main(["train", "--preset", "bogus", "--out", str(tmp_path)]) == 2
-    assert "unknown preset" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:
+        cli_main(["train", "--preset", "bogus", "--out", str(tmp_path)])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "--preset" in err and "bogus" in err
 
 
 def test_config_fields_are_options(tmp_path):
     import argparse
 
-    from policies.config_cli import add_config_options, apply_config_options
+    from policies.cli.options import add_config_options, apply_config_options
     parser = argparse.ArgumentParser()
     add_config_options(parser)
     args = parser.parse_args(["--decay-alpha", "0", "--batch-size", "5", "--use-velocity", "false"])
-    cfg = apply_config_options(T.preset("quick"), args)
+    cfg = apply_config_options(TC.preset("quick"), args)
     assert cfg.sim.decay_alpha == 0 and cfg.batch_size == 5 and cfg.sim.batch_size == 5
     assert cfg.use_velocity is False
 
@@ -120,16 +125,16 @@ def test_gate_probability_adds_gate_walls_to_an_iterations_scenes():
 
 
 def test_variant_presets():
-    assert T.preset("odometry-free").use_velocity is False
-    assert T.preset("odometry-free").loss_velocity_estimate == 2.0
-    assert T.preset("bptt").sim.decay_alpha == 0.0
-    for name in T.PRESETS:
-        T.preset(name).validate()
+    assert TC.preset("odometry-free").use_velocity is False
+    assert TC.preset("odometry-free").loss_velocity_estimate == 2.0
+    assert TC.preset("bptt").sim.decay_alpha == 0.0
+    for name in TC.PRESETS:
+        TC.preset(name).validate()
 
 
 def test_odometry_free_policy_trains_without_velocity_input(tmp_path):
     cfg = tiny(use_velocity=False, loss_velocity_estimate=2.0, iters=2)
     metrics = T.train(cfg, str(tmp_path), progress=False)
     assert metrics["loss_velocity_estimate"] > 0
-    policy, loaded = T.load_policy(str(tmp_path / "checkpoint.pt"))
+    policy, loaded = C.load_policy(str(tmp_path / "checkpoint.pt"))
     assert loaded.use_velocity is False and policy.state_proj.in_features == 7

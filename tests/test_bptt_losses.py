@@ -3,21 +3,15 @@ import math
 
 import torch
 
-from policies import losses as L
+from policies.bptt import losses as L
+from policies.bptt.config import TrainConfig
+from policies.rollout import Trajectory
 
 
 def test_moving_average_over_window_and_warm_up():
     v = torch.arange(1.0, 7.0).view(6, 1, 1)  # 1..6
     avg = L.moving_average(v, 3).view(-1)
     torch.testing.assert_close(avg, torch.tensor([1.0, 1.5, 2.0, 3.0, 4.0, 5.0]))
-
-
-def test_target_velocity_points_to_goal_clipped_to_max_speed():
-    p = torch.tensor([[[0.0, 0.0, 0.0], [9.0, 0.0, 0.0]]])
-    goal = torch.tensor([[10.0, 0.0, 0.0], [10.0, 0.0, 0.0]])
-    v_set = L.target_velocity(p, goal, torch.tensor([3.0, 3.0]))
-    torch.testing.assert_close(v_set[0], torch.tensor([[3.0, 0.0, 0.0], [1.0, 0.0, 0.0]]))
-    assert not v_set.requires_grad
 
 
 def test_velocity_loss_is_smooth_l1_of_average_error():
@@ -72,3 +66,36 @@ def test_velocity_estimate_loss_is_mse_against_detached_truth():
     torch.testing.assert_close(loss, torch.tensor([3.0, 3.0]))
     loss.sum().backward()
     assert v.grad is None
+
+
+def _trajectory(T=20, B=3, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    rn = lambda *shape: torch.randn(*shape, generator=g, dtype=torch.float64)
+    return Trajectory(p=rn(T, B, 3), v=rn(T, B, 3), a=rn(T, B, 3), action=rn(T, B, 3), v_estimate=rn(T, B, 3),
+                      distance=rn(T, B).abs() + 0.2, dt=torch.full((T, B), 1 / 15, dtype=torch.float64),
+                      goal=rn(B, 3) * 10, max_speed=torch.full((B,), 3.0, dtype=torch.float64),
+                      margin=torch.full((B,), 0.2, dtype=torch.float64), start=rn(B, 3))
+
+
+def test_total_loss_is_the_weighted_sum_of_the_terms_with_the_config_weights():
+    traj = _trajectory()
+    cfg = TrainConfig(loss_velocity=1.5, loss_obstacle=0.5, loss_acceleration=0.25, loss_jerk=2.0,
+                      loss_velocity_estimate=3.0)
+    terms = L.loss_terms(cfg, traj)
+    expected = (1.5 * terms["loss_velocity"] + 0.5 * terms["loss_obstacle"] + 0.25 * terms["loss_acceleration"]
+                + 2.0 * terms["loss_jerk"] + 3.0 * terms["loss_velocity_estimate"])
+    torch.testing.assert_close(terms["loss"], expected, rtol=1e-12, atol=0)
+    assert all(terms[name] > 0 for name in cfg.loss_weights())
+    # A weight of zero drops exactly its term.
+    without_jerk = L.loss_terms(cfg.replace(loss_jerk=0.0), traj)
+    torch.testing.assert_close(without_jerk["loss"], expected - 2.0 * terms["loss_jerk"], rtol=1e-12, atol=0)
+
+
+def test_approach_speed_is_positive_towards_an_obstacle_and_negative_away():
+    traj = _trajectory(T=4, B=2)
+    # env 0 closes in at 1.5 m per step, env 1 recedes at 0.75 m per step.
+    traj.distance = torch.tensor([[6.0, 1.0], [4.5, 1.75], [3.0, 2.5], [1.5, 3.25]], dtype=torch.float64)
+    v_c = traj.approach_speed
+    torch.testing.assert_close(v_c[1:, 0], torch.full((3,), 1.5 * 15, dtype=torch.float64))
+    torch.testing.assert_close(v_c[1:, 1], torch.full((3,), -0.75 * 15, dtype=torch.float64))
+    assert (v_c[0] == 0).all()

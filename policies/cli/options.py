@@ -6,7 +6,7 @@ import dataclasses
 
 from taichi_quad import SimConfig
 
-from .train import TrainConfig
+from ..bptt.config import TrainConfig
 
 
 def _parse_bool(text: str) -> bool:
@@ -63,9 +63,8 @@ def apply_config_options(cfg: TrainConfig, args: argparse.Namespace) -> TrainCon
             train_changes[name] = value
         if name in sim_names:
             sim_changes[name] = value
+    sim_changes.pop("batch_size", None)  # TrainConfig.batch_size is the one home; sim follows it
     sim = dataclasses.replace(cfg.sim, **sim_changes)
     cfg = dataclasses.replace(cfg, **train_changes, sim=sim)
-    if cfg.sim.batch_size != cfg.batch_size:
-        cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, batch_size=cfg.batch_size))
     cfg.validate()
     return cfg

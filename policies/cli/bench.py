@@ -81,9 +81,10 @@ def _rendering_of_one_iteration(cfg, policy, iteration: int) -> float:
     """Seconds spent rendering depth and making the policy input (`QuadEnv.depth_input`)
     inside one iteration's rollout: the part of `train_iter_s` no network organisation
     can remove."""
-    from policies.rollout import rollout
-    from policies.train import episode_env
     from taichi_quad import QuadEnv
+
+    from ..bptt.trainer import episode_env
+    from ..rollout import rollout
 
     class TimedEnv(QuadEnv):
         seconds = 0.0
@@ -105,11 +106,13 @@ def bench_train() -> dict:
     AdamW step), with the stem replayed in batches and with per-step autograd; the
     rendering inside one such rollout; and the bare network over the same rollout
     written the naive way (one forward call per step, one backward), for comparison."""
-    from policies.network import CRNNPolicy, state_dim
-    from policies.train import make_optimizer, preset, train_iteration
+    from ..bptt.config import preset
+    from ..bptt.trainer import make_optimizer, train_iteration
+    from ..network import CRNNPolicy, policy_for
+    from ..observation import depth_input_hw, state_dim
 
     cfg = preset("paper")
-    policy = CRNNPolicy()
+    policy = policy_for(cfg)
     optimizer, _ = make_optimizer(cfg, policy)
     iteration = iter(range(10**6))
     train_s = _timeit(lambda: train_iteration(cfg, policy, optimizer, next(iteration)), 3, warmup=1)
@@ -119,7 +122,7 @@ def bench_train() -> dict:
     render_s = _timeit(lambda: _rendering_of_one_iteration(cfg, policy, next(iteration)), 3, warmup=0)
 
     B, T = cfg.batch_size, cfg.horizon
-    depth = torch.randn(T, B, 12, 16)
+    depth = torch.randn(T, B, *depth_input_hw(cfg.sim))
     state = torch.randn(T, B, state_dim(True))
 
     def network_naive():
@@ -135,7 +138,7 @@ def bench_train() -> dict:
             "train_iter_render_s": render_s,
             "network_naive_s": _timeit(network_naive, 3, warmup=1)}
     # The paper's stride-1 stem (8x the multiply-adds of stride 2): the same naive loop.
-    policy = CRNNPolicy(first_stride=1)
+    policy = CRNNPolicy(first_stride=1, input_hw=depth_input_hw(cfg.sim))
     rows["network_naive_stride1_s"] = _timeit(network_naive, 2, warmup=1)
     return rows
 
@@ -171,6 +174,18 @@ BENCHMARKS = {
     "train": bench_train,
     "render": bench_render,
 }
+
+
+def add_parser(sub) -> None:
+    bench = sub.add_parser("bench", help="run the project's benchmarks and print one row each")
+    bench.add_argument("--json", metavar="OUT", help="write all rows as one flat JSON object")
+    bench.add_argument("--only", metavar="NAMES", help=f"comma-separated subset of: {', '.join(BENCHMARKS)}")
+    bench.set_defaults(func=run)
+
+
+def run(args) -> int:
+    run_bench(json_out=args.json, only=args.only)
+    return 0
 
 
 def run_bench(json_out: str | None = None, only: str | None = None) -> dict:

@@ -1,27 +1,18 @@
 """The paper's physics-driven objective (Method, "Training environment and
-physics-driven objective function"): one function per term.
+physics-driven objective function"): one function per term, and `loss_terms`, their
+weighted sum over a rollout (the weights are TrainConfig fields).
 
-All trajectories are time-major: `[T, B, ...]`. Each function returns `[B]` (the
+All trajectories are time-major: `[T, B, ...]`. Each term returns `[B]` (the
 per-environment mean over time) so the trainer can report per-environment numbers.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 import torch.nn.functional as F
 
-
-@dataclass
-class LossWeights:
-    """lambda_v, lambda_c, lambda_a, lambda_j (paper: 1, 2, 0.01, 0.001); lambda_vest
-    weighs the velocity-estimate MSE of the odometry-free variant (code: 2)."""
-    velocity: float = 1.0
-    obstacle: float = 2.0
-    acceleration: float = 0.01
-    jerk: float = 0.001
-    velocity_estimate: float = 0.0
-
+from ..observation import target_velocity
+from ..rollout import Trajectory
+from .config import TrainConfig
 
 BARRIER_BETA1 = 2.5
 """beta_1, scale of the softplus barrier."""
@@ -37,15 +28,6 @@ def moving_average(v: torch.Tensor, window: int) -> torch.Tensor:
     shifted = torch.cat([torch.zeros_like(csum[:window]), csum[:-window]], dim=0)[: v.shape[0]]
     count = torch.arange(1, v.shape[0] + 1, dtype=v.dtype).clamp(max=window)
     return (csum - shifted) / count.view(-1, *([1] * (v.dim() - 1)))
-
-
-def target_velocity(p: torch.Tensor, goal: torch.Tensor, max_speed: torch.Tensor) -> torch.Tensor:
-    """v_set: towards the goal, magnitude min(|goal - p|, max_speed); no gradient.
-    p [..., B, 3], goal [B, 3], max_speed [B]."""
-    with torch.no_grad():
-        to_goal = goal - p
-        dist = to_goal.norm(dim=-1, keepdim=True)
-        return to_goal / dist.clamp(min=1e-6) * torch.minimum(dist, max_speed[..., None])
 
 
 # L_v = 1/T sum_k SmoothL1(|v_set_k - v_bar_k|, 0)
@@ -83,3 +65,22 @@ def jerk_loss(a: torch.Tensor, dt: float) -> torch.Tensor:
 # Odometry-free variant: MSE of the velocity estimate against the true velocity.
 def velocity_estimate_loss(v_estimate: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     return ((v_estimate - v.detach()) ** 2).sum(-1).mean(0)
+
+
+def loss_terms(cfg: TrainConfig, traj: Trajectory) -> dict[str, torch.Tensor]:
+    """Every term of the objective (mean over environments) and under "loss" their sum
+    weighted by `cfg.loss_weights()`:
+    L = lambda_v L_v + lambda_c L_c + lambda_a L_a + lambda_j L_j (+ lambda_vest L_vest)."""
+    dt = cfg.sim.dt
+    v_set = target_velocity(traj.p, traj.goal, traj.max_speed)
+    clearance = traj.distance - traj.margin[None, :]
+    split = cfg.obstacle_split_weights if cfg.split_obstacle_loss else None
+    terms = {
+        "loss_velocity": velocity_loss(traj.v, v_set, dt).mean(),
+        "loss_obstacle": obstacle_loss(clearance, traj.approach_speed, cfg.approach_speed_min, split).mean(),
+        "loss_acceleration": acceleration_loss(traj.a).mean(),
+        "loss_jerk": jerk_loss(traj.a, dt).mean(),
+        "loss_velocity_estimate": velocity_estimate_loss(traj.v_estimate, traj.v).mean(),
+    }
+    terms["loss"] = sum(weight * terms[name] for name, weight in cfg.loss_weights().items())
+    return terms

@@ -5,10 +5,10 @@ import os
 import pytest
 import torch
 
-from policies import evaluate as E
-from policies import train as T
-from policies.eval_plots import first_person_gif, success_speed_figure
-from policies.plots import time_series_figure, trajectories_figure
+from policies.bptt import config as TC
+from policies.bptt import trainer as T
+from policies.evaluation import evaluate as E
+from policies.evaluation.figures import first_person_gif, success_speed_figure, time_series_figure, trajectories_figure
 from taichi_quad import Scene
 
 
@@ -28,7 +28,7 @@ class ScriptedPolicy(torch.nn.Module):
 
 
 def fly(scene, goal_x=20.0, speed=4.0, time_limit=None, episodes=3):
-    cfg = T.preset("tiny")
+    cfg = TC.preset("tiny")
     start = torch.zeros(episodes, 3)
     goal = torch.tensor([[goal_x, 0.0, 0.0]]).expand(episodes, 3).contiguous()
     traj, outcome, _ = E.evaluate_batch(ScriptedPolicy(), cfg, scene, start, goal, speed, seed=0,
@@ -63,7 +63,7 @@ def test_unreachable_time_limit_is_a_timeout():
 @pytest.fixture(scope="module")
 def tiny_checkpoint(tmp_path_factory):
     out = tmp_path_factory.mktemp("tiny_run")
-    T.train(T.preset("tiny"), str(out), progress=False)
+    T.train(TC.preset("tiny"), str(out), progress=False)
     return str(out / "checkpoint.pt")
 
 
@@ -107,7 +107,7 @@ def _png_ok(fig, path):
 
 def test_each_plot_writes_a_non_empty_image(tmp_path, tiny_checkpoint):
     wall = Scene.create(spheres=[[8.0, 0.5, 0.0, 1.0]], ground_z=-1.0)
-    cfg = T.preset("tiny")
+    cfg = TC.preset("tiny")
     start, goal = torch.zeros(2, 3), torch.tensor([[20.0, 0, 0]] * 2)
     traj, _, _ = E.evaluate_batch(ScriptedPolicy(), cfg, wall, start, goal, 4.0, 0, 0.15, 5.0,
                                   time_limit=2.0, record_depth=True)

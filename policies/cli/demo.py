@@ -7,9 +7,20 @@ import os
 import time
 
 
-def run_demo(args) -> int:
-    from .evaluate import evaluate, format_table, write_json
-    from .train import preset, train
+def add_parser(sub) -> None:
+    p = sub.add_parser("demo", help="the main job: train the quick preset, evaluate, plot")
+    p.add_argument("--out", default="runs/demo", help="output directory")
+    p.add_argument("--iters", type=int, help="override the quick preset's iterations")
+    p.add_argument("--episodes", type=int, default=32, help="evaluation episodes per scene and speed")
+    p.add_argument("--eval-scenes", default="random,forest,urban", help="scene families to evaluate")
+    p.add_argument("--eval-speeds", default="2,4", help="target speeds to evaluate (m/s)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..bptt.config import preset
+    from ..bptt.trainer import train
+    from ..evaluation.evaluate import evaluate, format_table, write_json
 
     out = args.out
     cfg = preset("quick")

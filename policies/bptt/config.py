@@ -1,0 +1,138 @@
+"""The BPTT trainer's hyperparameters (`TrainConfig`) and its presets.
+
+One home per number: every default lives in one field here or in `SimConfig`; the
+trainer, the CLI and the checkpoints read it from there. The batch size is
+`TrainConfig.batch_size`; the simulator's `sim.batch_size` always equals it.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from taichi_quad import SimConfig
+
+LOSS_TERMS = ("loss_velocity", "loss_obstacle", "loss_acceleration", "loss_jerk", "loss_velocity_estimate")
+"""The weighted terms of the objective: each is also the TrainConfig field of its weight."""
+
+
+@dataclass
+class TrainConfig:
+    """Training hyperparameters (paper Table S1 for the `paper` preset)."""
+    iters: int = 50_000
+    batch_size: int = 64
+    """B, environments per iteration (the simulator's batch size follows it)."""
+    horizon: int = 150
+    """N, time steps per rollout."""
+    lr: float = 1e-3
+    lr_final_fraction: float = 0.01
+    """Cosine decay of the learning rate to this fraction of `lr` (published code: 1%)."""
+    weight_decay: float = 0.01
+    grad_clip: float = 0.0
+    """Clip the gradient norm to this value; 0 = off (paper)."""
+    seed: int = 0
+    speed_multiplier: float = 1.0
+    """The episode's maximum speed is drawn in [0.75, 3.25] x this (m/s)."""
+    gate_probability: float = 0.0
+    """Probability that an iteration's scenes each get a gate wall (`random_scenes(gates=True)`:
+    a wall across the corridor with a square opening); 0 = the published default."""
+    margin_min: float = 0.1
+    margin_max: float = 0.3
+    """r_q, the drone's radius/margin in the avoidance loss, drawn from U(min, max)."""
+    collision_radius: float = 0.15
+    """An environment counts as collided when its centre comes closer than this."""
+    substeps: int = 10
+    """Distance samples per step along the flown segment."""
+    use_velocity: bool = True
+    """False: the odometry-free variant (no velocity input; velocity-estimate loss)."""
+    first_stride: int = 2
+    """Stride of the first convolution (published code 2; the paper states 1)."""
+    approach_speed_min: float = 0.0
+    """Lower clamp of v_c (paper 0; published code 1)."""
+    split_obstacle_loss: bool = False
+    """Use the published code's split avoidance term (weights obstacle_split_weights)."""
+    obstacle_split_weights: tuple = (1.0, 1.0)
+    loss_velocity: float = 1.0
+    """lambda_v, weight of the velocity-tracking term."""
+    loss_obstacle: float = 2.0
+    """lambda_c, weight of the obstacle-avoidance term."""
+    loss_acceleration: float = 0.01
+    """lambda_a, weight of the acceleration penalty."""
+    loss_jerk: float = 0.001
+    """lambda_j, weight of the jerk penalty."""
+    loss_velocity_estimate: float = 0.0
+    """Weight of the velocity-estimate MSE; the odometry-free variant uses 2."""
+    batched_stem: bool = True
+    """Replay the CNN stem on the T*B stored inputs, in chunks, in the backward pass
+    (same gradients as per-step autograd, less memory)."""
+    checkpoint_every_s: float = 120.0
+    figure_every: int = 0
+    """Write TensorBoard figures every this many iterations (0 = only at the end)."""
+    sim: SimConfig = field(default_factory=SimConfig)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.batch_size, int) and self.batch_size >= 1 and self.sim.batch_size != self.batch_size:
+            self.sim = self.sim.replace(batch_size=self.batch_size)
+
+    def loss_weights(self) -> dict[str, float]:
+        """{term name: weight} for every term of the objective."""
+        return {name: getattr(self, name) for name in LOSS_TERMS}
+
+    def replace(self, **changes) -> TrainConfig:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["sim"] = self.sim.to_dict()
+        d["obstacle_split_weights"] = list(self.obstacle_split_weights)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TrainConfig:
+        d = dict(d)
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown TrainConfig fields: {sorted(unknown)}")
+        d["sim"] = SimConfig.from_dict(d.get("sim", {}))
+        if "obstacle_split_weights" in d:
+            d["obstacle_split_weights"] = tuple(d["obstacle_split_weights"])
+        return cls(**d)
+
+    def validate(self) -> None:
+        def bad(name, why):
+            return ValueError(f"TrainConfig.{name} = {getattr(self, name)!r}: {why}")
+        for name in ("iters", "batch_size", "horizon", "substeps"):
+            if getattr(self, name) < 1:
+                raise bad(name, "must be >= 1")
+        if self.horizon < 2:
+            raise bad("horizon", "must be >= 2 (the jerk term needs two steps)")
+        if self.lr <= 0:
+            raise bad("lr", "must be > 0")
+        if not 0 < self.margin_min <= self.margin_max:
+            raise bad("margin_min", "need 0 < margin_min <= margin_max")
+        self.sim.validate()
+
+
+PRESETS = {
+    "paper": "Table S1: B 64, 150 steps, 50 000 iterations, AdamW lr 1e-3, alpha 0.92",
+    "quick": "a CPU-sized run that learns visibly in minutes: B 32, 90 steps, 300 iterations, lr 2e-3",
+    "odometry-free": "paper, without the velocity input; velocity-estimate MSE at weight 2",
+    "bptt": "paper without gradient decay (alpha = 0): the paper's ablation",
+    "tiny": "seconds, for tests: B 4, 12 steps, 4 iterations",
+}
+"""Preset name -> what it sets (shown by `taichi-quad train --help`)."""
+
+
+def preset(name: str) -> TrainConfig:
+    """The TrainConfig of a preset in `PRESETS`."""
+    if name == "paper":
+        return TrainConfig()
+    if name == "odometry-free":
+        return TrainConfig(use_velocity=False, loss_velocity_estimate=2.0)
+    if name == "bptt":
+        return TrainConfig(sim=SimConfig(decay_alpha=0.0))
+    if name == "quick":
+        return TrainConfig(iters=300, batch_size=32, horizon=90, lr=2e-3)
+    if name == "tiny":
+        return TrainConfig(iters=4, batch_size=4, horizon=12, substeps=2)
+    raise ValueError(f"unknown preset {name!r}; known presets: {', '.join(PRESETS)}")
