@@ -102,11 +102,12 @@ def _urban(B, g, v_max, dtype):
 
 
 def _dynamic(B, g, v_max, dtype):
-    """Half the training obstacles, static, plus 10 moving spheres (r 0.3-0.6) that
+    """Half the legacy training obstacles, static, plus 10 moving spheres (r 0.3-0.6) that
     cross the start-goal line sideways (along +-y at 0.5-1.5 m/s) at 30-100 % of the
     nominal flight time: the path is blocked at times, not places. Needs
     `Scene.advance(dt)` every step."""
-    static, start, goal, _ = random_scenes(B, g, max_speed=v_max, num_spheres=NUM_SPHERES // 2,
+    static, start, goal, _ = random_scenes(B, g, max_speed=v_max, distribution="legacy",
+                                           num_spheres=NUM_SPHERES // 2,
                                            num_boxes=NUM_BOXES // 2, num_cylinders=NUM_CYLINDERS // 2,
                                            dtype=torch.float64)
     start, goal = start.double(), goal.double()
@@ -146,6 +147,7 @@ def _gate(B, g, v_max, dtype):
 
 
 def _random_family(B, g, v_max, dtype):
+    """The training distribution (`random_scenes`' defaults)."""
     scene, start, goal, _ = random_scenes(B, g, max_speed=v_max, dtype=dtype)
     return scene, start, goal
 

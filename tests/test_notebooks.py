@@ -12,7 +12,7 @@ from taichi_quad import QuadEnv, Scene, SimConfig
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 NOTEBOOK_DIR = os.path.join(REPO, "notebooks")
 NOTEBOOKS = sorted(glob.glob(os.path.join(NOTEBOOK_DIR, "*.ipynb")))
-EXPECTED_FIGURES = {"gradient_decay.ipynb": 4, "training.ipynb": 4, "scenes_and_depth.ipynb": 6}
+EXPECTED_FIGURES = {"gradient_decay.ipynb": 4, "training.ipynb": 4, "scenes_and_depth.ipynb": 8}
 """Least number of image/png outputs per notebook (any other notebook: 1)."""
 CELL_TIMEOUT_S = 300
 MAX_COMMITTED_BYTES = 500_000

@@ -11,6 +11,7 @@ import torch
 import taichi_quad
 from taichi_quad import Scene, load_scene, obstacle_distance, random_scenes, scene_family
 from taichi_quad import scene as sc
+from taichi_quad import training_scenes as tsc
 from taichi_quad.eval_scenes import SCENE_FAMILIES, scene_family_names
 
 SCENE_DIR = os.path.join(os.path.dirname(taichi_quad.__file__), "scenes")
@@ -95,8 +96,8 @@ def test_advance_moves_spheres_and_cylinders_by_velocity_times_dt():
         scene.advance(torch.ones(3))
 
 
-def test_random_scenes_have_the_published_counts_and_sizes():
-    scene, start, goal, v_max = random_scenes(300, torch.Generator().manual_seed(1))
+def test_legacy_scenes_have_the_documented_counts_and_sizes():
+    scene, start, goal, v_max = random_scenes(300, torch.Generator().manual_seed(1), distribution="legacy")
     assert scene.spheres.shape == (300, 30, 4) and scene.boxes.shape == (300, 30, 6)
     assert scene.cylinders.shape == (300, 30, 3) and scene.cylinders_h.shape == (300, 2, 3)
     assert start.shape == goal.shape == (300, 3) and v_max.shape == (300,)
@@ -121,15 +122,16 @@ def test_random_scenes_have_the_published_counts_and_sizes():
 def test_speed_multiplier_and_fixed_max_speed():
     _, _, goal, v = random_scenes(50, torch.Generator().manual_seed(2), speed_multiplier=2.0)
     assert v.min() >= 1.5 and v.max() <= 6.5
-    _, _, goal_fixed, v_fixed = random_scenes(4, torch.Generator().manual_seed(2), max_speed=5.0)
+    _, _, goal_fixed, v_fixed = random_scenes(4, torch.Generator().manual_seed(2), max_speed=5.0, distribution="legacy")
     assert (v_fixed == 5.0).all()
     torch.testing.assert_close(goal_fixed[:, 0], torch.full((4,), 2 * 1.6 + 8 * 4.5))
 
 
 @pytest.mark.parametrize("options", [{}, {"gates": True}, {"ground_bumps": 4}, {"yaw_rotation": True},
                                      {"gates": True, "yaw_rotation": True, "ground_bumps": 2}])
-def test_random_scene_start_and_goal_are_clear_of_obstacles(options):
-    scene, start, goal, _ = random_scenes(64, torch.Generator().manual_seed(3), dtype=torch.float64, **options)
+def test_legacy_start_and_goal_are_clear_of_obstacles(options):
+    scene, start, goal, _ = random_scenes(64, torch.Generator().manual_seed(3), dtype=torch.float64,
+                                          distribution="legacy", **options)
     bare = obstacles_only(scene)
     assert obstacle_distance(bare, start).min().item() >= 1.0
     if not options.get("gates"):
@@ -137,8 +139,9 @@ def test_random_scene_start_and_goal_are_clear_of_obstacles(options):
     assert (start[:, 2] - scene.ground_z).min() >= 0.5
 
 
-def test_gates_add_a_wall_with_an_opening_on_the_path():
-    scene, start, goal, _ = random_scenes(16, torch.Generator().manual_seed(4), gates=True, dtype=torch.float64)
+def test_legacy_gates_add_a_wall_with_an_opening_on_the_path():
+    scene, start, goal, _ = random_scenes(16, torch.Generator().manual_seed(4), gates=True, dtype=torch.float64,
+                                          distribution="legacy")
     assert scene.boxes.shape[1] == 34
     wall_x = scene.boxes[:, 30, 0]
     frac = (wall_x - start[:, 0]) / (goal[:, 0] - start[:, 0])
@@ -150,9 +153,10 @@ def test_gates_add_a_wall_with_an_opening_on_the_path():
     assert (obstacle_distance(wall, beside, signed=True) < 0).all()
 
 
-def test_yaw_rotation_preserves_distances_from_the_start():
-    plain = random_scenes(8, torch.Generator().manual_seed(5), dtype=torch.float64)
-    turned = random_scenes(8, torch.Generator().manual_seed(5), yaw_rotation=True, dtype=torch.float64)
+def test_legacy_yaw_rotation_preserves_distances_from_the_start():
+    plain = random_scenes(8, torch.Generator().manual_seed(5), dtype=torch.float64, distribution="legacy")
+    turned = random_scenes(8, torch.Generator().manual_seed(5), yaw_rotation=True, dtype=torch.float64,
+                           distribution="legacy")
     d = lambda s, start: (s.spheres[..., :3] - start[:, None]).norm(dim=-1)
     torch.testing.assert_close(d(plain[0], plain[1]), d(turned[0], turned[1]))
     torch.testing.assert_close((plain[2] - plain[1]).norm(dim=1), (turned[2] - turned[1]).norm(dim=1))
@@ -224,3 +228,176 @@ def test_kernels_import_only_the_scene_batch_not_the_generators(module):
     imported = {node.module for node in ast.walk(tree)
                 if isinstance(node, ast.ImportFrom) and node.module}
     assert not {m for m in imported if m.split(".")[-1] in ("training_scenes", "eval_scenes")}
+
+
+# -- distribution="code" (the default): the published training code's ------------------------
+def code_scenes(B, seed, **options):
+    return random_scenes(B, torch.Generator().manual_seed(seed), dtype=torch.float64, **options)
+
+
+def test_code_scenes_have_the_published_counts_ranges_and_lateral_stretch():
+    scene, start, goal, v_max = code_scenes(400, 11)
+    assert scene.spheres.shape == (400, 30, 4) and scene.boxes.shape == (400, 30, 6)
+    assert scene.cylinders.shape == (400, 30, 3) and scene.cylinders_h.shape == (400, 2, 3)
+    assert v_max.min() >= 0.75 and v_max.max() <= 3.25 and (scene.ground_z == -1.0).all()
+    s, w = tsc.code_x_scale(v_max)[:, None], tsc.code_y_stretch(v_max)[:, None]
+    roof = torch.isfinite(scene.ceiling_z)
+    assert 0.4 < roof.double().mean() < 0.6
+    plain = slice(tsc.CODE_CANOPIES, None)   # spheres and boxes that are never canopies
+    sph, box, cyl, bar = scene.spheres[:, plain], scene.boxes[:, plain], scene.cylinders, scene.cylinders_h
+    kept = lambda r: r > 0   # slots emptied near start and goal are left out
+    for rows, extent, r_lo, r_hi in ((sph, 3, 0.4, 0.6), (box, 3, 0.2, 0.3), (cyl, 2, 0.05, 0.4), (bar, 2, 0.05, 0.15)):
+        k = kept(rows[..., extent])
+        r = rows[..., extent][k]
+        assert r.min() >= r_lo and r.max() <= r_hi
+        # x in [e + 0.3, 8 s - 0.3 - e] (the end margin 0.3 / s, scaled by s)
+        x, e, s_k = rows[..., 0][k], rows[..., extent][k], s.expand_as(rows[..., 0])[k]
+        assert (x >= e * s_k + 0.3 - 1e-9).all() and (x <= 8 * s_k - 0.3 - e * s_k + 1e-9).all()
+    for rows in (sph, box, cyl):
+        y_pre = (rows[..., 1] / w)[kept(rows[..., -1 if rows is not box else 3])]
+        assert y_pre.abs().max() <= 9.0 and y_pre.abs().max() > 8.9
+    z = sph[..., 2][kept(sph[..., 3])]
+    assert z.min() >= -1.0 and z.max() <= 5.0 and z.max() > 4.8
+    assert bar[..., 1].min() >= 0.0 and bar[..., 1].max() <= 6.0
+    # Wide at low speed: the lateral spread is 18 (v + 4) / s.
+    spread = lambda v: code_scenes(64, 12, max_speed=v)[0].cylinders[..., 1].abs().max().item()
+    assert 0.95 < spread(1.0) / (9 * 5.0) <= 1.0 and 0.95 < spread(3.0) / (9 * 7 / 2.5) <= 1.0
+    # Longer at high speed: obstacles in x in [0, 8 s].
+    assert scene.cylinders[..., 0].max() <= 8 * s.max() and scene.cylinders[v_max > 3, :, 0].max() > 8 * 2.3
+
+
+def test_code_roof_underside_and_tree_canopies():
+    scene, _, _, _ = code_scenes(400, 13)
+    roof = torch.isfinite(scene.ceiling_z)
+    under = scene.ceiling_z[roof]
+    assert under.min() >= 0.5 and under.max() <= 3.5 and under.min() < 0.7 and under.max() > 3.3
+    assert (scene.boxes[roof, 0, 3:] == 0).all(), "the code's roof takes box slot 0"
+    k = tsc.CODE_CANOPIES
+    canopy, box = scene.spheres[~roof, :k], scene.boxes[~roof, :k]
+    on = canopy[..., 3] > 0
+    assert canopy[..., 3][on].min() >= 0.4 + 1.5 and canopy[..., 3][on].max() <= 0.6 + 1.5
+    assert canopy[..., 2][on].min() >= -1 + 2.5 and canopy[..., 2][on].max() <= 5 + 2.5
+    on_b = (box[..., 3:] > 0).all(-1)
+    assert box[..., 3:][on_b].min() >= 0.2 + 1.5 and box[..., 3:][on_b].max() <= 0.3 + 1.5
+    # Each canopy sits on a trunk: same y as vertical cylinder i (spheres) or 15 + i (boxes).
+    trunks = scene.cylinders[~roof]
+    torch.testing.assert_close(canopy[..., 1], trunks[:, :k, 1])
+    torch.testing.assert_close(box[..., 1], trunks[:, k:2 * k, 1])
+    assert (scene.spheres[roof, :k, 3].max() <= 0.6)
+
+
+def test_code_start_and_goal_cross_the_corridor_in_both_directions():
+    scene, start, goal, v_max = code_scenes(256, 14)
+    s, w = tsc.code_x_scale(v_max), tsc.code_y_stretch(v_max)
+    forward = goal[:, 0] > start[:, 0]
+    assert forward.double().mean() == 0.5
+    pattern = torch.tensor(tsc.CODE_START_GOAL_PATTERNS, dtype=torch.float64)[torch.arange(256) % 8]
+    jitter_s = start[:, :2] - pattern[:, :2] * torch.stack([s, w], -1)
+    jitter_g = goal[:, :2] - pattern[:, 2:] * torch.stack([s, w], -1)
+    for j in (jitter_s, jitter_g):
+        assert j.abs().max() < 0.5 and 0.08 < j.std() < 0.12
+    # z ~ U(-0.5, 0.5) shared by start and goal, plus the jitter, kept 0.5 m above the ground.
+    torch.testing.assert_close((start[:, 2] - goal[:, 2]).std(), torch.tensor(0.1 * 2 ** 0.5, dtype=torch.float64),
+                               atol=0.03, rtol=0)
+    for z in (start[:, 2], goal[:, 2]):
+        assert z.min() >= -0.5 - 1e-12 and z.max() <= 0.5 + 0.5
+    assert (goal[:, 0] - start[:, 0]).abs().min() > 9 - 1
+    # Start and goal are free of obstacles: every surface (ground and roof too) >= 0.5 m away.
+    assert obstacle_distance(scene, start).min() >= 0.5 - 1e-9 and obstacle_distance(scene, goal).min() >= 0.5 - 1e-9
+
+
+@pytest.mark.parametrize("options", [{"gates": True}, {"ground_voxels": True}, {"yaw_rotation": True},
+                                     {"scaffold": True}, {"ground_bumps": 3},
+                                     {"gates": True, "ground_voxels": True, "yaw_rotation": True, "scaffold": True}])
+def test_code_start_and_goal_stay_clear_with_every_option(options):
+    for seed in (15, 16):   # the scaffold is drawn in half the calls
+        scene, start, goal, _ = code_scenes(64, seed, **options)
+        for point in (start, goal):
+            assert obstacle_distance(scene, point).min().item() >= 0.5 - 1e-9
+
+
+def test_code_yaw_rotation_turns_the_scene_and_preserves_distances():
+    plain = code_scenes(16, 17)
+    turned = code_scenes(16, 17, yaw_rotation=True)
+    for rows in ("spheres", "cylinders"):
+        a, b = getattr(plain[0], rows), getattr(turned[0], rows)
+        both = (a[..., -1] > 0) & (b[..., -1] > 0)
+        assert both.double().mean() > 0.9
+        n = 3 if rows == "spheres" else 2
+        d = lambda r, p, n=n: (r[..., :n] - p[:, None, :n]).norm(dim=-1)
+        torch.testing.assert_close(d(a, plain[1])[both], d(b, turned[1])[both])
+    torch.testing.assert_close((plain[2] - plain[1]).norm(dim=1), (turned[2] - turned[1]).norm(dim=1))
+    angle = lambda s, g: torch.atan2(g[:, 1] - s[:, 1], g[:, 0] - s[:, 0])
+    turn = torch.remainder(angle(turned[1], turned[2]) - angle(plain[1], plain[2]) + math.pi, 2 * math.pi) - math.pi
+    assert turn.abs().max() <= 0.75 + 1e-9 and turn.abs().max() > 0.3
+    torch.testing.assert_close(plain[0].cylinders_h, turned[0].cylinders_h)
+
+
+def test_code_ground_voxels_add_half_buried_spheres_and_flat_ground_boxes():
+    scene, _, _, v_max = code_scenes(64, 18, ground_voxels=True)
+    assert scene.boxes.shape[1] == 30 + 10 and scene.spheres.shape[1] == 30
+    ground_spheres = scene.spheres[:, :2]
+    r, cz = ground_spheres[..., 3], ground_spheres[..., 2]
+    assert r.min() >= 8 and r.max() <= 14
+    footprint = (r.square() - (cz + 1).square()).sqrt()
+    assert (cz < -1).all() and footprint.min() >= 2 - 1e-9 and footprint.max() <= 6 + 1e-9
+    s = tsc.code_x_scale(v_max)[:, None]
+    x = ground_spheres[..., 0]
+    # Footprint kept 0.3 m inside [0, 8 s] where it fits (else at the upper bound, as in the code).
+    lo, hi = footprint + 0.3, 8 * s - 0.3 - footprint
+    assert (x <= hi + 1e-9).all() and ((x >= lo - 1e-9) | (lo > hi)).all()
+    flat = scene.boxes[:, 30:]
+    flat = flat[(flat[..., 3:] > 0).all(-1)]   # boxes emptied near a start or goal left out
+    assert len(flat) > 0.9 * 64 * 10
+    torch.testing.assert_close(flat[:, 2] - flat[:, 5], torch.full_like(flat[:, 2], -1.0))
+    assert flat[:, 3:5].max() <= 3.0 and flat[:, 5].max() <= 2.0 and flat[:, 3:].min() >= 0.1
+
+
+def test_code_gate_is_a_square_opening_dropped_near_obstacles():
+    scene, _, _, v_max = code_scenes(128, 19, gates=True)
+    assert scene.boxes.shape[1] == 34
+    wall = scene.boxes[:, 30:]
+    s = tsc.code_x_scale(v_max)
+    kept = (wall[..., 3:] > 0).all(-1).all(-1)
+    assert 0 < kept.double().mean() < 1, "some gates are dropped, most not"
+    left, right, top, bottom = wall.unbind(1)
+    centre = torch.stack([left[:, 0], 0.5 * (left[:, 1] + right[:, 1]), 0.5 * (top[:, 2] + bottom[:, 2])], -1)
+    half = 0.5 * (left[:, 1] - right[:, 1]) - 5.0
+    assert (half[kept] >= 0.5 - 1e-9).all() and (half[kept] <= 1.0 + 1e-9).all()
+    x_pre = centre[kept, 0] / s[kept]
+    assert x_pre.min() >= 3 and x_pre.max() <= 5 and centre[kept, 1].abs().max() <= 1
+    assert centre[kept, 2].min() >= 0 and centre[kept, 2].max() <= 1
+    # The opening's centre is free; kept gates had no obstacle within 0.5 m of it.
+    others = dataclasses.replace(scene, boxes=scene.boxes[:, :30])
+    assert obstacle_distance(others, centre)[kept].min() >= 0.5 - 1e-9
+    assert obstacle_distance(scene, centre)[kept].min() >= 0.5 - 1e-9
+    dropped = wall[~kept, 0, :3]   # a dropped gate keeps its centre row, with empty extents
+    assert (wall[~kept, :, 3:] == 0).all() and len(dropped) > 0
+
+
+def test_code_scaffold_in_half_the_calls_is_a_grid_of_thin_bars():
+    with_scaffold = 0
+    for seed in range(20, 40):
+        scene, _, _, v_max = code_scenes(8, seed, scaffold=True)
+        n = scene.cylinders.shape[1] - 30
+        assert n in (0, 35) and scene.cylinders_h.shape[1] - 2 == (15 if n else 0)
+        if n:
+            with_scaffold += 1
+            bars = torch.cat([scene.cylinders[:, 30:, 2], scene.cylinders_h[:, 2:, 2]], 1)
+            on = bars > 0
+            assert bars[on].min() >= 0.02 and bars[on].max() <= 0.03
+            x = scene.cylinders[:, 30:, 0].reshape(8, 5, 7)
+            spacing = x[:, 1:, 0] - x[:, :-1, 0]
+            assert spacing.min() >= 1 - 1e-9 and spacing.max() <= 2 + 1e-9
+    assert 5 <= with_scaffold <= 15
+    with pytest.raises(ValueError, match="distribution='code'"):
+        random_scenes(2, distribution="legacy", scaffold=True)
+
+
+def test_code_scenes_are_deterministic_and_legacy_differs():
+    opts = dict(gates=True, ground_voxels=True, yaw_rotation=True, scaffold=True, ground_bumps=2)
+    a, b, c = code_scenes(8, 41, **opts), code_scenes(8, 41, **opts), code_scenes(8, 42, **opts)
+    assert torch.equal(a[0].packed(), b[0].packed()) and torch.equal(a[1], b[1]) and torch.equal(a[2], b[2])
+    assert not torch.equal(a[0].packed(), c[0].packed())
+    with pytest.raises(ValueError, match="unknown scene distribution"):
+        random_scenes(2, distribution="paper")
