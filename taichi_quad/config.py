@@ -7,6 +7,36 @@ from dataclasses import dataclass
 
 DECAY_MODES = ("state", "position_velocity")
 GRAVITY = 9.80665
+MAX_BATCH_SIZE = 1 << 20
+MAX_DEPTH_SIZE = 4096
+
+
+def _type_error(value, default) -> str | None:
+    """Why `value` cannot stand in a config field whose default is `default` (None if it
+    can): bools only for bool fields, ints (not floats, not bools) for int fields, finite
+    real numbers for float fields, tuples of finite numbers of the default's length."""
+    if isinstance(default, bool):
+        return None if isinstance(value, bool) else "must be a bool (true or false)"
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            return "must be an integer"
+        return None
+    if isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            return "must be a number"
+        return None if math.isfinite(value) else "must be finite"
+    if isinstance(default, tuple):
+        if not isinstance(value, tuple) or len(value) != len(default):
+            return f"must be a tuple of {len(default)} numbers"
+        for x in value:
+            if isinstance(x, bool) or not isinstance(x, (int, float)):
+                return f"must be a tuple of {len(default)} numbers"
+            if not math.isfinite(x):
+                return "must hold finite numbers (no NaN or inf)"
+        return None
+    if isinstance(default, str):
+        return None if isinstance(value, str) else "must be a string"
+    return None
 
 
 @dataclass
@@ -76,45 +106,58 @@ class SimConfig:
         self.validate()
 
     def validate(self) -> None:
-        """Raise ValueError naming the first invalid field."""
+        """Raise ValueError naming the first invalid field: every field's type (an int
+        field takes no float or bool, a bool field only a bool, a float field any finite
+        real number, a tuple field finite numbers) and its range."""
         def bad(name: str, why: str) -> ValueError:
             return ValueError(f"SimConfig.{name} = {getattr(self, name)!r}: {why}")
 
-        if not isinstance(self.batch_size, int) or self.batch_size < 1:
+        defaults = SimConfig.__dataclass_fields__
+        for f in dataclasses.fields(self):
+            value, default = getattr(self, f.name), defaults[f.name].default
+            why = _type_error(value, default)
+            if why:
+                raise bad(f.name, why)
+        if self.batch_size < 1:
             raise bad("batch_size", "must be a positive integer")
-        for name in dataclasses.fields(self):
-            value = getattr(self, name.name)
-            if isinstance(value, float) and not math.isfinite(value):
-                raise bad(name.name, "must be finite")
-        if self.dt <= 0:
-            raise bad("dt", "must be > 0")
+        if self.batch_size > MAX_BATCH_SIZE:
+            raise bad("batch_size", f"must be <= {MAX_BATCH_SIZE}")
+        if not 0 < self.dt <= 1.0:
+            raise bad("dt", "must be > 0 and <= 1 s")
         if self.dt_jitter < 0 or self.dt_jitter > 0.3 * self.dt:
             raise bad("dt_jitter", "must be in [0, 0.3 dt] so every step keeps dt > 0")
-        if self.decay_alpha < 0:
-            raise bad("decay_alpha", "must be >= 0 (0 = plain BPTT)")
+        if not 0 <= self.decay_alpha <= 1e3:
+            raise bad("decay_alpha", "must be >= 0 (0 = plain BPTT) and <= 1000")
         if self.decay_mode not in DECAY_MODES:
             raise bad("decay_mode", f"must be one of {DECAY_MODES}")
-        if self.latency_lambda <= 0:
-            raise bad("latency_lambda", "must be > 0 (it is a rate, 1/s)")
+        if not 0 < self.latency_lambda <= 1e4:
+            raise bad("latency_lambda", "must be > 0 (it is a rate, 1/s) and <= 10000")
         for name in ("latency_lambda_std", "drag_quadratic", "drag_quadratic_spread",
                      "drag_linear", "drag_linear_spread", "drag_linear_up_scale",
                      "disturbance_std", "thrust_error_std", "yaw_rate"):
             if getattr(self, name) < 0:
                 raise bad(name, "must be >= 0")
+            if getattr(self, name) > 1e4:
+                raise bad(name, "must be <= 10000")
+        if self.thrust_error_std > 1:
+            raise bad("thrust_error_std", "must be in [0, 1] (a relative error)")
         if self.drag_linear_spread > self.drag_linear:
             raise bad("drag_linear_spread", "must not exceed drag_linear (negative drag)")
-        if self.disturbance_tau <= 0:
-            raise bad("disturbance_tau", "must be > 0")
-        if len(self.wind_std) != 3 or any(w < 0 for w in self.wind_std):
-            raise bad("wind_std", "must be three non-negative numbers")
-        if self.depth_width < 1 or self.depth_height < 1:
-            raise bad("depth_width", "depth image size must be positive")
-        if self.camera_fov_x_half_tan <= 0:
-            raise bad("camera_fov_x_half_tan", "must be > 0")
-        if self.depth_noise_std < 0:
-            raise bad("depth_noise_std", "must be >= 0")
-        if self.gravity < 0:
-            raise bad("gravity", "must be >= 0")
+        if not 0 < self.disturbance_tau <= 1e6:
+            raise bad("disturbance_tau", "must be > 0 (s) and <= 1e6")
+        if len(self.wind_std) != 3 or any(w < 0 or w > 1e3 for w in self.wind_std):
+            raise bad("wind_std", "must be three numbers in [0, 1000] (m/s)")
+        for name in ("depth_width", "depth_height"):
+            if not 1 <= getattr(self, name) <= MAX_DEPTH_SIZE:
+                raise bad(name, f"depth image size must be in [1, {MAX_DEPTH_SIZE}] pixels")
+        if not -90 <= self.camera_pitch_deg <= 90:
+            raise bad("camera_pitch_deg", "must be in [-90, 90] degrees")
+        if not 0 < self.camera_fov_x_half_tan <= 100:
+            raise bad("camera_fov_x_half_tan", "must be > 0 and <= 100")
+        if not 0 <= self.depth_noise_std <= 100:
+            raise bad("depth_noise_std", "must be in [0, 100]")
+        if not 0 <= self.gravity <= 1e3:
+            raise bad("gravity", "must be in [0, 1000] m/s^2")
 
     def replace(self, **changes) -> SimConfig:
         return dataclasses.replace(self, **changes)

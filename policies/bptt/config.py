@@ -11,6 +11,9 @@ from dataclasses import dataclass, field
 
 from taichi_quad import SimConfig
 
+MAX_SEED = 2**40
+"""Largest training seed: iteration seeds are seed * 1 000 003 + iteration."""
+
 LOSS_TERMS = ("loss_velocity", "loss_obstacle", "loss_acceleration", "loss_jerk", "loss_velocity_estimate")
 """The weighted terms of the objective: each is also the TrainConfig field of its weight."""
 
@@ -70,8 +73,7 @@ class TrainConfig:
     sim: SimConfig = field(default_factory=SimConfig)
 
     def __post_init__(self) -> None:
-        if isinstance(self.batch_size, int) and self.batch_size >= 1 and self.sim.batch_size != self.batch_size:
-            self.sim = self.sim.replace(batch_size=self.batch_size)
+        self.validate(sync=True)
 
     def loss_weights(self) -> dict[str, float]:
         """{term name: weight} for every term of the objective."""
@@ -98,20 +100,77 @@ class TrainConfig:
             d["obstacle_split_weights"] = tuple(d["obstacle_split_weights"])
         return cls(**d)
 
-    def validate(self) -> None:
+    def validate(self, sync: bool = False) -> None:
+        """Raise ValueError naming the first invalid field (type and range of every
+        field, then the simulator's). `sync` (construction) first makes `sim.batch_size`
+        follow `batch_size`; otherwise they must agree."""
         def bad(name, why):
             return ValueError(f"TrainConfig.{name} = {getattr(self, name)!r}: {why}")
-        for name in ("iters", "batch_size", "horizon", "substeps"):
+        from taichi_quad.config import _type_error
+
+        defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+        for name, default in defaults.items():
+            if name == "sim":
+                if not isinstance(self.sim, SimConfig):
+                    raise bad("sim", "must be a SimConfig")
+                continue
+            why = _type_error(getattr(self, name), default)
+            if why:
+                raise bad(name, why)
+        for name in ("iters", "batch_size", "substeps", "first_stride"):
             if getattr(self, name) < 1:
                 raise bad(name, "must be >= 1")
+        limits = {"iters": 100_000_000, "batch_size": 1 << 20, "horizon": 100_000, "substeps": 1000,
+                  "first_stride": 8}
+        for name, high in limits.items():
+            if getattr(self, name) > high:
+                raise bad(name, f"must be <= {high}")
         if self.horizon < 2:
             raise bad("horizon", "must be >= 2 (the jerk term needs two steps)")
-        if self.lr <= 0:
-            raise bad("lr", "must be > 0")
+        if not 0 < self.lr <= 10:
+            raise bad("lr", "must be > 0 and <= 10")
+        if not 0 <= self.lr_final_fraction <= 1:
+            raise bad("lr_final_fraction", "must be in [0, 1]")
+        for name in ("weight_decay", "grad_clip", "approach_speed_min", "checkpoint_every_s"):
+            if getattr(self, name) < 0:
+                raise bad(name, "must be >= 0")
+        if self.weight_decay > 1:
+            raise bad("weight_decay", "must be in [0, 1]")
+        if not 0 <= self.seed <= MAX_SEED:
+            raise bad("seed", f"must be in [0, {MAX_SEED}]")
+        if not 0 < self.speed_multiplier <= 20:
+            raise bad("speed_multiplier", "must be > 0 and <= 20")
+        if not 0 <= self.gate_probability <= 1:
+            raise bad("gate_probability", "must be a probability in [0, 1]")
         if not 0 < self.margin_min <= self.margin_max:
             raise bad("margin_min", "need 0 < margin_min <= margin_max")
+        if self.margin_max > 10:
+            raise bad("margin_max", "must be <= 10 m")
+        if not 0 < self.collision_radius <= 10:
+            raise bad("collision_radius", "must be > 0 and <= 10 m")
+        if self.approach_speed_min > 100:
+            raise bad("approach_speed_min", "must be <= 100 m/s")
+        if any(w < 0 for w in self.obstacle_split_weights):
+            raise bad("obstacle_split_weights", "weights must be >= 0")
+        for name in defaults:
+            if name.startswith("loss_") and getattr(self, name) < 0:
+                raise bad(name, "a loss weight must be >= 0")
+        if self.figure_every < 0:
+            raise bad("figure_every", "must be >= 0 (0 = only at the end)")
+        if sync and self.sim.batch_size != self.batch_size:
+            self.sim = self.sim.replace(batch_size=self.batch_size)
         self.sim.validate()
-
+        if self.sim.batch_size != self.batch_size:
+            raise bad("batch_size", f"sim.batch_size = {self.sim.batch_size} must equal it")
+        pool = 4  # taichi_quad.render.POLICY_POOL: the depth image is max-pooled 4 x 4
+        for name in ("depth_height", "depth_width"):
+            size = getattr(self.sim, name)
+            if size % pool:
+                raise ValueError(f"SimConfig.{name} = {size}: the policy needs a multiple of {pool}")
+            cells = (size // pool - 2) // self.first_stride + 1
+            if size // pool < 2 or cells < 5:
+                raise ValueError(f"SimConfig.{name} = {size}: too small for the policy's stem with "
+                                 f"first_stride {self.first_stride} (needs >= {pool * (4 * self.first_stride + 2)})")
 
 PRESETS = {
     "paper": "Table S1: B 64, 150 steps, 50 000 iterations, AdamW lr 1e-3, alpha 0.92",
