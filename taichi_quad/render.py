@@ -6,7 +6,7 @@ Camera model (REFERENCE.md "Sensor"): R's columns are the camera's forward f, le
 and up u axes in the world. Pixel (row u from the top, column v from the left) of an
 H x W image casts
     d = f + (1 - 2 (u + 1/2) / H) tan_y u + (1 - 2 (v + 1/2) / W) tan_x l,
-    tan_x = fov_x_half_tan, tan_y = tan_x H / W,
+    tan_x = fov_x_half_tan (one per camera, or one for all), tan_y = tan_x H / W,
 and reports the smallest t > 0 with pos + t d on an obstacle surface. d has unit
 component along f, so t is the planar depth along the optical axis. No hit, or a hit
 beyond NO_HIT_DEPTH: NO_HIT_DEPTH.
@@ -130,25 +130,29 @@ def cull_test(prims: ti.template(), sb, row, o, forward, axis, cos_t, sin_t, d_m
     return keep, t_near
 
 
+CAM_POS, CAM_ROT, CAM_TAN_X, CAM_DIM = 0, 3, 12, 13
+"""Packed camera row: position (3), R row-major (9), tan_x (1)."""
+
+
 @ti.func
 def load_camera(cams: ti.template(), b):
+    """(o, forward, left, up, tan_x) of camera b."""
     o = vec3(cams[b, 0], cams[b, 1], cams[b, 2])
     forward = vec3(cams[b, 3], cams[b, 6], cams[b, 9])
     left = vec3(cams[b, 4], cams[b, 7], cams[b, 10])
     up = vec3(cams[b, 5], cams[b, 8], cams[b, 11])
-    return o, forward, left, up
+    return o, forward, left, up, cams[b, CAM_TAN_X]
 
 
 @ti.kernel
 def render_kernel(prims: ti.types.ndarray(), cams: ti.types.ndarray(), lists: ti.types.ndarray(),
-                  depth: ti.types.ndarray(), tan_x: ti.f64, tile: ti.i32, cull: ti.i32):
-    """prims [Bs, 1 + N, 8] packed scene (Bs = 1 or B); cams [B, 12]: pos, R row-major;
-    lists [B, T + 1, N, 2] float64 scratch: per tile the kept (t_near, row), sorted;
-    slot T holds the whole image's kept rows (column 1; count at [b, T, 0, 0]);
-    depth [B, H, W] out."""
+                  depth: ti.types.ndarray(), tile: ti.i32, cull: ti.i32):
+    """prims [Bs, 1 + N, 8] packed scene (Bs = 1 or B); cams [B, 13]: pos, R row-major,
+    tan_x (see CAM_*); lists [B, T + 1, N, 2] float64 scratch: per tile the kept
+    (t_near, row), sorted; slot T holds the whole image's kept rows (column 1; count at
+    [b, T, 0, 0]); depth [B, H, W] out."""
     height = depth.shape[1]
     width = depth.shape[2]
-    tan_y = tan_x * height / width
     tiles_u = (height + tile - 1) // tile
     tiles_v = (width + tile - 1) // tile
     n_tiles = tiles_u * tiles_v
@@ -158,7 +162,8 @@ def render_kernel(prims: ti.types.ndarray(), cams: ti.types.ndarray(), lists: ti
     # image's cone: axis f, half-angle to the corner rays, |d| <= the corner's).
     for b in range(depth.shape[0]):
         sb = ti.select(prims.shape[0] > 1, b, 0)
-        o, forward, left, up = load_camera(cams, b)
+        o, forward, left, up, tan_x = load_camera(cams, b)
+        tan_y = tan_x * height / width
         corner = vec3(1.0, pixel_slope(0, width) * tan_x, pixel_slope(0, height) * tan_y)
         cos_t = 1.0 / corner.norm() - CONE_MARGIN
         sin_t = ti.sqrt(ti.max(1.0 - cos_t * cos_t, 0.0))
@@ -174,7 +179,8 @@ def render_kernel(prims: ti.types.ndarray(), cams: ti.types.ndarray(), lists: ti
     # sort by t_near, cast the tile's rays.
     for b, tile_id in ti.ndrange(depth.shape[0], n_tiles):
         sb = ti.select(prims.shape[0] > 1, b, 0)
-        o, forward, left, up = load_camera(cams, b)
+        o, forward, left, up, tan_x = load_camera(cams, b)
+        tan_y = tan_x * height / width
         ground = prims[sb, 0, HEADER_GROUND]
         ceiling = prims[sb, 0, HEADER_CEILING]
         u0 = (tile_id // tiles_v) * tile
@@ -267,35 +273,61 @@ def check_camera(scene: Scene, pos: torch.Tensor, R: torch.Tensor) -> int:
     return B
 
 
+def check_fov(fov_x_half_tan, batch_size: int, dtype: torch.dtype) -> torch.Tensor:
+    """tan(fov_x / 2) as a tensor [B] of `dtype`: a positive number shared by every
+    camera, or a tensor [B] (or of one element) of positive numbers, one per camera.
+    ValueError otherwise."""
+    if isinstance(fov_x_half_tan, torch.Tensor):
+        fov = fov_x_half_tan.detach()
+        if fov.numel() == 1:
+            fov = fov.reshape(1).expand(batch_size)
+        if tuple(fov.shape) != (batch_size,):
+            raise ValueError(f"fov_x_half_tan must be a number or a tensor of shape [{batch_size}], "
+                             f"got shape {list(fov_x_half_tan.shape)}")
+        if not fov.dtype.is_floating_point:
+            raise ValueError(f"fov_x_half_tan must be a float tensor, got {fov.dtype}")
+    else:
+        if isinstance(fov_x_half_tan, bool) or not isinstance(fov_x_half_tan, (int, float)):
+            raise ValueError(f"fov_x_half_tan must be a number or a tensor of shape [{batch_size}], "
+                             f"got {type(fov_x_half_tan).__name__}")
+        fov = torch.full((batch_size,), float(fov_x_half_tan), dtype=torch.float64)
+    if not bool(torch.isfinite(fov).all() and (fov > 0).all()):
+        raise ValueError(f"fov_x_half_tan must be positive and finite, got {fov_x_half_tan}")
+    return fov.to(dtype)
+
+
 def render_depth(scene: Scene, pos: torch.Tensor, R: torch.Tensor, width: int = DEFAULT_WIDTH,
-                 height: int = DEFAULT_HEIGHT, fov_x_half_tan: float = DEFAULT_FOV_X_HALF_TAN,
+                 height: int = DEFAULT_HEIGHT, fov_x_half_tan: float | torch.Tensor = DEFAULT_FOV_X_HALF_TAN,
                  tile: int = TILE, cull: bool = True) -> torch.Tensor:
     """Depth images [B, height, width] (dtype of pos) of cameras at pos [B, 3] with axes
     R [B, 3, 3] (columns forward, left, up); a scene batch of 1 is shared by all B.
+    `fov_x_half_tan`, tan of half the horizontal field of view: one number for every
+    camera or a tensor [B], one per camera (one kernel launch either way).
     `cull=False` casts every ray against every primitive (same image, slower)."""
     B = check_camera(scene, pos, R)
     if width < 1 or height < 1 or tile < 1:
         raise ValueError(f"width, height and tile must be >= 1, got {width}, {height}, {tile}")
-    if not (fov_x_half_tan > 0 and math.isfinite(fov_x_half_tan)):
-        raise ValueError(f"fov_x_half_tan must be a positive number, got {fov_x_half_tan}")
+    fov = check_fov(fov_x_half_tan, B, pos.dtype)
     depth = torch.empty(B, height, width, dtype=pos.dtype)
     if B == 0:
         return depth
     prims = scene.packed()
-    cams = torch.cat([pos, R.reshape(B, 9)], dim=1)
+    cams = torch.cat([pos.detach(), R.detach().reshape(B, 9), fov[:, None]], dim=1)
     num_tiles = ((height + tile - 1) // tile) * ((width + tile - 1) // tile)
     lists = _tile_lists(B, num_tiles + 1, prims.shape[1] - 1)
-    render_kernel(prims, cams, lists, depth, float(fov_x_half_tan), int(tile), int(bool(cull)))
+    render_kernel(prims, cams, lists, depth, int(tile), int(bool(cull)))
     return depth
 
 
-def camera_rotation(R: torch.Tensor, pitch_deg: float) -> torch.Tensor:
+def camera_rotation(R: torch.Tensor, pitch_deg: float | torch.Tensor) -> torch.Tensor:
     """Camera axes [..., 3, 3] of a camera mounted pitched up by pitch_deg about the
     body's left axis: forward_c = cos(p) f + sin(p) u, left_c = l, up_c = -sin(p) f + cos(p) u,
-    i.e. R_cam = R R_pitch."""
-    p = math.radians(pitch_deg)
-    c, s = math.cos(p), math.sin(p)
-    pitch = torch.tensor([[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]], dtype=R.dtype)
+    i.e. R_cam = R R_pitch. `pitch_deg`: one angle, or a tensor of R's batch shape
+    (`[B]` for R [B, 3, 3]), one per camera."""
+    p = torch.as_tensor(pitch_deg, dtype=torch.float64).detach() * (math.pi / 180.0)
+    c, s = torch.cos(p).to(R.dtype), torch.sin(p).to(R.dtype)
+    zero, one = torch.zeros_like(c), torch.ones_like(c)
+    pitch = torch.stack([c, zero, -s, zero, one, zero, s, zero, c], dim=-1).reshape(*p.shape, 3, 3)
     return R @ pitch
 
 

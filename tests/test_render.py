@@ -66,6 +66,66 @@ def test_scene_batch_of_one_is_shared_by_all_cameras():
         assert torch.equal(shared[b], render_depth(scene, pos[b:b + 1], R[b:b + 1])[0])
 
 
+def per_camera_fov(B, seed, dtype=torch.float64):
+    """One tan(fov_x / 2) per camera, narrow to wide (0.4-1.6)."""
+    return (0.4 + 1.2 * torch.rand(B, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)).to(dtype)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_per_camera_fov_matches_both_twins(dtype):
+    scene, _, _, _ = random_scenes(6, torch.Generator().manual_seed(21), ground_bumps=2, dtype=dtype)
+    pos, R = random_poses(scene, 6, seed=22, dtype=dtype)
+    fov = per_camera_fov(6, seed=23, dtype=dtype)
+    depth = render_depth(scene, pos, R, fov_x_half_tan=fov)
+    rtol = 1e-4 if dtype == torch.float64 else 2e-4
+    assert_depth_close(depth, reference_depth(scene, pos, R, tan_x=fov), rtol=rtol)
+    assert_depth_close(depth, render_depth_eager(scene, pos, R, fov_x_half_tan=fov), rtol=rtol)
+    # the fov matters: the same cameras with one shared fov see other images
+    assert not torch.equal(depth, render_depth(scene, pos, R, fov_x_half_tan=0.82))
+
+
+def test_per_camera_fov_equals_rendering_each_camera_with_its_own_scalar_fov():
+    scene, _, _, _ = random_scenes(1, torch.Generator().manual_seed(24), dtype=torch.float64)
+    pos, R = random_poses(scene, 5, seed=25)
+    fov = per_camera_fov(5, seed=26)
+    batched = render_depth(scene, pos, R, fov_x_half_tan=fov)
+    for b in range(5):
+        one = render_depth(scene, pos[b:b + 1], R[b:b + 1], fov_x_half_tan=float(fov[b]))
+        assert torch.equal(batched[b], one[0])
+    # a tensor of one element is shared like a number
+    assert torch.equal(render_depth(scene, pos, R, fov_x_half_tan=torch.tensor([0.7], dtype=torch.float64)),
+                       render_depth(scene, pos, R, fov_x_half_tan=0.7))
+
+
+@pytest.mark.parametrize("tile, width, height", [(8, 64, 48), (3, 37, 23)])
+def test_culling_never_changes_a_pixel_with_per_camera_fov(tile, width, height):
+    scene, start, _, _ = random_scenes(8, torch.Generator().manual_seed(27), yaw_rotation=True, dtype=torch.float64)
+    pos, R = random_poses(scene, 8, seed=28)
+    pos[:4] = start[:4]
+    R[:4] = EYE
+    fov = per_camera_fov(8, seed=29)
+    fov[0], fov[1] = 0.05, 3.0          # very narrow and very wide
+    culled = render_depth(scene, pos, R, width=width, height=height, fov_x_half_tan=fov, tile=tile)
+    full = render_depth(scene, pos, R, width=width, height=height, fov_x_half_tan=fov, cull=False)
+    assert torch.equal(culled, full)
+
+
+@pytest.mark.parametrize("fov, match", [
+    (torch.full((2,), 0.8, dtype=torch.float64), r"shape \[3\]"),
+    (torch.tensor([0.8, -0.1, 0.8], dtype=torch.float64), "positive"),
+    (torch.tensor([0.8, float("nan"), 0.8], dtype=torch.float64), "positive"),
+    (torch.tensor([1, 1, 1]), "float"),
+    (0.0, "positive"),
+    ("wide", "number or a tensor"),
+])
+def test_bad_fov_is_rejected_by_name(fov, match):
+    scene, _, _, _ = random_scenes(3, torch.Generator().manual_seed(9), dtype=torch.float64)
+    pos, R = random_poses(scene, 3, seed=10)
+    with pytest.raises(ValueError, match="fov_x_half_tan") as info:
+        render_depth(scene, pos, R, fov_x_half_tan=fov)
+    assert info.match(match)
+
+
 def one_sphere(centre, r, ground=None):
     return Scene.create(spheres=[[*centre, r]], ground_z=ground)
 
@@ -166,6 +226,15 @@ def test_camera_rotation_pitches_forward_up_about_left():
     torch.testing.assert_close(cam[:, :, 1], R[:, :, 1])
     torch.testing.assert_close(cam.transpose(1, 2) @ cam, torch.eye(3, dtype=torch.float64).expand(4, 3, 3))
     torch.testing.assert_close(camera_rotation(EYE, 90.0)[0, :, 0], torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
+
+
+def test_camera_rotation_takes_one_pitch_per_camera():
+    R = random_rotation(4, torch.Generator().manual_seed(12), torch.float64)
+    pitch = torch.tensor([0.0, 10.0, -3.5, 21.0], dtype=torch.float64)
+    cam = camera_rotation(R, pitch)
+    for b in range(4):
+        torch.testing.assert_close(cam[b], camera_rotation(R[b], float(pitch[b])), rtol=0, atol=1e-15)
+    assert torch.equal(cam[0], R[0])
 
 
 def test_policy_input_normalises_clamps_and_max_pools_to_16_by_12():

@@ -16,13 +16,15 @@ def _np(x):
 
 
 def reference_rays(R, width, height, tan_x):
-    """[B, H, W, 3] pixel rays d = f + s_u tan_y up + s_v tan_x left."""
+    """[B, H, W, 3] pixel rays d = f + s_u tan_y up + s_v tan_x left; `tan_x` one number
+    or one per camera [B]."""
     R = _np(R)
+    tan_x = np.broadcast_to(_np(tan_x).reshape(-1), (R.shape[0],))
     tan_y = tan_x * height / width
-    su = (1 - 2 * (np.arange(height) + 0.5) / height) * tan_y
-    sv = (1 - 2 * (np.arange(width) + 0.5) / width) * tan_x
+    su = (1 - 2 * (np.arange(height) + 0.5) / height)[None, :] * tan_y[:, None]     # [B, H]
+    sv = (1 - 2 * (np.arange(width) + 0.5) / width)[None, :] * tan_x[:, None]       # [B, W]
     forward, left, up = R[:, None, None, :, 0], R[:, None, None, :, 1], R[:, None, None, :, 2]
-    return forward + su[None, :, None, None] * up + sv[None, None, :, None] * left
+    return forward + su[:, :, None, None] * up + sv[:, None, :, None] * left
 
 
 def _sphere_t(o, d, c, r):
@@ -71,7 +73,8 @@ def _box_t(o, d, c, h):
 
 
 def reference_depth(scene, pos, R, width=64, height=48, tan_x=0.82):
-    """[B, H, W] depth by looping over primitives, vectorised over pixels."""
+    """[B, H, W] depth by looping over primitives, vectorised over pixels; `tan_x` one
+    number or one per camera [B]."""
     pos = _np(pos)
     d = reference_rays(R, width, height, tan_x)
     B = pos.shape[0]

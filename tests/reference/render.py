@@ -21,16 +21,19 @@ from taichi_quad.render import (
 from taichi_quad.scene import Scene
 
 
-def pixel_rays(R: torch.Tensor, width: int, height: int, fov_x_half_tan: float) -> torch.Tensor:
-    """[B, H, W, 3] ray directions d (unit component along the optical axis)."""
-    tan_y = fov_x_half_tan * height / width
+def pixel_rays(R: torch.Tensor, width: int, height: int, fov_x_half_tan) -> torch.Tensor:
+    """[B, H, W, 3] ray directions d (unit component along the optical axis);
+    `fov_x_half_tan` one number or one per camera [B]."""
     dtype = R.dtype
-    s_up = (1.0 - 2.0 * (torch.arange(height, dtype=dtype) + 0.5) / height) * tan_y
-    s_left = (1.0 - 2.0 * (torch.arange(width, dtype=dtype) + 0.5) / width) * fov_x_half_tan
-    cam = torch.stack([torch.ones(height, width, dtype=dtype),
-                       s_left[None, :].expand(height, width),
-                       s_up[:, None].expand(height, width)], dim=-1)
-    return torch.einsum("bij,hwj->bhwi", R, cam)
+    tan_x = torch.as_tensor(fov_x_half_tan, dtype=torch.float64).to(dtype).reshape(-1).expand(R.shape[0])
+    tan_y = tan_x * height / width
+    slope_up = 1.0 - 2.0 * (torch.arange(height, dtype=dtype) + 0.5) / height         # [H]
+    slope_left = 1.0 - 2.0 * (torch.arange(width, dtype=dtype) + 0.5) / width         # [W]
+    B = R.shape[0]
+    cam = torch.stack([torch.ones(B, height, width, dtype=dtype),
+                       (tan_x[:, None, None] * slope_left[None, None, :]).expand(B, height, width),
+                       (tan_y[:, None, None] * slope_up[None, :, None]).expand(B, height, width)], dim=-1)
+    return torch.einsum("bij,bhwj->bhwi", R, cam)
 
 
 def _first_positive_root(a, h, k):
@@ -56,11 +59,12 @@ def _slice_scene(scene: Scene, i: int, j: int) -> Scene:
 
 def render_depth_eager(scene: Scene, pos: torch.Tensor, R: torch.Tensor, width: int = DEFAULT_WIDTH,
                        height: int = DEFAULT_HEIGHT,
-                       fov_x_half_tan: float = DEFAULT_FOV_X_HALF_TAN) -> torch.Tensor:
+                       fov_x_half_tan=DEFAULT_FOV_X_HALF_TAN) -> torch.Tensor:
     """The same images as `render_depth` by vectorised eager PyTorch, every ray against
     every primitive, computed in pos's dtype (EAGER_CHUNK environments at a time, to
-    bound memory); returns [B, H, W]."""
+    bound memory); `fov_x_half_tan` one number or one per camera [B]; returns [B, H, W]."""
     B = check_camera(scene, pos, R)
+    fov_x_half_tan = torch.as_tensor(fov_x_half_tan, dtype=torch.float64).reshape(-1).expand(B)
     if scene.batch_size == 1 and B > 1:
         scene = Scene.create(spheres=scene.spheres.expand(B, -1, -1), cylinders=scene.cylinders.expand(B, -1, -1),
                              cylinders_h=scene.cylinders_h.expand(B, -1, -1), boxes=scene.boxes.expand(B, -1, -1),
@@ -68,7 +72,8 @@ def render_depth_eager(scene: Scene, pos: torch.Tensor, R: torch.Tensor, width: 
                              batch_size=B, dtype=scene.dtype)
     if B > EAGER_CHUNK:
         return torch.cat([render_depth_eager(_slice_scene(scene, i, i + EAGER_CHUNK), pos[i:i + EAGER_CHUNK],
-                                             R[i:i + EAGER_CHUNK], width, height, fov_x_half_tan)
+                                             R[i:i + EAGER_CHUNK], width, height,
+                                             fov_x_half_tan[i:i + EAGER_CHUNK])
                           for i in range(0, B, EAGER_CHUNK)])
     dtype = pos.dtype
     o = pos
