@@ -6,6 +6,8 @@ import math
 from dataclasses import dataclass
 
 DECAY_MODES = ("state", "position_velocity")
+DISTURBANCE_PROCESSES = ("code", "ou")
+CAMERA_FOV_DRAWS = ("environment", "batch")
 GRAVITY = 9.80665
 MAX_BATCH_SIZE = 1 << 20
 MAX_DEPTH_SIZE = 4096
@@ -44,9 +46,12 @@ class SimConfig:
     """Parameters of the batched point-mass quadrotor (paper: "Differentiable physics
     simulation", Supplementary S1; ../shared/REFERENCE.md "Point-mass dynamics").
 
-    Spreads are per-environment randomisation drawn at `QuadEnv.reset()`; set
-    `randomize=False` to fly every environment with the nominal values and no wind,
-    disturbance or thrust error.
+    Spreads are per-environment randomisation drawn at `QuadEnv.reset()` (the published
+    code's, REFERENCE.md "Randomisation at reset"): latency rate, yaw rate, drag, wind,
+    disturbance, thrust error, camera pitch and field of view, initial velocity and
+    command. A spread of 0 turns that draw off; `randomize=False` turns them all off and
+    flies every environment with the nominal values (the generator still advances by the
+    same draws, so a seed gives the same scenes either way).
     """
 
     batch_size: int = 64
@@ -80,25 +85,49 @@ class SimConfig:
     wind_std: tuple[float, float, float] = (1.0, 1.0, 0.2)
     """Std (m/s) per world axis of the constant per-episode wind velocity."""
     disturbance_std: float = 0.2
-    """Stationary std (m/s^2) of the Ornstein-Uhlenbeck disturbance acceleration."""
+    """sigma, stationary std (m/s^2) of the disturbance acceleration d (per world axis;
+    d_0 ~ N(0, sigma^2) at reset)."""
     disturbance_tau: float = 4.0
-    """Correlation time (s) of the disturbance process."""
+    """tau (s) of the disturbance process (see `disturbance_process`)."""
+    disturbance_process: str = "code"
+    """How d evolves each step, xi ~ N(0, 1) per axis:
+    "code" (the published code): d <- d sqrt(1 - dt/tau) + sigma sqrt(dt/tau) xi, whose
+    correlation time is about 2 tau (8 s);
+    "ou": the exact Ornstein-Uhlenbeck step of correlation time tau (4 s),
+    d <- d e^{-dt/tau} + sigma sqrt(1 - e^{-2 dt/tau}) xi. Both keep std sigma."""
     thrust_error_std: float = 0.01
     """Thrust-estimation error: the applied command is scaled by (1 + N(0, std^2))."""
     yaw_rate: float = 6.0
     """Rate (1/s) at which the forward axis turns towards the desired heading:
     f <- f + (1 - e^{-yaw_rate dt}) (h - f), then made orthogonal to the up axis."""
+    yaw_rate_std: float = 0.6
+    """Std of the yaw rate across environments (code: N(6, 0.6^2))."""
     gravity: float = GRAVITY
     """|g| (m/s^2); gravity is (0, 0, -gravity) in the world frame (z up)."""
     camera_pitch_deg: float = 10.0
     """The depth camera is mounted pitched up by this angle about the body's left axis
     (REFERENCE: about 10 degrees; 20 in the published single-agent config)."""
+    camera_pitch_std_deg: float = 1.0
+    """Std (degrees) of the per-episode camera pitch: camera_pitch_deg + N(0, std^2),
+    per environment (code: N(0, 1))."""
     camera_fov_x_half_tan: float = 0.82
     """tan of half the horizontal field of view (both published configs: 0.82)."""
+    camera_fov_spread: float = 0.05
+    """The per-episode tan(fov_x / 2) is camera_fov_x_half_tan x U(1 - spread, 1 + spread)
+    (code: U(0.95, 1.05))."""
+    camera_fov_draw: str = "environment"
+    """"environment": one fov factor per environment; "batch": one for the whole batch
+    at each reset, as the published code draws it (once per iteration)."""
     depth_width: int = 64
     depth_height: int = 48
     depth_noise_std: float = 0.02
     """Gaussian noise added to the normalised depth input (paper code: 0.02)."""
+    initial_velocity_std: float = 0.2
+    """Std (m/s) per world axis of the velocity at reset, v_0 ~ N(0, std^2) (code: 0.2);
+    an explicit `velocity=` given to `QuadEnv.reset` wins."""
+    initial_command_std: float = 0.1
+    """Std (m/s^2) per world axis of the command at reset: u_hat_0 = u_delayed_0 =
+    hover + n, n ~ N(0, std^2) (code: 0.1), a_0 = n and the up axis along u_hat_0."""
     randomize: bool = True
     """Draw the per-environment parameters above; False flies the nominal model."""
 
@@ -134,7 +163,8 @@ class SimConfig:
             raise bad("latency_lambda", "must be > 0 (it is a rate, 1/s) and <= 10000")
         for name in ("latency_lambda_std", "drag_quadratic", "drag_quadratic_spread",
                      "drag_linear", "drag_linear_spread", "drag_linear_up_scale",
-                     "disturbance_std", "thrust_error_std", "yaw_rate"):
+                     "disturbance_std", "thrust_error_std", "yaw_rate", "yaw_rate_std",
+                     "camera_pitch_std_deg", "initial_velocity_std", "initial_command_std"):
             if getattr(self, name) < 0:
                 raise bad(name, "must be >= 0")
             if getattr(self, name) > 1e4:
@@ -145,6 +175,10 @@ class SimConfig:
             raise bad("drag_linear_spread", "must not exceed drag_linear (negative drag)")
         if not 0 < self.disturbance_tau <= 1e6:
             raise bad("disturbance_tau", "must be > 0 (s) and <= 1e6")
+        if self.disturbance_process not in DISTURBANCE_PROCESSES:
+            raise bad("disturbance_process", f"must be one of {DISTURBANCE_PROCESSES}")
+        if self.disturbance_process == "code" and self.disturbance_tau < 2 * self.dt:
+            raise bad("disturbance_tau", "must be >= 2 dt for the code's step sqrt(1 - dt/tau)")
         if len(self.wind_std) != 3 or any(w < 0 or w > 1e3 for w in self.wind_std):
             raise bad("wind_std", "must be three numbers in [0, 1000] (m/s)")
         for name in ("depth_width", "depth_height"):
@@ -154,6 +188,10 @@ class SimConfig:
             raise bad("camera_pitch_deg", "must be in [-90, 90] degrees")
         if not 0 < self.camera_fov_x_half_tan <= 100:
             raise bad("camera_fov_x_half_tan", "must be > 0 and <= 100")
+        if not 0 <= self.camera_fov_spread < 1:
+            raise bad("camera_fov_spread", "must be in [0, 1) (a relative spread)")
+        if self.camera_fov_draw not in CAMERA_FOV_DRAWS:
+            raise bad("camera_fov_draw", f"must be one of {CAMERA_FOV_DRAWS}")
         if not 0 <= self.depth_noise_std <= 100:
             raise bad("depth_noise_std", "must be in [0, 100]")
         if not 0 <= self.gravity <= 1e3:

@@ -59,6 +59,8 @@ class QuadEnv:
         return torch.rand(*shape, generator=self.generator, dtype=torch.float64)
 
     def _randomize_dynamics(self) -> None:
+        """Per-environment parameters of the episode (SimConfig's spreads; all nominal
+        when `randomize` is off, the same draws consumed either way)."""
         c, B = self.config, self.batch_size
         on = 1.0 if c.randomize else 0.0
         self.latency_lambda = (c.latency_lambda + on * c.latency_lambda_std * self._randn(B)).clamp(
@@ -68,6 +70,10 @@ class QuadEnv:
         self.drag_linear = c.drag_linear + on * c.drag_linear_spread * (2 * self._rand(B) - 1)
         self.wind = on * self._randn(B, 3) * torch.tensor(c.wind_std, dtype=torch.float64)
         self.disturbance = on * c.disturbance_std * self._randn(B, 3)
+        self.yaw_rate = (c.yaw_rate + on * c.yaw_rate_std * self._randn(B)).clamp(min=0.25 * c.yaw_rate)
+        self.camera_pitch_deg = c.camera_pitch_deg + on * c.camera_pitch_std_deg * self._randn(B)
+        fov_factor = 2 * self._rand(B if c.camera_fov_draw == "environment" else 1) - 1
+        self.camera_fov_x_half_tan = (c.camera_fov_x_half_tan * (1 + on * c.camera_fov_spread * fov_factor)).expand(B)
         gravity = torch.tensor([0.0, 0.0, -c.gravity], dtype=torch.float64)
         # Constant columns of the per-step parameter block.
         self._static_params = torch.cat([
@@ -76,19 +82,24 @@ class QuadEnv:
             (self.drag_linear * c.drag_linear_up_scale)[:, None], self.wind,
         ], dim=1)
         self._tail_params = torch.cat([
-            torch.full((B, 1), c.yaw_rate, dtype=torch.float64), gravity.expand(B, 3)], dim=1)
+            self.yaw_rate[:, None], gravity.expand(B, 3)], dim=1)
 
     # -- episode --------------------------------------------------------------------------
     def reset(self, start: torch.Tensor | None = None, goal: torch.Tensor | None = None,
               velocity: torch.Tensor | None = None, scene="random") -> QuadEnv:
-        """Start a new episode: hover at `start [B, 3]` facing `goal [B, 3]`, with optional
-        initial `velocity [B, 3]`, among the obstacles of `scene`:
+        """Start a new episode: hover at `start [B, 3]` facing `goal [B, 3]` among the
+        obstacles of `scene`:
         - "random" (default): a fresh training scene per environment (`random_scenes`,
           drawn from this env's generator), with its start, goal and maximum speed
           (`self.max_speed [B]`) unless `start`/`goal` are given;
         - a `Scene` of batch 1 or B;
         - None: empty space (start default origin, goal 20 m ahead along x).
-        Dynamics parameters are redrawn per environment (see SimConfig)."""
+        Per environment (SimConfig's spreads; nominal with `randomize=False`): the
+        dynamics parameters, `yaw_rate [B]`, the camera's `camera_pitch_deg [B]` and
+        `camera_fov_x_half_tan [B]`; the initial velocity N(0, initial_velocity_std^2)
+        per axis unless `velocity [B, 3]` is given; the initial command
+        u_hat = u_delayed = hover + n, n ~ N(0, initial_command_std^2) per axis, with
+        a = n and the up axis along u_hat (forward: towards the goal, made orthogonal)."""
         B, dt = self.batch_size, self.dtype
         self.max_speed = None
         if isinstance(scene, str):
@@ -105,15 +116,25 @@ class QuadEnv:
         if goal is None:
             goal = start + torch.tensor([20.0, 0.0, 0.0], dtype=dt)
         goal = check_tensor("goal", goal, (B, 3), dt)
-        velocity = torch.zeros(B, 3, dtype=dt) if velocity is None else check_tensor("velocity", velocity, (B, 3), dt)
+        if velocity is not None:
+            velocity = check_tensor("velocity", velocity, (B, 3), dt)
         self._randomize_dynamics()
+        c = self.config
+        on = 1.0 if c.randomize else 0.0
+        drawn_velocity = (on * c.initial_velocity_std * self._randn(B, 3)).to(dt)
+        velocity = drawn_velocity if velocity is None else velocity
+        command_noise = (on * c.initial_command_std * self._randn(B, 3)).to(dt)
         self.goal = goal.detach().clone()
-        hover = torch.tensor([0.0, 0.0, self.config.gravity], dtype=dt).expand(B, 3)
+        u_hat = torch.tensor([0.0, 0.0, c.gravity], dtype=dt) + command_noise
+        # Attitude as the dynamics sets it: up along the thrust, forward the heading
+        # made orthogonal to up, left = up x forward.
+        up = u_hat / u_hat.norm(dim=1, keepdim=True)
         heading = self.heading_to_goal(start)
-        up = torch.tensor([0.0, 0.0, 1.0], dtype=dt).expand(B, 3)
-        rotation = torch.stack([heading, torch.cross(up, heading, dim=1), up], dim=2)
+        forward = heading - (heading * up).sum(dim=1, keepdim=True) * up
+        forward = forward / forward.norm(dim=1, keepdim=True)
+        rotation = torch.stack([forward, torch.cross(up, forward, dim=1), up], dim=2)
         self.state = torch.cat([
-            start, velocity, torch.zeros(B, 3, dtype=dt), hover, hover,
+            start, velocity, command_noise, u_hat, u_hat,
             rotation.reshape(B, 9)], dim=1).contiguous()
         self.step_count = 0
         self.time = torch.zeros(B, dtype=torch.float64)
@@ -133,13 +154,20 @@ class QuadEnv:
         return c.dt + c.dt_jitter * self._randn(self.batch_size)
 
     def _advance_disturbance(self, dt: torch.Tensor) -> None:
-        """Ornstein-Uhlenbeck: d' = d e^{-dt/tau} + sigma sqrt(1 - e^{-2 dt/tau}) xi."""
+        """d <- d keep + sigma push xi, xi ~ N(0, 1) per axis (stationary std sigma):
+        "code": keep = sqrt(1 - dt/tau), push = sqrt(dt/tau) (the published code);
+        "ou":   keep = e^{-dt/tau},      push = sqrt(1 - e^{-2 dt/tau})."""
         c = self.config
         noise = self._randn(self.batch_size, 3)
         if not c.randomize:
             return
-        keep = torch.exp(-dt / c.disturbance_tau)[:, None]
-        self.disturbance = self.disturbance * keep + c.disturbance_std * torch.sqrt(1 - keep ** 2) * noise
+        ratio = (dt / c.disturbance_tau).clamp(0.0, 1.0)[:, None]
+        if c.disturbance_process == "code":
+            keep, push = torch.sqrt(1 - ratio), torch.sqrt(ratio)
+        else:
+            keep = torch.exp(-ratio)
+            push = torch.sqrt(1 - keep ** 2)
+        self.disturbance = self.disturbance * keep + c.disturbance_std * push * noise
 
     def step(self, action: torch.Tensor, heading: torch.Tensor | None = None) -> QuadEnv:
         """Advance every environment one control step with thrust command `action [B, 3]`.
@@ -169,20 +197,21 @@ class QuadEnv:
 
     # -- sensing ------------------------------------------------------------------------
     def camera_rotation(self) -> torch.Tensor:
-        """Camera axes [B, 3, 3] (forward, left, up): the body pitched up by
-        `camera_pitch_deg` about its left axis."""
+        """Camera axes [B, 3, 3] (forward, left, up): the body pitched up by this
+        episode's `camera_pitch_deg [B]` about its left axis."""
         from .render import camera_rotation
-        return camera_rotation(self.R.detach(), self.config.camera_pitch_deg)
+        return camera_rotation(self.R.detach(), self.camera_pitch_deg)
 
     def render_depth(self) -> torch.Tensor:
-        """The depth image `[B, H, W]` (planar depth, m) the camera sees now; no gradient."""
+        """The depth image `[B, H, W]` (planar depth, m) the camera sees now, with this
+        episode's pitch and `camera_fov_x_half_tan [B]`; no gradient."""
         from .render import NO_HIT_DEPTH, render_depth
         c = self.config
         if self.scene is None:
             return torch.full((self.batch_size, c.depth_height, c.depth_width), NO_HIT_DEPTH, dtype=self.dtype)
         return render_depth(self.scene, self.p.detach().contiguous(), self.camera_rotation().contiguous(),
                             width=c.depth_width, height=c.depth_height,
-                            fov_x_half_tan=c.camera_fov_x_half_tan)
+                            fov_x_half_tan=self.camera_fov_x_half_tan)
 
     def depth_input(self, generator: torch.Generator | None = None) -> torch.Tensor:
         """The policy's depth input `[B, 12, 16]`: normalised, noised, max-pooled."""

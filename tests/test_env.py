@@ -1,0 +1,225 @@
+"""QuadEnv: the randomisation drawn at reset (statistics, nominal values when off,
+determinism), the disturbance process, and the camera the depth is rendered with."""
+import math
+
+import pytest
+import torch
+
+from taichi_quad import QuadEnv, SimConfig, camera_rotation, render_depth
+
+from reference.geometry import reference_depth
+from reference.render import render_depth_eager
+
+F64 = torch.float64
+LARGE = 20_000
+"""Environments for the statistics: the sample mean of a std-s draw is within 4.5 s /
+sqrt(LARGE) = 0.032 s of the truth, the sample std within 3% (about 6 sigma)."""
+
+
+def assert_normal(x, mean, std):
+    x = x.double().flatten()
+    assert abs(x.mean().item() - mean) < 4.5 * std / math.sqrt(x.numel()), f"mean {x.mean().item()} vs {mean}"
+    assert x.std().item() == pytest.approx(std, rel=0.03)
+
+
+def reset_env(cfg, seed=0, **kwargs):
+    return QuadEnv(cfg, seed=seed, dtype=F64).reset(scene=None, **kwargs)
+
+
+# -- the draws at reset -----------------------------------------------------------------
+def test_reset_draws_yaw_rate_camera_pitch_and_fov_per_environment_as_the_code():
+    env = reset_env(SimConfig(batch_size=LARGE))
+    assert_normal(env.yaw_rate, 6.0, 0.6)
+    assert_normal(env.camera_pitch_deg, 10.0, 1.0)
+    fov = env.camera_fov_x_half_tan / 0.82           # U(0.95, 1.05)
+    assert fov.min() >= 0.95 and fov.max() <= 1.05
+    assert fov.min() < 0.951 and fov.max() > 1.049
+    assert abs(fov.mean().item() - 1.0) < 4.5 * (0.1 / math.sqrt(12)) / math.sqrt(LARGE)
+    assert fov.std().item() == pytest.approx(0.1 / math.sqrt(12), rel=0.03)
+
+
+def test_reset_draws_initial_velocity_and_command_noise_around_hover():
+    cfg = SimConfig(batch_size=LARGE)
+    env = reset_env(cfg)
+    for axis in range(3):
+        assert_normal(env.v[:, axis], 0.0, 0.2)
+    hover = torch.tensor([0.0, 0.0, cfg.gravity], dtype=F64)
+    noise = env.u_hat - hover
+    for axis in range(3):
+        assert_normal(noise[:, axis], 0.0, 0.1)
+    # the drone was holding that command: the delayed command equals it, a = the net command
+    assert torch.equal(env.u_delayed, env.u_hat)
+    torch.testing.assert_close(env.a, noise, rtol=0, atol=1e-14)
+    # attitude as the dynamics sets it: up along the thrust, forward towards the goal
+    torch.testing.assert_close(env.R[:, :, 2], env.u_hat / env.u_hat.norm(dim=1, keepdim=True))
+    torch.testing.assert_close(env.R.transpose(1, 2) @ env.R, torch.eye(3, dtype=F64).expand(LARGE, 3, 3))
+    # forward: the goal's direction +x made orthogonal to up (in the plane of the two)
+    h = torch.tensor([1.0, 0.0, 0.0], dtype=F64).expand(LARGE, 3)
+    assert ((env.R[:, :, 0] * torch.cross(h, env.R[:, :, 2], dim=1)).sum(1).abs() < 1e-12).all()
+    assert (env.R[:, 0, 0] > 0.99).all()
+    # the disturbance starts stationary
+    for axis in range(3):
+        assert_normal(env.disturbance[:, axis], 0.0, 0.2)
+
+
+def test_explicit_initial_velocity_wins_over_the_draw():
+    v0 = torch.tensor([[1.0, -2.0, 0.5], [0.0, 0.0, 0.0]], dtype=F64)
+    env = reset_env(SimConfig(batch_size=2), velocity=v0)
+    assert torch.equal(env.v, v0)
+
+
+def test_batch_fov_draw_shares_one_factor_across_the_batch():
+    env = reset_env(SimConfig(batch_size=64, camera_fov_draw="batch"))
+    fov = env.camera_fov_x_half_tan
+    assert fov.shape == (64,) and (fov == fov[0]).all() and fov[0] != 0.82
+    assert 0.95 * 0.82 <= fov[0] <= 1.05 * 0.82
+    assert env.camera_pitch_deg.unique().numel() == 64   # the pitch stays per environment
+
+
+def test_spreads_of_zero_turn_each_draw_off():
+    cfg = SimConfig(batch_size=8, yaw_rate_std=0.0, camera_pitch_std_deg=0.0, camera_fov_spread=0.0,
+                    initial_velocity_std=0.0, initial_command_std=0.0, camera_pitch_deg=20.0)
+    env = reset_env(cfg)
+    assert (env.yaw_rate == 6.0).all() and (env.camera_pitch_deg == 20.0).all()
+    assert (env.camera_fov_x_half_tan == 0.82).all()
+    assert (env.v == 0).all() and (env.a == 0).all()
+    assert (env.u_hat == torch.tensor([0.0, 0.0, cfg.gravity], dtype=F64)).all()
+    assert not (env.latency_lambda == 12.0).all()        # the other draws stay on
+
+
+def test_randomize_false_flies_the_nominal_model_exactly():
+    cfg = SimConfig(batch_size=16, randomize=False)
+    env = QuadEnv(cfg, seed=3, dtype=F64).reset()
+    hover = torch.tensor([0.0, 0.0, cfg.gravity], dtype=F64)
+    assert (env.yaw_rate == cfg.yaw_rate).all()
+    assert (env.camera_pitch_deg == cfg.camera_pitch_deg).all()
+    assert (env.camera_fov_x_half_tan == cfg.camera_fov_x_half_tan).all()
+    assert (env.latency_lambda == cfg.latency_lambda).all() and (env.thrust_scale == 1.0).all()
+    assert (env.drag_linear == cfg.drag_linear).all() and (env.drag_quadratic == cfg.drag_quadratic).all()
+    assert (env.wind == 0).all() and (env.disturbance == 0).all()
+    assert (env.v == 0).all() and (env.a == 0).all()
+    assert (env.u_hat == hover).all() and (env.u_delayed == hover).all()
+    assert (env.R[:, :, 2] == torch.tensor([0.0, 0.0, 1.0], dtype=F64)).all()
+    for _ in range(5):
+        env.step(hover.expand(16, 3).contiguous())
+    assert (env.disturbance == 0).all()
+    # the depth is the nominal camera's
+    nominal = render_depth(env.scene, env.p, camera_rotation(env.R, cfg.camera_pitch_deg),
+                           fov_x_half_tan=cfg.camera_fov_x_half_tan)
+    assert torch.equal(env.render_depth(), nominal)
+
+
+def test_randomize_false_consumes_the_same_draws_so_a_seed_gives_the_same_scenes():
+    on = QuadEnv(SimConfig(batch_size=4), seed=5).reset()
+    off = QuadEnv(SimConfig(batch_size=4, randomize=False), seed=5).reset()
+    for env in (on, off):
+        for _ in range(3):
+            env.step(torch.tensor([[0.5, 0.0, 9.8]] * 4))
+        env.reset()
+    assert torch.equal(on.scene.spheres, off.scene.spheres)
+    assert torch.equal(on.p, off.p) and torch.equal(on.goal, off.goal)
+
+
+# -- the disturbance ----------------------------------------------------------------------
+def _disturbance_path(process, steps):
+    cfg = SimConfig(batch_size=LARGE // 2, dt_jitter=0.0, disturbance_process=process)
+    env = reset_env(cfg, seed=1)
+    hover = torch.tensor([[0.0, 0.0, cfg.gravity]], dtype=F64).expand(cfg.batch_size, 3).contiguous()
+    path = [env.disturbance.clone()]
+    for _ in range(steps):
+        env.step(hover)
+        path.append(env.disturbance.clone())
+    return torch.stack(path), cfg
+
+
+def _lag_regression(path, lag):
+    x, y = path[:-lag].flatten(), path[lag:].flatten()
+    return (x * y).sum().item() / (x * x).sum().item()
+
+
+@pytest.mark.parametrize("process", ["code", "ou"])
+def test_disturbance_keeps_std_0_2_and_decorrelates_as_its_process_says(process):
+    path, cfg = _disturbance_path(process, steps=30)
+    ratio = cfg.dt / cfg.disturbance_tau
+    keep = math.sqrt(1 - ratio) if process == "code" else math.exp(-ratio)
+    assert path[-1].std().item() == pytest.approx(cfg.disturbance_std, rel=0.03)
+    # regression of d_{k+1} on d_k: 0.9916 (code, about e^{-dt / 8 s}) or 0.9835 (ou, e^{-dt / 4 s})
+    assert _lag_regression(path, 1) == pytest.approx(keep, abs=2e-3)
+    assert _lag_regression(path, 15) == pytest.approx(keep ** 15, abs=6e-3)
+
+
+def test_code_disturbance_is_the_published_update_step_by_step():
+    """d_{k+1} = d_k sqrt(1 - dt_k/4) + 0.2 sqrt(dt_k/4) xi_k: recovered xi is N(0, 1)."""
+    cfg = SimConfig(batch_size=LARGE // 4)
+    env = reset_env(cfg, seed=2)
+    hover = torch.tensor([[0.0, 0.0, cfg.gravity]], dtype=F64).expand(cfg.batch_size, 3).contiguous()
+    xi = []
+    for _ in range(4):
+        d = env.disturbance.clone()
+        env.step(hover)
+        ratio = (env.last_dt / 4.0)[:, None]
+        xi.append((env.disturbance - d * torch.sqrt(1 - ratio)) / (0.2 * torch.sqrt(ratio)))
+    xi = torch.stack(xi)
+    assert_normal(xi, 0.0, 1.0)
+    assert abs(torch.corrcoef(torch.stack([xi[1:].flatten(), xi[:-1].flatten()]))[0, 1].item()) < 0.02
+
+
+# -- the yaw rate in the dynamics ---------------------------------------------------------
+def test_each_environment_turns_towards_the_heading_at_its_own_yaw_rate():
+    """With every other draw off and hover thrust, one step blends the forward axis
+    f = x towards h = y with weight w = 1 - e^{-yaw_rate dt}: tan(angle) = w / (1 - w)."""
+    cfg = SimConfig(batch_size=6, dt_jitter=0.0, latency_lambda_std=0.0, thrust_error_std=0.0,
+                    drag_quadratic_spread=0.0, drag_linear_spread=0.0, wind_std=(0.0, 0.0, 0.0),
+                    disturbance_std=0.0, initial_velocity_std=0.0, initial_command_std=0.0,
+                    yaw_rate_std=2.0)
+    env = reset_env(cfg, seed=4)
+    assert env.yaw_rate.unique().numel() == 6
+    hover = torch.tensor([[0.0, 0.0, cfg.gravity]] * 6, dtype=F64)
+    env.step(hover, heading=torch.tensor([[0.0, 1.0, 0.0]] * 6, dtype=F64))
+    w = 1 - torch.exp(-env.yaw_rate * cfg.dt)
+    angle = torch.atan2(env.R[:, 1, 0], env.R[:, 0, 0])
+    torch.testing.assert_close(torch.tan(angle), w / (1 - w), rtol=1e-10, atol=0)
+
+
+# -- the camera -----------------------------------------------------------------------------
+def test_depth_is_rendered_with_each_environments_pitch_and_fov():
+    cfg = SimConfig(batch_size=4, camera_pitch_std_deg=8.0, camera_fov_spread=0.4)  # wide, to see it
+    env = QuadEnv(cfg, seed=6, dtype=F64).reset()
+    assert env.camera_pitch_deg.unique().numel() == 4 and env.camera_fov_x_half_tan.unique().numel() == 4
+    for _ in range(5):
+        env.step(torch.tensor([[1.0, 0.3, 9.8]] * 4, dtype=F64))
+    depth = env.render_depth()
+    cam = env.camera_rotation()
+    for b in range(4):
+        torch.testing.assert_close(cam[b], camera_rotation(env.R[b], float(env.camera_pitch_deg[b])),
+                                   rtol=0, atol=1e-15)
+    ref = torch.as_tensor(reference_depth(env.scene, env.p, cam, tan_x=env.camera_fov_x_half_tan))
+    assert ((depth - ref).abs() / ref).max() < 1e-6
+    eager = render_depth_eager(env.scene, env.p, cam, fov_x_half_tan=env.camera_fov_x_half_tan)
+    assert ((depth - eager).abs() / eager).max() < 1e-6
+    nominal = render_depth(env.scene, env.p, camera_rotation(env.R, 10.0), fov_x_half_tan=0.82)
+    assert not torch.equal(depth, nominal)
+
+
+def test_draws_and_flight_are_deterministic_given_the_seed():
+    def run(seed):
+        env = QuadEnv(SimConfig(batch_size=4), seed=seed).reset()
+        draws = torch.cat([env.yaw_rate, env.camera_pitch_deg, env.camera_fov_x_half_tan])
+        for _ in range(10):
+            env.step(torch.tensor([[1.0, 0.0, 9.8]] * 4))
+        return draws, env.state.clone(), env.disturbance.clone(), env.render_depth()
+
+    a, b, c = run(3), run(3), run(4)
+    for x, y in zip(a, b, strict=True):
+        assert torch.equal(x, y)
+    assert not torch.equal(a[0], c[0]) and not torch.equal(a[1], c[1])
+
+
+@pytest.mark.parametrize("field, value", [
+    ("disturbance_process", "bogus"), ("camera_fov_draw", "iteration"), ("camera_fov_spread", 1.0),
+    ("camera_fov_spread", -0.1), ("yaw_rate_std", -1.0), ("camera_pitch_std_deg", -1.0),
+    ("initial_velocity_std", -0.2), ("initial_command_std", -0.1), ("disturbance_tau", 0.1),
+])
+def test_invalid_randomisation_config_raises_value_error_naming_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        SimConfig(**{field: value})
