@@ -169,10 +169,52 @@ def bench_render(batch_size: int = 64, width: int = 64, height: int = 48) -> dic
     }
 
 
+def bench_policy() -> dict:
+    """One policy step (batch of one, the shipped policy) on one thread: PyTorch, and the
+    exported ONNX file in onnxruntime (skipped without the `deploy` extra); each with the
+    16x12 input and with the raw 64x48 depth image; and the margin against the control
+    period (15 Hz)."""
+    import tempfile
+
+    from taichi_quad import SimConfig
+
+    from ..checkpoint import load_policy
+    from ..export import SHIPPED_POLICY, PolicyStep, example_inputs, export_policy, exported_runner
+
+    budget_ms = 1e3 * SimConfig().dt
+    policy, _ = load_policy(SHIPPED_POLICY)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    rows = {"policy_budget_ms": budget_ms}
+    try:
+        for raw in (False, True):
+            suffix = "_raw_depth" if raw else ""
+            step = PolicyStep(policy, raw_depth=raw).eval()
+            inputs = example_inputs(policy, raw)
+            with torch.no_grad():
+                torch_ms = 1e3 * _timeit(lambda s=step, x=inputs: s(*x), 500, warmup=20)
+            rows[f"policy_torch{suffix}_ms"] = torch_ms
+            rows[f"policy_torch{suffix}_margin_x"] = budget_ms / torch_ms
+            try:
+                import onnxruntime  # noqa: F401
+            except ImportError:
+                continue
+            with tempfile.TemporaryDirectory() as folder:
+                path = export_policy(policy, "onnx", f"{folder}/policy.onnx", raw_depth=raw)
+                run_onnx = exported_runner(path, "onnx", raw)
+                onnx_ms = 1e3 * _timeit(lambda r=run_onnx, x=inputs: r(*x), 500, warmup=20)
+            rows[f"policy_onnx{suffix}_ms"] = onnx_ms
+            rows[f"policy_onnx{suffix}_margin_x"] = budget_ms / onnx_ms
+    finally:
+        torch.set_num_threads(threads)
+    return rows
+
+
 BENCHMARKS = {
     "step": bench_step,
     "train": bench_train,
     "render": bench_render,
+    "policy": bench_policy,
 }
 
 

@@ -10,9 +10,9 @@ import sys
 
 from taichi_quad import __version__
 
-from . import bench, demo, evaluate, train
+from . import bench, demo, evaluate, export, train
 
-COMMANDS = (train, evaluate, demo, bench)
+COMMANDS = (train, evaluate, demo, bench, export)
 
 
 def build_parser() -> argparse.ArgumentParser:
