@@ -48,16 +48,31 @@ def test_backward_matches_twin_autograd_over_rollout(decay_alpha, decay_mode):
 @pytest.mark.parametrize("batch", [64, dyn.SERIAL_BELOW])  # the serial and the parallel loop
 @pytest.mark.parametrize("decay_alpha, decay_mode", [(0.0, "state"), (0.92, "state"),
                                                      (0.92, "position_velocity")])
-def test_autodiff_backward_equals_hand_written_vjp(batch, decay_alpha, decay_mode):
+def test_step_gradient_equals_twin_autograd_to_1e_12(batch, decay_alpha, decay_mode):
+    """One step's backward (Taichi autodiff, then the decay) against torch autograd of
+    the twin, both float64, over every state and action component."""
     state, action, params = random_state_and_params(batch, seed=12)
     state[0, dyn.V:dyn.V + 3] = params[0, dyn.PARAM_WIND:dyn.PARAM_WIND + 3]  # v_rel = 0: |v_rel| has a kink
-    inputs = torch.cat([state, action, params], dim=1)
     grad_out = torch.randn(batch, dyn.STATE_DIM, generator=torch.Generator().manual_seed(13), dtype=torch.float64)
-    mode = dyn.DECAY_MODE_IDS[decay_mode]
-    new = dyn.step_vjp(inputs, grad_out, decay_alpha, mode)
-    old = dyn.step_vjp_hand_written(inputs, grad_out, decay_alpha, mode)
-    for got, want in zip(new, old, strict=True):
+    grads = []
+    for step in (dyn.dynamics_step, reference_step):
+        s, a = state.clone().requires_grad_(True), action.clone().requires_grad_(True)
+        grads.append(torch.autograd.grad(step(s, a, params, decay_alpha, decay_mode), (s, a), grad_out))
+    for got, want in zip(*grads, strict=True):
+        assert torch.isfinite(got).all()
         torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+
+
+def test_step_backward_leaves_the_incoming_gradient_unchanged():
+    """Taichi's gradient kernel zeroes the output gradient it reads: it gets a copy."""
+    state, action, params = random_state_and_params(4, seed=14)
+    state.requires_grad_(True)
+    grad_out = torch.ones(4, dyn.STATE_DIM, dtype=torch.float64)
+    for _ in range(2):  # gradients of repeated backward calls add up in state.grad
+        dyn.dynamics_step(state, action, params, 0.92).backward(grad_out)
+    assert torch.equal(grad_out, torch.ones_like(grad_out))
+    first = torch.autograd.grad(dyn.dynamics_step(state, action, params, 0.92), state, grad_out)[0]
+    torch.testing.assert_close(state.grad, 2 * first, rtol=0, atol=0)
 
 
 def test_gradcheck_float64_several_steps_decay_off():

@@ -1,5 +1,5 @@
 """Plain-PyTorch twin of `taichi_quad.dynamics`, differentiated by autograd.
-Used only by the tests, to check the Taichi forward and its hand-written backward."""
+Used only by the tests, to check the Taichi forward, its autodiff backward and the decay."""
 import torch
 
 from taichi_quad import dynamics as dyn
@@ -13,6 +13,13 @@ def normalize(w):
 
 def dot(a, b):
     return (a * b).sum(-1, keepdim=True)
+
+
+def speed(v):
+    """|v| with derivative 0 at v = 0 (as `dyn.speed_of`)."""
+    vv = dot(v, v)
+    moving = vv > 0
+    return torch.where(moving, torch.sqrt(torch.where(moving, vv, torch.ones_like(vv))), torch.zeros_like(vv))
 
 
 class ScaleGrad(torch.autograd.Function):
@@ -58,8 +65,7 @@ def reference_step(state, action, params, decay_alpha=0.0, decay_mode="state"):
 
     u_hat_next = s * u_delayed * (1 - e_lambda) + u_hat * e_lambda
     v_rel = v - wind
-    speed = torch.sqrt((v_rel * v_rel).sum(-1, keepdim=True))
-    drag = (-quad * speed * v_rel - lin * dot(e0, v_rel) * e0 - lin * dot(e1, v_rel) * e1
+    drag = (-quad * speed(v_rel) * v_rel - lin * dot(e0, v_rel) * e0 - lin * dot(e1, v_rel) * e1
             - lin_up * dot(e2, v_rel) * e2)
     a_next = u_hat_next + gravity + dist + drag
     v_next = v + 0.5 * (a + a_next) * dt
