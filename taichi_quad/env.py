@@ -27,6 +27,16 @@ def check_tensor(name: str, x, shape: tuple, dtype: torch.dtype) -> torch.Tensor
     return x
 
 
+class NonFiniteStateError(ValueError):
+    """An environment's action or simulated state is NaN or inf (the message names the
+    environment, the step and the input)."""
+
+
+def _first_nonfinite_row(x: torch.Tensor) -> int | None:
+    bad = ~torch.isfinite(x.detach()).all(dim=1)
+    return int(bad.nonzero()[0, 0]) if bool(bad.any()) else None
+
+
 class QuadEnv:
     """B point-mass quadrotors with latency, drag, wind and disturbances.
 
@@ -176,6 +186,11 @@ class QuadEnv:
         if self.state is None:
             raise RuntimeError("call reset() before step()")
         B = self.batch_size
+        if isinstance(action, torch.Tensor) and tuple(action.shape) == (B, 3) and action.device.type == "cpu":
+            i = _first_nonfinite_row(action)
+            if i is not None:
+                raise NonFiniteStateError(f"step {self.step_count}: the action of environment {i} contains "
+                                          f"NaN or inf: {action[i].detach().tolist()}")
         check_tensor("action", action, (B, 3), self.dtype)
         if heading is None:
             heading = self.heading_to_goal(self.p)
@@ -187,7 +202,16 @@ class QuadEnv:
                             heading.detach().to(torch.float64), self._tail_params], dim=1)
         params = params.to(self.dtype).contiguous()
         c = self.config
-        self.state = dyn.dynamics_step(self.state, action, params, c.decay_alpha, c.decay_mode)
+        state = dyn.dynamics_step(self.state, action, params, c.decay_alpha, c.decay_mode)
+        i = _first_nonfinite_row(state)
+        if i is not None:
+            parts = [name for name, lo in (("position", dyn.P), ("velocity", dyn.V), ("acceleration", dyn.A),
+                                           ("filtered command", dyn.U_HAT), ("attitude", dyn.ROT))
+                     if not bool(torch.isfinite(state[i, lo:lo + (9 if lo == dyn.ROT else 3)].detach()).all())]
+            raise NonFiniteStateError(
+                f"step {self.step_count}: the state of environment {i} became NaN or inf "
+                f"({', '.join(parts) or 'state'}) from its input action {action[i].detach().tolist()}")
+        self.state = state
         self.step_count += 1
         if self.scene is not None and self.scene.has_motion:
             self.scene = self.scene.advance(dt)

@@ -59,6 +59,9 @@ ROW_FIELDS = {"spheres": "[x, y, z, r]", "cylinders": "[x, y, r]", "cylinders_h"
               "boxes": "[cx, cy, cz, hx, hy, hz]", "sphere_velocities": "[vx, vy, vz]"}
 
 TensorOrFloat = torch.Tensor | float
+MAX_COORDINATE = 1e6
+"""|x| (m, m/s) allowed for any scene number: beyond it float32 geometry loses all precision."""
+MAX_SCENE_FILE_BYTES = 64 << 20
 
 
 def _per_env(value, batch_size: int, dtype: torch.dtype, fill: float) -> torch.Tensor:
@@ -144,7 +147,9 @@ class Scene:
                 raise ValueError(f"{key} must have shape [{batch_size}, 3], got {list(t.shape)}")
             return t.contiguous()
 
-        return Scene(
+        if not isinstance(name, str):
+            raise ValueError(f"name must be a string, got {name!r}")
+        scene = Scene(
             spheres=lists["spheres"], cylinders=lists["cylinders"],
             cylinders_h=lists["cylinders_h"], boxes=lists["boxes"],
             ground_z=_per_env(ground_z, batch_size, dtype, -math.inf),
@@ -154,6 +159,39 @@ class Scene:
             cylinder_velocities=velocities(cylinder_velocities, "cylinder_velocities",
                                            lists["cylinders"].shape[1], 2),
             start=point(start, "start"), goal=point(goal, "goal"), name=name)
+        scene.check_values()
+        return scene
+
+    def check_values(self) -> None:
+        """What `from_dict` checks of a file, for any scene batch: every number finite and
+        within MAX_COORDINATE, no negative radius or half extent; ground_z may be -inf
+        (no ground) and ceiling_z +inf (no ceiling), nothing else infinite. ValueError
+        names the field, scene and row."""
+        for key in ("spheres", "cylinders", "cylinders_h", "boxes", "sphere_velocities",
+                    "cylinder_velocities", "start", "goal"):
+            t = getattr(self, key)
+            if t is None or t.numel() == 0:
+                continue
+            bad = ~torch.isfinite(t) | (t.abs() > MAX_COORDINATE)
+            if bool(bad.any()):
+                where = bad.nonzero()[0].tolist()
+                row = f" row {where[1]}" if t.dim() == 3 else ""
+                raise ValueError(f"{key} of scene {where[0]}{row}: {t[tuple(where[:-1])].tolist()} "
+                                 f"has a non-finite value or one beyond +-{MAX_COORDINATE:g}")
+        for key, sizes in (("spheres", slice(3, 4)), ("cylinders", slice(2, 3)), ("cylinders_h", slice(2, 3)),
+                           ("boxes", slice(3, 6))):
+            t = getattr(self, key)
+            if t.numel() and bool((t[..., sizes] < 0).any()):
+                b, i = (t[..., sizes] < 0).any(dim=-1).nonzero()[0].tolist()
+                what = "half extent" if key == "boxes" else "radius"
+                raise ValueError(f"{key} of scene {b} row {i}: negative {what} in {t[b, i].tolist()}")
+        for key, allowed in (("ground_z", -math.inf), ("ceiling_z", math.inf)):
+            t = getattr(self, key)
+            bad = ~((torch.isfinite(t) & (t.abs() <= MAX_COORDINATE)) | (t == allowed))
+            if bool(bad.any()):
+                b = int(bad.nonzero()[0, 0])
+                raise ValueError(f"{key} of scene {b} is {t[b].item()}: must be a finite number within "
+                                 f"+-{MAX_COORDINATE:g} or {allowed} (absent)")
 
     # -- properties --------------------------------------------------------------------
     @property
@@ -261,8 +299,9 @@ class Scene:
                         or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in row)):
                     raise ValueError(f"scene key '{key}' row {i}: expected {width} numbers "
                                      f"{ROW_FIELDS[key]}, got {row!r}")
-                if not all(math.isfinite(x) for x in row):
-                    raise ValueError(f"scene key '{key}' row {i}: non-finite value in {row!r}")
+                if not all(_finite_number(x) for x in row):
+                    raise ValueError(f"scene key '{key}' row {i}: non-finite value or one beyond "
+                                     f"+-{MAX_COORDINATE:g} in {row!r}")
                 if key in ("spheres", "cylinders", "cylinders_h") and row[-1] < 0:
                     raise ValueError(f"scene key '{key}' row {i}: negative radius {row[-1]}")
                 if key == "boxes" and min(row[3:]) < 0:
@@ -277,8 +316,9 @@ class Scene:
         for key in ("ground_z", "ceiling_z"):
             if key in d and d[key] is not None:
                 x = d[key]
-                if not isinstance(x, (int, float)) or isinstance(x, bool) or not math.isfinite(x):
-                    raise ValueError(f"scene key '{key}' must be a finite number, got {x!r}")
+                if not isinstance(x, (int, float)) or isinstance(x, bool) or not _finite_number(x):
+                    raise ValueError(f"scene key '{key}' must be a finite number within "
+                                     f"+-{MAX_COORDINATE:g}, got {x!r}")
                 scalars[key] = float(x)
         points = {}
         for key in ("start", "goal"):
@@ -286,7 +326,7 @@ class Scene:
                 x = d[key]
                 if (not isinstance(x, (list, tuple)) or len(x) != 3
                         or not all(isinstance(c, (int, float)) and not isinstance(c, bool)
-                                   and math.isfinite(c) for c in x)):
+                                   and _finite_number(c) for c in x)):
                     raise ValueError(f"scene key '{key}' must be [x, y, z] (3 finite numbers), got {x!r}")
                 points[key] = torch.tensor([x], dtype=dtype)
         name = d.get("name", "")
@@ -327,17 +367,53 @@ class Scene:
 
 def load_scene(path: str, dtype: torch.dtype = torch.float64) -> Scene:
     """Read a JSON scene file (a batch of one). A bare name like "forest_small" is
-    looked up in the package's `scenes/` folder."""
+    looked up in the package's `scenes/` folder. A file that cannot be read or is not
+    a valid scene (missing, a folder, too large, not UTF-8, not JSON, nested too deep,
+    absurd numbers) raises ValueError naming the file."""
+    if not isinstance(path, str) or not path:
+        raise ValueError(f"scene file name must be a non-empty string, got {path!r}")
     if not os.path.exists(path):
         bundled = os.path.join(os.path.dirname(__file__), "scenes", path if path.endswith(".json") else path + ".json")
         if os.path.exists(bundled):
             path = bundled
-    with open(path) as f:
-        try:
-            d = json.load(f)
-        except json.JSONDecodeError as e:
-            raise ValueError(f"{path}: not valid JSON: {e}") from e
-    return Scene.from_dict(d, dtype=dtype)
+    if not os.path.exists(path):
+        raise ValueError(f"scene file {path}: does not exist")
+    if os.path.isdir(path):
+        raise ValueError(f"scene file {path}: is a folder, not a file")
+    try:
+        size = os.path.getsize(path)
+        if size > MAX_SCENE_FILE_BYTES:
+            raise ValueError(f"scene file {path}: {size} bytes, more than the {MAX_SCENE_FILE_BYTES} allowed")
+        with open(path, "rb") as f:
+            text = f.read().decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        raise ValueError(f"scene file {path}: not UTF-8 text ({e.reason} at byte {e.start})") from None
+    except OSError as e:
+        raise ValueError(f"scene file {path}: cannot be read: {e.strerror or e}") from None
+    try:
+        d = json.loads(text, parse_constant=_reject_constant)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"scene file {path}: not valid JSON: {e}") from None
+    except RecursionError:
+        raise ValueError(f"scene file {path}: nested too deeply to be a scene") from None
+    except ValueError as e:  # NaN/Infinity literals, integers with too many digits
+        raise ValueError(f"scene file {path}: {e}") from None
+    try:
+        return Scene.from_dict(d, dtype=dtype)
+    except (ValueError, RecursionError, OverflowError) as e:
+        raise ValueError(f"scene file {path}: {e}") from None
+
+
+def _reject_constant(name: str):
+    raise ValueError(f"{name} is not a number a scene can hold")
+
+
+def _finite_number(x) -> bool:
+    """A real number (not bool) that is finite and within +-MAX_COORDINATE."""
+    try:
+        return math.isfinite(x) and abs(x) <= MAX_COORDINATE
+    except OverflowError:  # an int too large for a float
+        return False
 
 
 def save_scene(scene: Scene, path: str, i: int = 0) -> None:
