@@ -83,8 +83,7 @@ def _rendering_of_one_iteration(cfg, policy, iteration: int) -> float:
     can remove."""
     from taichi_quad import QuadEnv
 
-    from ..bptt.trainer import episode_env
-    from ..rollout import rollout
+    from ..bptt.trainer import episode_env, fly
 
     class TimedEnv(QuadEnv):
         seconds = 0.0
@@ -95,9 +94,8 @@ def _rendering_of_one_iteration(cfg, policy, iteration: int) -> float:
             TimedEnv.seconds += time.perf_counter() - t0
             return out
 
-    env, max_speed, margin, generator = episode_env(cfg, iteration, env_type=TimedEnv)
     with torch.no_grad():
-        rollout(policy, env, cfg.horizon, max_speed, margin, generator, substeps=cfg.substeps)
+        fly(cfg, policy, episode_env(cfg, iteration, env_type=TimedEnv))
     return TimedEnv.seconds
 
 
@@ -219,28 +217,42 @@ BENCHMARKS = {
 
 
 def add_parser(sub) -> None:
-    bench = sub.add_parser("bench", help="run the project's benchmarks and print one row each")
-    bench.add_argument("--json", metavar="OUT", help="write all rows as one flat JSON object")
-    bench.add_argument("--only", metavar="NAMES", help=f"comma-separated subset of: {', '.join(BENCHMARKS)}")
+    from .checks import name_list, writable_file_path
+    from .options import add_command, add_quiet
+
+    bench = add_command(sub, "bench", help="run the project's benchmarks and print one row each")
+    bench.add_argument("--json", metavar="OUT", type=writable_file_path, help="write all rows as one flat JSON object")
+    bench.add_argument("--only", metavar="NAMES", type=name_list(BENCHMARKS),
+                       help=f"comma-separated subset of: {', '.join(BENCHMARKS)} (default: all)")
+    add_quiet(bench)
     bench.set_defaults(func=run)
 
 
 def run(args) -> int:
-    run_bench(json_out=args.json, only=args.only)
+    run_bench(json_out=args.json, only=args.only, quiet=args.quiet)
     return 0
 
 
-def run_bench(json_out: str | None = None, only: str | None = None) -> dict:
-    names = list(BENCHMARKS) if not only else [n.strip() for n in only.split(",") if n.strip()]
+def run_bench(json_out: str | None = None, only=None, quiet: bool = True) -> dict:
+    """Run the benchmarks named in `only` (a list or a comma-separated string; default
+    all), one printed line per number; a tqdm bar over the benchmarks unless quiet."""
+    from tqdm import tqdm
+
+    if isinstance(only, str):
+        only = [n.strip() for n in only.split(",") if n.strip()]
+    names = list(BENCHMARKS) if not only else list(only)
     unknown = [n for n in names if n not in BENCHMARKS]
     if unknown:
         raise SystemExit(f"unknown benchmark(s) {unknown}; known: {sorted(BENCHMARKS)}")
     rows: dict = {"torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count()}
-    for name in names:
+    bar = tqdm(names, unit="benchmark", desc="bench", disable=quiet, dynamic_ncols=True)
+    for name in bar:
+        bar.set_postfix_str(name)
         result = BENCHMARKS[name]()
         for key, value in result.items():
-            print(f"{key:32s} {value:12.4f}", flush=True)
+            bar.write(f"{key:32s} {value:12.4f}")
         rows.update(result)
+    bar.close()
     if json_out:
         os.makedirs(os.path.dirname(os.path.abspath(json_out)), exist_ok=True)
         with open(json_out, "w") as f:

@@ -6,30 +6,45 @@ import json
 import os
 import time
 
+from taichi_quad import scene_family_names
+
+from .checks import int_in_range, writable_dir_path
+from .evaluate import MAX_EPISODES, MAX_SPEED, episodes, scene_names, speeds
+from .options import add_command, add_quiet
+
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("demo", help="the main job: train the quick preset, evaluate, plot")
-    p.add_argument("--out", default="runs/demo", help="output directory")
-    p.add_argument("--iters", type=int, help="override the quick preset's iterations")
-    p.add_argument("--episodes", type=int, default=32, help="evaluation episodes per scene and speed")
-    p.add_argument("--eval-scenes", default="random,forest,urban", help="scene families to evaluate")
-    p.add_argument("--eval-speeds", default="2,4", help="target speeds to evaluate (m/s)")
+    p = add_command(sub, "demo", help="the main job: train the quick preset, evaluate, plot",
+                    description="The main job: train the quick preset (a few minutes on a CPU), evaluate the "
+                                "result, write the table and the figures.")
+    p.add_argument("--out", default="runs/demo", type=writable_dir_path, metavar="DIR",
+                   help="output directory (checkpoint, metrics, eval.json, plots)")
+    p.add_argument("--iters", type=int_in_range(1, 100_000_000), metavar="N",
+                   help="training iterations, at least 1 (default: the quick preset's 300)")
+    p.add_argument("--episodes", type=episodes, default=32, metavar="N",
+                   help=f"evaluation episodes per scene and speed, in [1, {MAX_EPISODES}]")
+    p.add_argument("--eval-scenes", type=scene_names, default=["random", "forest", "urban"], metavar="NAMES",
+                   help=f"comma-separated scene families to evaluate, of: {', '.join(scene_family_names())}")
+    p.add_argument("--eval-speeds", type=speeds, default=[2.0, 4.0], metavar="V1,V2",
+                   help=f"comma-separated target speeds to evaluate (m/s), each in (0, {MAX_SPEED:g}]")
+    add_quiet(p)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     from ..bptt.config import preset
     from ..bptt.trainer import train
-    from ..evaluation.evaluate import evaluate, format_table, write_json
+    from ..evaluation.evaluate import format_table, write_json
+    from .evaluate import run_evaluation
 
     out = args.out
     cfg = preset("quick")
-    if args.iters:
+    if args.iters is not None:
         cfg.iters = args.iters
     print(f"[1/2] training the quick preset: {cfg.iters} iterations, batch {cfg.batch_size}, "
           f"{cfg.horizon} steps, into {out}", flush=True)
     t0 = time.time()
-    train(cfg, out, progress=True)
+    train(cfg, out, progress=not args.quiet)
     train_s = time.time() - t0
     with open(os.path.join(out, "metrics.jsonl")) as f:
         rows = [json.loads(line) for line in f]
@@ -41,8 +56,8 @@ def run(args) -> int:
           f"speed {mean(rows[-k:], 'avg_speed'):.2f} m/s", flush=True)
     ckpt = os.path.join(out, "checkpoint.pt")
     print(f"[2/2] evaluating {ckpt}", flush=True)
-    report = evaluate(ckpt, scenes=args.eval_scenes.split(","), speeds=[float(s) for s in args.eval_speeds.split(",")],
-                      episodes=args.episodes, seed=0, plots_dir=os.path.join(out, "plots"), progress=None)
+    report = run_evaluation(ckpt, args.eval_scenes, [], args.eval_speeds, args.episodes, 0,
+                            os.path.join(out, "plots"), args.quiet)
     print(format_table(report))
     write_json(report, os.path.join(out, "eval.json"))
     print(f"results: {out}/eval.json, figures: {out}/plots, TensorBoard: tensorboard --logdir {out}/tb")

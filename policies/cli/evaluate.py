@@ -1,40 +1,119 @@
 """`taichi-quad eval`: success rate and speed of a checkpoint per scene and speed."""
 from __future__ import annotations
 
+import argparse
+import os
 import sys
 
 from taichi_quad import scene_family_names
 
+from ..bptt.config import MAX_SEED
+from .checks import float_in_range, float_list, int_in_range, name_list, writable_dir_path, writable_file_path
+from .options import add_command, add_quiet
+from .pretrained import checkpoint_argument
+
+# The ranges every command that flies episodes accepts.
+MAX_SPEED = 50.0
+"""m/s: the simulator has no speed limit, but no policy here was trained above 10."""
+MAX_EPISODES = 65_536
+"""Episodes of one (scene, speed) row are flown as one batch."""
+speed = float_in_range(0.0, MAX_SPEED, low_open=True)
+speed.__doc__ = f"A target speed in (0, {MAX_SPEED:g}] m/s."
+speeds = float_list(speed)
+episodes = int_in_range(1, MAX_EPISODES)
+seed = int_in_range(0, MAX_SEED)
+drone_radius = float_in_range(0.0, 5.0, low_open=True)
+goal_radius = float_in_range(0.0, 1000.0, low_open=True)
+time_limit = float_in_range(0.0, 3600.0, low_open=True)
+scene_names = name_list(scene_family_names)
+
+
+def scene_file(text: str) -> str:
+    """argparse `type=`: an existing JSON scene file."""
+    if not os.path.isfile(text):
+        raise argparse.ArgumentTypeError(f"no scene file {text!r}")
+    return text
+
+
+def add_episode_options(p: argparse.ArgumentParser, seed_default: int = 0) -> None:
+    """--seed, --drone-radius, --goal-radius, --time-limit (eval and render)."""
+    p.add_argument("--seed", type=seed, default=seed_default, metavar="S",
+                   help=f"seed of the scenes, starts and dynamics drawn, integer in [0, {MAX_SEED}]")
+    p.add_argument("--drone-radius", type=drone_radius, default=0.15, metavar="M",
+                   help="collision radius (m): an episode fails when the drone's centre comes closer than this "
+                        "to an obstacle, in (0, 5]")
+    p.add_argument("--goal-radius", type=goal_radius, default=5.0, metavar="M",
+                   help="success radius (m) around the goal, in (0, 1000]")
+    p.add_argument("--time-limit", type=time_limit, metavar="S",
+                   help="episode time limit in seconds, in (0, 3600] (default 2 x distance / speed + 5)")
+
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("eval", help="success rate and speed of a checkpoint per scene and speed")
-    p.add_argument("checkpoint", metavar="CKPT")
-    p.add_argument("--scenes", metavar="NAMES",
-                   help=f"comma-separated families: {', '.join(scene_family_names())} (default all)")
-    p.add_argument("--scene-file", action="append", metavar="F", help="a JSON scene file (repeatable)")
-    p.add_argument("--speeds", default="4,7,10,13", help="target speeds in m/s (default 4,7,10,13)")
-    p.add_argument("--episodes", type=int, default=64, help="episodes per scene and speed")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--drone-radius", type=float, default=0.15, help="collision radius (m)")
-    p.add_argument("--goal-radius", type=float, default=5.0, help="success radius (m)")
-    p.add_argument("--time-limit", type=float, help="seconds (default 2 x distance / speed + 5)")
-    p.add_argument("--json", metavar="OUT", help="write the results as JSON")
-    p.add_argument("--plots", metavar="DIR", help="write figures into DIR")
+    p = add_command(sub, "eval", help="success rate and speed of a checkpoint per scene and speed",
+                    description="Success rate and speed of a checkpoint per scene family and target speed "
+                                "(protocol: README, 'Evaluation').")
+    p.add_argument("checkpoint", metavar="CKPT", type=checkpoint_argument,
+                   help="a checkpoint file, or the name of a shipped policy (taichi-quad list-pretrained)")
+    p.add_argument("--scenes", metavar="NAMES", type=scene_names,
+                   help=f"comma-separated scene families, of: {', '.join(scene_family_names())} "
+                        "(default: all, unless --scene-file is given)")
+    p.add_argument("--scene-file", action="append", metavar="F", type=scene_file,
+                   help="a JSON scene file with start and goal (repeatable)")
+    p.add_argument("--speeds", type=speeds, default=[4.0, 7.0, 10.0, 13.0], metavar="V1,V2",
+                   help=f"comma-separated target speeds in m/s, each in (0, {MAX_SPEED:g}]")
+    p.add_argument("--episodes", type=episodes, default=64, metavar="N",
+                   help=f"episodes per scene and speed, in [1, {MAX_EPISODES}]")
+    add_episode_options(p)
+    p.add_argument("--json", metavar="OUT", type=writable_file_path, help="write the results as JSON")
+    p.add_argument("--plots", metavar="DIR", type=writable_dir_path, help="write figures into DIR")
+    add_quiet(p)
     p.set_defaults(func=run)
 
 
-def run(args) -> int:
-    from ..evaluation.evaluate import DEFAULT_SCENES, evaluate, format_table, write_json
+class RowBar:
+    """A tqdm bar over the rows (scene, speed) of an evaluation, episodes as postfix;
+    a callable for `evaluate(progress=...)`."""
 
+    def __init__(self, rows: int, episodes: int, plots: bool, quiet: bool, desc: str = "eval"):
+        from tqdm import tqdm
+
+        self.episodes, self.plots = episodes, plots
+        self.bar = tqdm(total=rows, unit="row", desc=desc, disable=quiet, dynamic_ncols=True, file=sys.stderr)
+
+    def __call__(self, row_text: str) -> None:
+        self.bar.update(1)
+        done = self.bar.n
+        self.bar.set_postfix_str(f"{done * self.episodes} episodes; last: {' '.join(row_text.split()[:4])}")
+        if self.plots and done == self.bar.total:
+            self.bar.set_description("eval (writing plots)")
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def run_evaluation(checkpoint, scenes, scene_files, speeds, episodes, seed, plots_dir, quiet, **kwargs) -> dict:
+    """`evaluate` with a progress bar (unless quiet); returns the report."""
+    from ..evaluation.evaluate import evaluate
+
+    rows = len(speeds) * (len(scenes) + len(scene_files))
+    bar = RowBar(rows, episodes, bool(plots_dir), quiet)
     try:
-        speeds = [float(s) for s in args.speeds.split(",") if s.strip()]
-        scenes = [s.strip() for s in args.scenes.split(",") if s.strip()] if args.scenes else []
-        if args.scenes is None and not args.scene_file:
-            scenes = list(DEFAULT_SCENES)
-        report = evaluate(args.checkpoint, scenes=scenes, scene_files=args.scene_file or [],
-                          speeds=speeds, episodes=args.episodes, seed=args.seed,
-                          drone_radius=args.drone_radius, goal_radius=args.goal_radius,
-                          time_limit=args.time_limit, plots_dir=args.plots, progress=None)
+        return evaluate(checkpoint, scenes=scenes, scene_files=scene_files, speeds=speeds, episodes=episodes,
+                        seed=seed, plots_dir=plots_dir, progress=bar, **kwargs)
+    finally:
+        bar.close()
+
+
+def run(args) -> int:
+    from ..evaluation.evaluate import DEFAULT_SCENES, format_table, write_json
+
+    scenes = list(args.scenes or [])
+    if args.scenes is None and not args.scene_file:
+        scenes = list(DEFAULT_SCENES)
+    try:
+        report = run_evaluation(args.checkpoint, scenes, args.scene_file or [], args.speeds, args.episodes,
+                                args.seed, args.plots, args.quiet, drone_radius=args.drone_radius,
+                                goal_radius=args.goal_radius, time_limit=args.time_limit)
     except ValueError as exc:
         print(f"taichi-quad eval: error: {exc}", file=sys.stderr)
         return 2

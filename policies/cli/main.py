@@ -1,24 +1,30 @@
 """The `taichi-quad` command line: one entry point, one module per subcommand (each has
 `add_parser(subparsers)` and `run(args) -> exit status`).
 
+Every option's value is checked while the command line is parsed (argparse `type=`
+validators, `checks.py`; the config fields' from their dataclasses, `options.py`): a bad
+value ends the command with one line naming the option and what it allows, exit
+status 2, before anything is trained, flown or written.
+
 It lives in `policies` because its jobs use both packages; `taichi_quad` itself never
 imports `policies`."""
 from __future__ import annotations
 
-import argparse
 import sys
 
 from taichi_quad import __version__
 
-from . import bench, demo, evaluate, export, train
+from . import bench, demo, evaluate, export, pretrained, render, train
+from .options import CLIParser, HelpFormatter
 
-COMMANDS = (train, evaluate, demo, bench, export)
+COMMANDS = (train, evaluate, demo, render, pretrained, bench, export)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="taichi-quad",
-        description="Differentiable quadrotor simulation and vision-based agile flight by BPTT.")
+def build_parser() -> CLIParser:
+    parser = CLIParser(
+        prog="taichi-quad", formatter_class=HelpFormatter,
+        description="Differentiable quadrotor simulation and vision-based agile flight by BPTT. "
+                    "`taichi-quad COMMAND --help` explains each command's options.")
     parser.add_argument("--version", action="version", version=f"taichi-quad {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for command in COMMANDS:

@@ -1,0 +1,129 @@
+"""The shipped policies by name, and `taichi-quad list-pretrained`.
+
+A shipped policy is a `NAME.pt` in the package folder `policies/pretrained/` (package
+data, so found through `importlib.resources` from any directory after a plain
+`pip install`). Its evaluation is the `NAME.eval.json` beside it or, failing that, the
+folder's `eval.json` when that file's `checkpoint` names `NAME.pt`. Names are
+discovered, never listed here: a `swarm.pt` dropped into the folder is shipped too.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+from importlib import resources
+
+PACKAGE = "policies"
+FOLDER = "pretrained"
+
+
+def pretrained_dir():
+    """The shipped policies' folder (a Traversable; a real folder for a normal install)."""
+    return resources.files(PACKAGE).joinpath(FOLDER)
+
+
+def shipped_names() -> list[str]:
+    """Names of the shipped policies (`NAME.pt` files), sorted."""
+    folder = pretrained_dir()
+    with contextlib.suppress(FileNotFoundError, NotADirectoryError):
+        return sorted(e.name[:-3] for e in folder.iterdir() if e.name.endswith(".pt") and e.is_file())
+    return []
+
+
+def shipped_path(name: str) -> str:
+    """File path of a shipped policy; ValueError naming the shipped ones otherwise."""
+    name = name[:-3] if name.endswith(".pt") else name
+    if name not in shipped_names():
+        raise ValueError(f"no shipped policy {name!r}; shipped: {', '.join(shipped_names()) or 'none'}")
+    return os.fspath(pretrained_dir().joinpath(f"{name}.pt"))
+
+
+def resolve_checkpoint(text: str) -> str:
+    """A checkpoint path as given, or the path of the shipped policy of that name."""
+    if os.path.isfile(text):
+        return text
+    if os.sep not in text and "/" not in text and text[:-3 if text.endswith(".pt") else None] in shipped_names():
+        return shipped_path(text)
+    if os.path.exists(text):
+        raise ValueError(f"{text} is not a file")
+    raise ValueError(f"no file {text!r} and no shipped policy of that name "
+                     f"(shipped: {', '.join(shipped_names()) or 'none'}; `taichi-quad list-pretrained`)")
+
+
+def checkpoint_argument(text: str) -> str:
+    """argparse `type=` of a CKPT argument: a file, or a shipped policy's name."""
+    try:
+        return resolve_checkpoint(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def evaluation_of(name: str) -> dict | None:
+    """The evaluation report (eval.json) of a shipped policy, or None."""
+    folder = pretrained_dir()
+    own = folder.joinpath(f"{name}.eval.json")
+    candidates = [own] if own.is_file() else []
+    shared = folder.joinpath("eval.json")
+    if shared.is_file():
+        candidates.append(shared)
+    for entry in candidates:
+        try:
+            report = json.loads(entry.read_text())
+        except (OSError, ValueError):
+            continue
+        if entry is own or os.path.basename(str(report.get("checkpoint", ""))) == f"{name}.pt":
+            return report
+    return None
+
+
+def headline(report: dict | None) -> str:
+    """One line: episodes per row and the success rate per target speed, averaged over
+    the scene families (with the best and worst family)."""
+    if not report or not report.get("results"):
+        return "no evaluation shipped"
+    rows = report["results"]
+    speeds = sorted({r["target_speed"] for r in rows})
+    parts = []
+    for v in speeds:
+        at = [r for r in rows if r["target_speed"] == v]
+        mean = sum(r["success_rate"] for r in at) / len(at)
+        parts.append(f"{mean:.0%} at {v:g} m/s")
+    families = sorted({r["scene"] for r in rows})
+    first = [r for r in rows if r["target_speed"] == speeds[0]]
+    best = max(first, key=lambda r: r["success_rate"])
+    worst = min(first, key=lambda r: r["success_rate"])
+    episodes = rows[0]["episodes"]
+    return (f"success over {len(families)} families ({episodes} episodes each): {', '.join(parts)}; "
+            f"at {speeds[0]:g} m/s best {best['scene']} {best['success_rate']:.0%}, "
+            f"worst {worst['scene']} {worst['success_rate']:.0%}")
+
+
+def listing() -> list[dict]:
+    return [{"name": n, "path": shipped_path(n), "headline": headline(evaluation_of(n))} for n in shipped_names()]
+
+
+def add_parser(sub) -> None:
+    from .checks import writable_file_path
+    from .options import add_command
+
+    p = add_command(sub, "list-pretrained", help="the shipped policies, by name, with their evaluation headline",
+                    description="The shipped policies, by name (use the name wherever a CKPT goes: "
+                                "`taichi-quad eval single_agent`), with their evaluation headline.")
+    p.add_argument("--json", metavar="OUT", type=writable_file_path, help="also write the list as JSON")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    items = listing()
+    if not items:
+        print("no shipped policies")
+    width = max([len(i["name"]) for i in items] + [4])
+    for item in items:
+        print(f"{item['name']:<{width}s}  {item['headline']}")
+        print(f"{'':<{width}s}  {item['path']}")
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        with open(args.json, "w") as f:
+            json.dump(items, f, indent=2)
+    return 0
