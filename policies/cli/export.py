@@ -6,14 +6,15 @@ import sys
 
 def add_parser(sub) -> None:
     from ..export import FORMATS, MATCH_TOLERANCE
+    from .checks import non_negative_int, writable_file_path
 
     p = sub.add_parser("export", help="write one policy step of a checkpoint as ONNX or TorchScript")
     p.add_argument("checkpoint", metavar="CKPT")
     p.add_argument("--format", choices=FORMATS, required=True)
-    p.add_argument("--out", metavar="FILE", required=True)
+    p.add_argument("--out", metavar="FILE", required=True, type=writable_file_path)
     p.add_argument("--raw-depth", action="store_true",
                    help="take the 64x48 depth image in metres (normalisation and 4x4 max-pool inside the model)")
-    p.add_argument("--check-steps", type=int, default=40, metavar="N",
+    p.add_argument("--check-steps", type=non_negative_int, default=40, metavar="N",
                    help=f"compare the file with PyTorch on N steps recorded from a rollout "
                         f"(fails above {MATCH_TOLERANCE:g}; 0 = skip)")
     p.set_defaults(func=run)
@@ -24,8 +25,6 @@ def run(args) -> int:
     from ..export import MATCH_TOLERANCE, export_policy, max_difference, record_steps
 
     try:
-        if args.check_steps < 0:
-            raise ValueError(f"--check-steps must be >= 0, got {args.check_steps}")
         policy, cfg = load_policy(args.checkpoint)
         export_policy(policy, args.format, args.out, raw_depth=args.raw_depth)
         print(f"wrote {args.out}")
