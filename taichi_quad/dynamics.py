@@ -242,3 +242,41 @@ def dynamics_step(state: torch.Tensor, action: torch.Tensor, params: torch.Tenso
     """Differentiable step on packed tensors (see the module docstring for layouts).
     Inputs are trusted here; `QuadEnv.step` validates user input."""
     return DynamicsStep.apply(state, action, params, decay_alpha, DECAY_MODE_IDS[decay_mode])
+
+
+PARAM_FIELDS = (("dt", 1), ("latency_lambda", 1), ("thrust_scale", 1), ("drag_quadratic", 1), ("drag_linear", 1),
+                ("drag_linear_up", 1), ("wind", 3), ("disturbance", 3), ("heading", 3), ("yaw_rate", 1),
+                ("gravity", 3))
+"""(name, width) of the columns of `params`, in the order of PARAM_*."""
+
+
+def pack_params(*, dt, latency_lambda, thrust_scale, drag_quadratic, drag_linear, drag_linear_up,
+                wind, disturbance, heading, yaw_rate, gravity,
+                batch_size: int | None = None, dtype: torch.dtype = torch.float64) -> torch.Tensor:
+    """The per-step parameter block `params [B, 19]` of `dynamics_step` (layout `PARAM_*`).
+
+    Scalars (dt s, latency_lambda 1/s, thrust_scale = 1 + eps_thrust, drag_quadratic
+    theta_1, drag_linear theta_2 on the forward and left axes, drag_linear_up on the up
+    axis, yaw_rate 1/s) are numbers or tensors [B]; 3-vectors (wind m/s, disturbance
+    m/s^2, heading unit horizontal, gravity g m/s^2, which the action excludes) are
+    [3] or [B, 3]. B is the largest batch among them, or `batch_size` if none has one.
+    No gradient flows into the block."""
+    values = (dt, latency_lambda, thrust_scale, drag_quadratic, drag_linear, drag_linear_up,
+              wind, disturbance, heading, yaw_rate, gravity)
+    B = batch_size or 1
+    for value, (_, width) in zip(values, PARAM_FIELDS, strict=True):
+        if isinstance(value, torch.Tensor):
+            B = max(B, value.numel() // width)
+    columns = []
+    for value, (name, width) in zip(values, PARAM_FIELDS, strict=True):
+        column = value if isinstance(value, torch.Tensor) else torch.tensor(value, dtype=torch.float64)
+        n = column.numel()
+        if n == width:
+            column = column.reshape(1, width).expand(B, width)
+        elif n == B * width:
+            column = column.reshape(B, width)
+        else:
+            raise ValueError(f"{name} has shape {list(column.shape)}, expected {width} or {B} x {width} values")
+        columns.append(column)
+    with torch.no_grad():
+        return torch.cat(columns, dim=1).to(dtype).contiguous()

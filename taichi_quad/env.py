@@ -84,15 +84,14 @@ class QuadEnv:
         self.camera_pitch_deg = c.camera_pitch_deg + on * c.camera_pitch_std_deg * self._randn(B)
         fov_factor = 2 * self._rand(B if c.camera_fov_draw == "environment" else 1) - 1
         self.camera_fov_x_half_tan = (c.camera_fov_x_half_tan * (1 + on * c.camera_fov_spread * fov_factor)).expand(B)
-        gravity = torch.tensor([0.0, 0.0, -c.gravity], dtype=torch.float64)
-        # Constant columns of the per-step parameter block.
-        self._static_params = torch.cat([
-            self.latency_lambda[:, None], self.thrust_scale[:, None],
-            self.drag_quadratic[:, None], self.drag_linear[:, None],
-            (self.drag_linear * c.drag_linear_up_scale)[:, None], self.wind,
-        ], dim=1)
-        self._tail_params = torch.cat([
-            self.yaw_rate[:, None], gravity.expand(B, 3)], dim=1)
+        # The episode's parameter block; `step` writes its per-step columns (dt,
+        # disturbance, heading) into a copy.
+        self._params = dyn.pack_params(
+            dt=c.dt, latency_lambda=self.latency_lambda, thrust_scale=self.thrust_scale,
+            drag_quadratic=self.drag_quadratic, drag_linear=self.drag_linear,
+            drag_linear_up=self.drag_linear * c.drag_linear_up_scale, wind=self.wind,
+            disturbance=self.disturbance, heading=(1.0, 0.0, 0.0), yaw_rate=self.yaw_rate,
+            gravity=(0.0, 0.0, -c.gravity), batch_size=B, dtype=self.dtype)
 
     # -- episode --------------------------------------------------------------------------
     def reset(self, start: torch.Tensor | None = None, goal: torch.Tensor | None = None,
@@ -198,9 +197,10 @@ class QuadEnv:
             heading = check_tensor("heading", heading, (B, 3), self.dtype)
         dt = self._draw_dt()
         self._advance_disturbance(dt)
-        params = torch.cat([dt[:, None], self._static_params, self.disturbance,
-                            heading.detach().to(torch.float64), self._tail_params], dim=1)
-        params = params.to(self.dtype).contiguous()
+        params = self._params.clone()
+        params[:, dyn.PARAM_DT] = dt
+        params[:, dyn.PARAM_DISTURBANCE:dyn.PARAM_DISTURBANCE + 3] = self.disturbance
+        params[:, dyn.PARAM_HEADING:dyn.PARAM_HEADING + 3] = heading.detach()
         c = self.config
         state = dyn.dynamics_step(self.state, action, params, c.decay_alpha, c.decay_mode)
         i = _first_nonfinite_row(state)

@@ -31,14 +31,11 @@ def random_state_and_params(B, seed=0, dtype=torch.float64):
     heading = rn(B, 3)
     heading[:, 2] = 0
     heading = heading / heading.norm(dim=1, keepdim=True)
-    params = torch.cat([
-        1 / 15 + 0.007 * rn(B, 1), 12 + 1.2 * rn(B, 1), 1 + 0.01 * rn(B, 1),
-        0.01 + 0.005 * torch.rand(B, 1, generator=g, dtype=torch.float64),
-        0.3 + 0.15 * torch.rand(B, 1, generator=g, dtype=torch.float64),
-        0.2 + 0.2 * torch.rand(B, 1, generator=g, dtype=torch.float64),
-        rn(B, 3), 0.2 * rn(B, 3), heading, torch.full((B, 1), 6.0, dtype=torch.float64),
-        torch.tensor([0.0, 0.0, -9.80665], dtype=torch.float64).expand(B, 3)], dim=1)
-    assert params.shape[1] == dyn.PARAM_DIM
+    rand = lambda *s: torch.rand(*s, generator=g, dtype=torch.float64)
+    params = dyn.pack_params(
+        dt=1 / 15 + 0.007 * rn(B), latency_lambda=12 + 1.2 * rn(B), thrust_scale=1 + 0.01 * rn(B),
+        drag_quadratic=0.01 + 0.005 * rand(B), drag_linear=0.3 + 0.15 * rand(B), drag_linear_up=0.2 + 0.2 * rand(B),
+        wind=rn(B, 3), disturbance=0.2 * rn(B, 3), heading=heading, yaw_rate=6.0, gravity=(0.0, 0.0, -9.80665))
     action = rn(B, 3) * 3 + torch.tensor([0, 0, 9.8], dtype=torch.float64)
     return state.to(dtype).contiguous(), action.to(dtype).contiguous(), params.to(dtype).contiguous()
 

@@ -268,3 +268,23 @@ def test_a_moving_scene_of_batch_one_is_shared_by_every_environment():
     assert env.scene.batch_size == 3
     moved = env.scene.spheres[:, 0, 1]
     torch.testing.assert_close(moved, env.time.to(moved.dtype))  # y = v t, each env its own clock
+
+
+def test_pack_params_places_each_quantity_at_its_param_column():
+    B = 5
+    per_env = {name: torch.arange(B * width, dtype=torch.float64).reshape(B, width).squeeze(1) + 100 * i
+               for i, (name, width) in enumerate(dyn.PARAM_FIELDS)}
+    params = dyn.pack_params(**per_env)
+    columns = {"dt": dyn.PARAM_DT, "latency_lambda": dyn.PARAM_LAMBDA, "thrust_scale": dyn.PARAM_THRUST_SCALE,
+               "drag_quadratic": dyn.PARAM_DRAG_QUAD, "drag_linear": dyn.PARAM_DRAG_LIN,
+               "drag_linear_up": dyn.PARAM_DRAG_LIN_UP, "wind": dyn.PARAM_WIND, "disturbance": dyn.PARAM_DISTURBANCE,
+               "heading": dyn.PARAM_HEADING, "yaw_rate": dyn.PARAM_YAW_RATE, "gravity": dyn.PARAM_GRAVITY}
+    assert params.shape == (B, dyn.PARAM_DIM) and set(columns) == set(per_env)
+    for name, value in per_env.items():
+        torch.testing.assert_close(params[:, columns[name]:columns[name] + value.reshape(B, -1).shape[1]],
+                                   value.reshape(B, -1), rtol=0, atol=0)
+    shared = dyn.pack_params(**{name: (1.0,) * width if width == 3 else 1.0 for name, width in dyn.PARAM_FIELDS},
+                             batch_size=B, dtype=torch.float32)
+    assert shared.dtype == torch.float32 and torch.equal(shared, torch.ones(B, dyn.PARAM_DIM))
+    with pytest.raises(ValueError, match="wind"):
+        dyn.pack_params(**{**per_env, "wind": torch.zeros(B - 1, 3)})
