@@ -1,65 +1,127 @@
 """One batched episode of a policy through the differentiable simulator.
 
-Shared by the trainer (with gradients) and the evaluator (without)."""
+Shared by the trainer (with gradients) and the evaluator (without). One control step k,
+with the published training loop's timing (`depth_timing="previous"`):
+  1. the policy input: the depth image of state x_{k-1} (rendered before the previous
+     step; at k = 0 that of x_0) and the state vector of x_k (`policy_state`);
+  2. the head's outputs a_pred, v_pred (yaw-aligned frame) give the command
+     c = a_pred - v_pred (`damped_command`; the velocity estimate acts as a damping
+     term) and the environment's action u = Y c + (0, 0, g) (`policy_action`);
+  3. `env.step(u)`: the simulator applies the previous step's action (its one-step
+     delay) and moves to x_{k+1}; the obstacle distances of x_{k+1} are sampled.
+"""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import torch
 
 from .network import CRNNPolicy
-from .observation import policy_state, thrust_action, yaw_frame
+from .observation import clip_speed, policy_state, target_velocity, thrust_action, yaw_frame
+
+DEPTH_TIMINGS = ("previous", "same")
+"""`previous`: the image is one control step older than the state (published code);
+`same`: image and state of the same step."""
+DISTANCE_SAMPLINGS = ("velocity", "chord")
+"""`velocity`: S points p + v tau, tau evenly in [0, dt] from the new state (published
+code); `chord`: S points on the flown segment p_k -> p_{k+1}, fractions 1/S .. 1."""
 
 
 @dataclass
 class Trajectory:
     """Time-major records of one rollout of T steps over B environments. Entries at
-    index k are the state after step k (k = 0..T-1)."""
+    index k are the state after step k (x_{k+1}) unless said otherwise."""
     p: torch.Tensor                # [T, B, 3]
     v: torch.Tensor                # [T, B, 3]
     a: torch.Tensor                # [T, B, 3]
-    action: torch.Tensor           # [T, B, 3] thrust command sent to the env
-    v_estimate: torch.Tensor       # [T, B, 3] the head's velocity estimate (world frame)
-    distance: torch.Tensor         # [T, B] centre-to-obstacle distance, min over sub-steps
+    action: torch.Tensor           # [T, B, 3] thrust acceleration sent to the env at step k
+    command: torch.Tensor          # [T, B, 3] commanded net acceleration u_k - (0, 0, g) (0 at hover)
+    v_estimate: torch.Tensor       # [T, B, 3] the head's velocity estimate at step k (world frame)
+    v_observed: torch.Tensor       # [T, B, 3] true velocity of the state x_k the policy observed
+    v_set: torch.Tensor            # [T, B, 3] target velocity the policy was given at step k
+    sample_distance: torch.Tensor  # [T, B, S] centre-to-obstacle distance at the S samples of step k
+    distance: torch.Tensor         # [T, B] min over the samples
     dt: torch.Tensor               # [T, B]
     goal: torch.Tensor             # [B, 3]
     max_speed: torch.Tensor        # [B]
     margin: torch.Tensor           # [B]
     start: torch.Tensor            # [B, 3]
+    sample_dt: float = 1.0 / 15.0  # time between consecutive samples' instants (velocity sampling)
     depth: list = field(default_factory=list)   # per step [B, 12, 16] (when recorded)
     stem_inputs: list = field(default_factory=list)
     stem_features: list = field(default_factory=list)
 
     @property
     def approach_speed(self) -> torch.Tensor:
-        """v_c = -d(distance)/dt, by finite differences (no gradient); 0 at the start."""
+        """v_c = -d(distance)/dt per step, by finite differences (no gradient); 0 at the start."""
         d = self.distance.detach()
         prev = torch.cat([d[:1], d[:-1]], dim=0)
         return (prev - d) / self.dt
 
 
+def policy_action(policy: CRNNPolicy, feature: torch.Tensor, state: torch.Tensor, hidden: torch.Tensor,
+                  frame: torch.Tensor, gravity: float, damped_command: bool = True):
+    """One recurrent step of the policy from its depth feature and state vector; returns
+    (action u [B, 3] world thrust acceleration, velocity estimate [B, 3] world, new hidden).
+    u = Y (a_pred - v_pred) + (0, 0, g) with `damped_command`, else Y a_pred + (0, 0, g)."""
+    a_pred, v_pred, hidden = policy.recurrent_step(feature, state, hidden)
+    command = a_pred - v_pred if damped_command else a_pred
+    return thrust_action(frame, command, gravity), torch.einsum("bij,bj->bi", frame, v_pred), hidden
+
+
+def drifting_target(target: torch.Tensor, drift_angle: torch.Tensor) -> torch.Tensor:
+    """The target vector turned about world z by `drift_angle [B]` (rad): the
+    odometry-free target, frozen at its first value and rotated every step."""
+    c, s = torch.cos(drift_angle), torch.sin(drift_angle)
+    x, y = target[:, 0], target[:, 1]
+    return torch.stack([c * x - s * y, s * x + c * y, target[:, 2]], dim=1)
+
+
 def rollout(policy: CRNNPolicy, env, horizon: int, max_speed: torch.Tensor, margin: torch.Tensor,
-            generator: torch.Generator, substeps: int = 10, batched_stem: bool = False,
-            record_depth: bool = False, done_fn=None) -> Trajectory:
-    """Fly `policy` for `horizon` steps in `env` (already reset). With `done_fn(p [B, 3],
-    distance [B]) -> [B] bool` (evaluation), stop early once every environment has been
-    done at some step.
+            generator: torch.Generator, substeps: int = 10, distance_sampling: str = "chord",
+            depth_timing: str = "same", damped_command: bool = True, yaw_drift: torch.Tensor | None = None,
+            batched_stem: bool = False, record_depth: bool = False, done_fn=None) -> Trajectory:
+    """Fly `policy` for `horizon` steps in `env` (already reset); see the module docstring.
+
+    `yaw_drift [B]` (rad per step): the target vector is frozen at goal - p_0 and turned
+    by this angle every step, and the forward axis turns towards it: the policy never
+    sees its position. None: v_set = (goal - p_k) clipped to the maximum speed.
+
+    With `done_fn(p [B, 3], distance [B]) -> [B] bool` (evaluation), stop early once
+    every environment has been done at some step.
 
     With `batched_stem` (training), the CNN stem runs without gradient at each step and
     its features become leaves; after `loss.backward()`, `replay_stem` runs the stem
     on the T*B stored inputs in chunks and backpropagates the features' gradients: the
     same parameter gradients as per-step autograd (the depth input needs no gradient),
     keeping the activations of one chunk instead of all T steps."""
-    B = env.batch_size
-    hidden = policy.initial_hidden(B).to(env.dtype)
+    if depth_timing not in DEPTH_TIMINGS:
+        raise ValueError(f"depth_timing must be one of {DEPTH_TIMINGS}, got {depth_timing!r}")
+    if distance_sampling not in DISTANCE_SAMPLINGS:
+        raise ValueError(f"distance_sampling must be one of {DISTANCE_SAMPLINGS}, got {distance_sampling!r}")
+    B, dtype = env.batch_size, env.dtype
+    hidden = policy.initial_hidden(B).to(dtype)
     start = env.p.detach().clone()
-    records = {k: [] for k in ("p", "v", "a", "action", "v_estimate", "distance", "dt")}
+    names = ("p", "v", "a", "action", "command", "v_estimate", "v_observed", "v_set", "sample_distance", "dt")
+    records = {k: [] for k in names}
     traj_extra = {"depth": [], "stem_inputs": [], "stem_features": []}
-    fractions = torch.arange(1, substeps + 1, dtype=env.dtype) / substeps
-    gravity = env.config.gravity
+    sample_dt = env.config.dt / max(substeps - 1, 1)
+    if distance_sampling == "velocity":
+        offsets = torch.arange(substeps, dtype=dtype) * sample_dt               # tau_i, evenly in [0, dt]
+    else:
+        offsets = torch.arange(1, substeps + 1, dtype=dtype) / substeps         # fractions of the segment
+    gravity = torch.tensor([0.0, 0.0, env.config.gravity], dtype=dtype)
+    target = (env.goal - env.p).detach() if yaw_drift is not None else None
     done = torch.zeros(B, dtype=torch.bool)
-    for _ in range(horizon):
-        depth_input = env.depth_input(generator)
+    older_depth = depth_timing == "previous"
+    previous_depth = None
+    for k in range(horizon):
+        # 1. The observation: depth (of x_{k-1} or x_k) and the state vector of x_k.
+        need_current = not older_depth or previous_depth is None or k < horizon - 1
+        current_depth = env.depth_input(generator) if need_current else None
+        depth_input = previous_depth if older_depth and previous_depth is not None else current_depth
+        previous_depth = current_depth
         if record_depth:
             traj_extra["depth"].append(depth_input)
         if batched_stem:
@@ -70,35 +132,64 @@ def rollout(policy: CRNNPolicy, env, horizon: int, max_speed: torch.Tensor, marg
             traj_extra["stem_features"].append(feature)
         else:
             feature = policy.encode_depth(depth_input)
+        if target is not None:
+            target = drifting_target(target, yaw_drift)
+            v_set = clip_speed(target, max_speed.to(dtype))
+            heading = _horizontal_unit(target)
+        else:
+            v_set = target_velocity(env.p, env.goal, max_speed.to(dtype))
+            heading = None
         frame = yaw_frame(env.R)
-        state = policy_state(env, frame, max_speed, margin, policy.use_velocity)
-        command, v_est_local, hidden = policy.recurrent_step(feature, state, hidden)
-        action = thrust_action(frame, command, gravity)
+        state = policy_state(env, frame, v_set, margin, policy.use_velocity)
+        # 2. The action.
+        action, v_estimate, hidden = policy_action(policy, feature, state, hidden, frame,
+                                                   env.config.gravity, damped_command)
+        records["v_observed"].append(env.v.detach())
+        records["v_set"].append(v_set)
+        # 3. The simulator step and the obstacle distances of the new state.
         p_prev = env.p
-        env.step(action)
-        # Sub-steps along the segment p_k -> p_{k+1}, as the published code sampled them.
-        points = p_prev[:, None, :] + (env.p - p_prev)[:, None, :] * fractions[None, :, None]
-        distance = env.obstacle_distance(points).min(dim=1).values
+        env.step(action, heading=heading)
+        if distance_sampling == "velocity":
+            points = env.p[:, None, :] + env.v[:, None, :] * offsets[None, :, None]
+        else:
+            points = p_prev[:, None, :] + (env.p - p_prev)[:, None, :] * offsets[None, :, None]
+        records["sample_distance"].append(env.obstacle_distance(points))
         records["p"].append(env.p)
         records["v"].append(env.v)
         records["a"].append(env.a)
         records["action"].append(action)
-        records["v_estimate"].append(torch.einsum("bij,bj->bi", frame, v_est_local))
-        records["distance"].append(distance)
-        records["dt"].append(env.last_dt.to(env.dtype))
+        records["command"].append(action - gravity)
+        records["v_estimate"].append(v_estimate)
+        records["dt"].append(env.last_dt.to(dtype))
         if done_fn is not None:
-            done |= done_fn(env.p.detach(), distance.detach())
+            done |= done_fn(env.p.detach(), records["sample_distance"][-1].detach().min(dim=1).values)
             if done.all():
                 break
     stacked = {k: torch.stack(v) for k, v in records.items()}
     return Trajectory(goal=env.goal, max_speed=max_speed, margin=margin, start=start,
+                      distance=stacked["sample_distance"].min(dim=2).values, sample_dt=sample_dt,
                       **stacked, **traj_extra)
+
+
+def _horizontal_unit(x: torch.Tensor) -> torch.Tensor:
+    h = x.clone()
+    h[:, 2] = 0
+    n = h.norm(dim=1, keepdim=True)
+    fallback = torch.tensor([1.0, 0.0, 0.0], dtype=h.dtype).expand_as(h)
+    return torch.where(n > 1e-6, h / n.clamp(min=1e-6), fallback).contiguous()
+
+
+def yaw_drift_angles(batch_size: int, rate_std_deg_per_s: float, dt: float, generator: torch.Generator,
+                     dtype=torch.float32) -> torch.Tensor:
+    """Per-episode drift angle per step: N(0, (rate_std dt)^2), rate_std in deg/s
+    (published code: 5 deg/s at 15 Hz)."""
+    std = math.radians(rate_std_deg_per_s) * dt
+    return std * torch.randn(batch_size, generator=generator, dtype=torch.float64).to(dtype)
 
 
 REPLAY_CHUNK = 256
 """Samples per batched stem call in `replay_stem`: oneDNN's convolutions run fastest
-here at a few hundred samples (measured on 2 cores: 256 -> 0.62 s for all 9600 samples
-of a `paper` iteration, 9600 at once -> 0.97 s)."""
+here at a few hundred samples (README, benchmarks)."""
 
 
 def replay_stem(policy: CRNNPolicy, traj: Trajectory, chunk: int = REPLAY_CHUNK) -> None:

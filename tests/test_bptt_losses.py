@@ -31,12 +31,41 @@ def test_obstacle_loss_known_values():
     clearance = torch.tensor([[0.5], [0.8]])
     speed = torch.tensor([[2.0], [-1.0]])
     loss = L.obstacle_loss(clearance, speed)
-    # step 0: 2 * (1 - 0.5)^2 + 2.5 ln(1 + e^{-16}); step 1: v_c clamped to 0, 2.5 ln(1 + e^{-25.6})
-    expected = (2 * 0.25 + 2.5 * math.log1p(math.exp(-16)) + 2.5 * math.log1p(math.exp(-25.6))) / 2
+    # step 0: 2 ((1 - 0.5)^2 + 2.5 ln(1 + e^{-16})); step 1: v_c clamped to 0, no penalty
+    expected = 2 * (0.25 + 2.5 * math.log1p(math.exp(-16))) / 2
     torch.testing.assert_close(loss, torch.tensor([expected]))
-    # the published code clamps v_c below at 1
-    loss_code = L.obstacle_loss(clearance, speed, approach_speed_min=1.0)
-    torch.testing.assert_close(loss_code - loss, torch.tensor([1.0 * 0.2 ** 2 / 2]))
+    # clamped below at 1, the receding step costs 1 ((1 - 0.8)^2 + 2.5 ln(1 + e^{-25.6}))
+    loss_clamped = L.obstacle_loss(clearance, speed, approach_speed_min=1.0)
+    torch.testing.assert_close(loss_clamped - loss, torch.tensor([(0.2 ** 2 + 2.5 * math.log1p(math.exp(-25.6))) / 2]))
+
+
+def test_approach_speed_switches_the_barrier_off_for_a_receding_or_stopped_drone():
+    clearance = torch.full((3, 1), 0.01)   # almost touching: barrier 2.5 ln(1 + e^{-0.32}) ~ 1.4
+    for v_c in (0.0, -2.0):
+        assert L.obstacle_loss(clearance, torch.full((3, 1), v_c)).item() == 0.0
+    assert L.obstacle_loss(clearance, torch.full((3, 1), 1.0)).item() > 1.0
+
+
+def test_sample_approach_speed_is_the_per_sample_closing_rate():
+    # samples every 1/135 s: distances closing by 0.01 m then opening by 0.02 m
+    d = torch.tensor([[[1.0, 0.99, 1.01]]])
+    v_c = L.sample_approach_speed(d, 1 / 135)
+    torch.testing.assert_close(v_c, torch.tensor([[[1.35, -2.7]]]))
+
+
+def test_forward_velocity_window_averages_the_next_steps_against_the_next_target():
+    dt = 1 / 15
+    T, window = 40, 30
+    v = torch.zeros(T, 1, 3)
+    v[:, 0, 0] = torch.arange(T, dtype=torch.float32)   # v_k = k along x
+    v_set = torch.zeros(T, 1, 3)
+    loss = L.velocity_loss(v, v_set, dt, window="forward")
+    # term j: mean(v_{j+1} .. v_{j+30}) = j + 15.5, for j = 0 .. T - 31 (T - 30 terms)
+    errors = torch.arange(T - window, dtype=torch.float32) + 15.5
+    torch.testing.assert_close(loss, (errors - 0.5).mean().view(1))
+    # the trailing window compares each step with its own last 30 steps
+    trailing = L.velocity_loss(v, v_set, dt, window="trailing")
+    assert trailing.item() < loss.item()
 
 
 def test_obstacle_barrier_is_large_in_contact_and_approach_speed_has_no_gradient():
@@ -63,7 +92,7 @@ def test_velocity_estimate_loss_is_mse_against_detached_truth():
     v = torch.ones(4, 2, 3, requires_grad=True)
     est = torch.zeros(4, 2, 3, requires_grad=True)
     loss = L.velocity_estimate_loss(est, v)
-    torch.testing.assert_close(loss, torch.tensor([3.0, 3.0]))
+    torch.testing.assert_close(loss, torch.tensor([1.0, 1.0]))   # mean over the axes
     loss.sum().backward()
     assert v.grad is None
 
@@ -71,8 +100,11 @@ def test_velocity_estimate_loss_is_mse_against_detached_truth():
 def _trajectory(T=20, B=3, seed=0):
     g = torch.Generator().manual_seed(seed)
     rn = lambda *shape: torch.randn(*shape, generator=g, dtype=torch.float64)
-    return Trajectory(p=rn(T, B, 3), v=rn(T, B, 3), a=rn(T, B, 3), action=rn(T, B, 3), v_estimate=rn(T, B, 3),
-                      distance=rn(T, B).abs() + 0.2, dt=torch.full((T, B), 1 / 15, dtype=torch.float64),
+    sample_distance = (rn(T, B, 4) * 0.3).abs() + 0.2
+    return Trajectory(p=rn(T, B, 3), v=rn(T, B, 3), a=rn(T, B, 3), action=rn(T, B, 3), command=rn(T, B, 3),
+                      v_estimate=rn(T, B, 3), v_observed=rn(T, B, 3), v_set=rn(T, B, 3),
+                      sample_distance=sample_distance, distance=sample_distance.min(dim=2).values,
+                      sample_dt=1 / 45, dt=torch.full((T, B), 1 / 15, dtype=torch.float64),
                       goal=rn(B, 3) * 10, max_speed=torch.full((B,), 3.0, dtype=torch.float64),
                       margin=torch.full((B,), 0.2, dtype=torch.float64), start=rn(B, 3))
 
@@ -80,12 +112,26 @@ def _trajectory(T=20, B=3, seed=0):
 def test_total_loss_is_the_weighted_sum_of_the_terms_with_the_config_weights():
     traj = _trajectory()
     cfg = TrainConfig(loss_velocity=1.5, loss_obstacle=0.5, loss_acceleration=0.25, loss_jerk=2.0,
-                      loss_velocity_estimate=3.0)
+                      loss_velocity_estimate=3.0, horizon=20)
     terms = L.loss_terms(cfg, traj)
     expected = (1.5 * terms["loss_velocity"] + 0.5 * terms["loss_obstacle"] + 0.25 * terms["loss_acceleration"]
                 + 2.0 * terms["loss_jerk"] + 3.0 * terms["loss_velocity_estimate"])
     torch.testing.assert_close(terms["loss"], expected, rtol=1e-12, atol=0)
     assert all(terms[name] > 0 for name in cfg.loss_weights())
+    # The paper's L_c is the clearance part plus beta_1 times the collision part.
+    torch.testing.assert_close(terms["loss_obstacle"], terms["loss_clearance"] + 2.5 * terms["loss_collision"])
+    # The code form weighs clearance and collision on their own (v_c clamped at 1), not L_c.
+    code = cfg.replace(obstacle_loss="code", loss_clearance=3.0, loss_collision=7.5)
+    code_terms = L.loss_terms(code, traj)
+    expected_code = (1.5 * code_terms["loss_velocity"] + 3.0 * code_terms["loss_clearance"]
+                     + 7.5 * code_terms["loss_collision"] + 0.25 * code_terms["loss_acceleration"]
+                     + 2.0 * code_terms["loss_jerk"] + 3.0 * code_terms["loss_velocity_estimate"])
+    torch.testing.assert_close(code_terms["loss"], expected_code, rtol=1e-12, atol=0)
+    assert code_terms["loss_clearance"] >= terms["loss_clearance"]   # v_c >= 1 everywhere
+    # The smoothness terms act on the commands by default, on the simulated acceleration as an option.
+    torch.testing.assert_close(terms["loss_acceleration"], L.acceleration_loss(traj.command).mean())
+    on_acc = L.loss_terms(cfg.replace(smoothness_on="acceleration"), traj)
+    torch.testing.assert_close(on_acc["loss_acceleration"], L.acceleration_loss(traj.a).mean())
     # A weight of zero drops exactly its term.
     without_jerk = L.loss_terms(cfg.replace(loss_jerk=0.0), traj)
     torch.testing.assert_close(without_jerk["loss"], expected - 2.0 * terms["loss_jerk"], rtol=1e-12, atol=0)

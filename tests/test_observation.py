@@ -40,16 +40,17 @@ def test_policy_state_fields_in_the_yaw_frame():
     frame = yaw_frame(env.R)
     max_speed = torch.tensor([4.0], dtype=torch.float64)
     margin = torch.tensor([0.25], dtype=torch.float64)
-    state = policy_state(env, frame, max_speed, margin, use_velocity=True)
+    v_set = target_velocity(env.p, env.goal, max_speed)
+    state = policy_state(env, frame, v_set, margin, use_velocity=True)
     assert state.shape == (1, state_dim(True)) == (1, 10)
     # target velocity: towards the goal (straight ahead in Y), clipped to 4 m/s
     torch.testing.assert_close(state[0, 0:3], torch.tensor([4.0, 0.0, 0.0], dtype=torch.float64), atol=1e-9, rtol=0)
-    # up axis of a hovering drone: world up, also up in Y
+    # the body's up axis of a hovering drone, in Y: straight up
     torch.testing.assert_close(state[0, 3:6], torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64), atol=1e-9, rtol=0)
     assert state[0, 6].item() == 0.25
     # velocity: 2 m/s forward, 1 m/s left, 0.5 m/s up, in Y
     torch.testing.assert_close(state[0, 7:10], torch.tensor([2.0, 1.0, 0.5], dtype=torch.float64), atol=1e-9, rtol=0)
-    odometry_free = policy_state(env, frame, max_speed, margin, use_velocity=False)
+    odometry_free = policy_state(env, frame, v_set, margin, use_velocity=False)
     assert odometry_free.shape == (1, state_dim(False)) == (1, 7)
     torch.testing.assert_close(odometry_free, state[:, :7])
 
@@ -60,8 +61,8 @@ def test_policy_state_does_not_depend_on_the_heading_of_the_world():
     for yaw in (0.0, 1.1, -2.5):
         env = _env_facing_yaw(yaw, [2.0 * math.cos(yaw), 2.0 * math.sin(yaw), 0.0])
         frame = yaw_frame(env.R)
-        states.append(policy_state(env, frame, torch.tensor([3.0], dtype=torch.float64),
-                                   torch.tensor([0.2], dtype=torch.float64), use_velocity=True))
+        v_set = target_velocity(env.p, env.goal, torch.tensor([3.0], dtype=torch.float64))
+        states.append(policy_state(env, frame, v_set, torch.tensor([0.2], dtype=torch.float64), use_velocity=True))
     for s in states[1:]:
         torch.testing.assert_close(s, states[0], atol=1e-9, rtol=0)
 

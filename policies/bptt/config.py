@@ -14,8 +14,17 @@ from taichi_quad import SimConfig
 MAX_SEED = 2**40
 """Largest training seed: iteration seeds are seed * 1 000 003 + iteration."""
 
-LOSS_TERMS = ("loss_velocity", "loss_obstacle", "loss_acceleration", "loss_jerk", "loss_velocity_estimate")
+LOSS_TERMS = ("loss_velocity", "loss_obstacle", "loss_clearance", "loss_collision", "loss_acceleration",
+              "loss_jerk", "loss_velocity_estimate")
 """The weighted terms of the objective: each is also the TrainConfig field of its weight."""
+OBSTACLE_LOSSES = ("paper", "code", "chord")
+"""Forms of the obstacle-avoidance term (see `policies.bptt.losses.loss_terms`)."""
+VELOCITY_WINDOWS = ("forward", "trailing")
+SMOOTHNESS_TARGETS = ("command", "acceleration")
+DEPTH_TIMINGS = ("previous", "same")
+SCENE_DISTRIBUTIONS = ("code", "legacy")
+RETIRED_FIELDS = ("split_obstacle_loss", "obstacle_split_weights")
+"""Fields of checkpoints written by taichi-quad 0.1.0 that no longer exist (ignored on load)."""
 
 
 @dataclass
@@ -44,26 +53,63 @@ class TrainConfig:
     collision_radius: float = 0.15
     """An environment counts as collided when its centre comes closer than this."""
     substeps: int = 10
-    """Distance samples per step along the flown segment."""
+    """S, obstacle-distance samples per step (published code: 10)."""
     use_velocity: bool = True
     """False: the odometry-free variant (no velocity input; velocity-estimate loss)."""
     first_stride: int = 2
     """Stride of the first convolution (published code 2; the paper states 1)."""
+    obstacle_loss: str = "paper"
+    """Form of the avoidance term: "paper" (v_c (relu(1 - c)^2 + beta_1 softplus(-beta_2 c))
+    at the S points p + v tau, tau in [0, dt], each with its own v_c, weight lambda_c);
+    "code" (the same samples, v_c clamped below at 1, clearance and collision terms
+    with their own weights loss_clearance, loss_collision); "chord" (one distance per
+    step, the minimum over S points of the flown segment, one v_c per step)."""
     approach_speed_min: float = 0.0
-    """Lower clamp of v_c (paper 0; published code 1)."""
-    split_obstacle_loss: bool = False
-    """Use the published code's split avoidance term (weights obstacle_split_weights)."""
-    obstacle_split_weights: tuple = (1.0, 1.0)
+    """Lower clamp of v_c in the "paper" and "chord" forms (paper 0: a drone that stops
+    or moves away gets no penalty); the "code" form clamps at 1."""
+    velocity_window: str = "forward"
+    """The 2 s velocity average: "forward" (the next 30 steps, published code; T - 30
+    terms) or "trailing" (the last 30 steps)."""
+    smoothness_on: str = "command"
+    """The acceleration and jerk penalties act on the "command" (commanded net
+    acceleration, published code) or on the simulated "acceleration"."""
+    depth_timing: str = "previous"
+    """"previous": the depth image is one control step older than the state (published
+    code); "same": both from the same state."""
+    damped_command: bool = True
+    """The command is a_pred - v_pred (published code: the velocity estimate damps it);
+    False: a_pred alone."""
+    yaw_drift: bool = False
+    """The target vector is frozen at its first value and turned every step by a
+    per-episode drift rate: the policy never sees its position (published odometry-free
+    and single-agent configs)."""
+    yaw_drift_deg_per_s: float = 5.0
+    """Std of the per-episode drift rate (deg/s)."""
+    scene_distribution: str = "code"
+    """`random_scenes` distribution: "code" (published) or "legacy" (denser, one direction)."""
+    ground_voxels: bool = False
+    """Training scenes get 2 half-buried huge spheres and 10 flat ground boxes."""
+    scene_yaw_rotation: bool = False
+    """Training scenes and start/goal turned by a random yaw in [-0.75, 0.75] rad."""
+    scaffold: bool = False
+    """Half of the iterations' scenes get a scaffold of thin bars."""
+    ground_bumps: int = 0
+    """Half-buried spheres on the ground per training scene (legacy distribution)."""
     loss_velocity: float = 1.0
     """lambda_v, weight of the velocity-tracking term."""
     loss_obstacle: float = 2.0
-    """lambda_c, weight of the obstacle-avoidance term."""
+    """lambda_c, weight of the "paper"/"chord" avoidance term (its barrier has beta_1 = 2.5)."""
+    loss_clearance: float = 1.5
+    """Weight of the "code" form's clearance term mean(v_c relu(1 - c)^2)."""
+    loss_collision: float = 2.0
+    """Weight of the "code" form's collision term mean(v_c softplus(-32 c))."""
     loss_acceleration: float = 0.01
     """lambda_a, weight of the acceleration penalty."""
     loss_jerk: float = 0.001
     """lambda_j, weight of the jerk penalty."""
-    loss_velocity_estimate: float = 0.0
-    """Weight of the velocity-estimate MSE; the odometry-free variant uses 2."""
+    loss_velocity_estimate: float = 2.0
+    """Weight of the velocity-estimate MSE against the true velocity (published code: 2,
+    with odometry and without)."""
     batched_stem: bool = True
     """Replay the CNN stem on the T*B stored inputs, in chunks, in the backward pass
     (same gradients as per-step autograd, less memory)."""
@@ -76,8 +122,14 @@ class TrainConfig:
         self.validate(sync=True)
 
     def loss_weights(self) -> dict[str, float]:
-        """{term name: weight} for every term of the objective."""
-        return {name: getattr(self, name) for name in LOSS_TERMS}
+        """{term name: weight} for every term of the objective; the obstacle form decides
+        which avoidance terms carry weight."""
+        weights = {name: getattr(self, name) for name in LOSS_TERMS}
+        if self.obstacle_loss == "code":
+            weights["loss_obstacle"] = 0.0
+        else:
+            weights["loss_clearance"] = weights["loss_collision"] = 0.0
+        return weights
 
     def replace(self, **changes) -> TrainConfig:
         return dataclasses.replace(self, **changes)
@@ -85,19 +137,16 @@ class TrainConfig:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["sim"] = self.sim.to_dict()
-        d["obstacle_split_weights"] = list(self.obstacle_split_weights)
         return d
 
     @classmethod
     def from_dict(cls, d: dict) -> TrainConfig:
-        d = dict(d)
+        d = {k: v for k, v in d.items() if k not in RETIRED_FIELDS}
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - known
         if unknown:
             raise ValueError(f"unknown TrainConfig fields: {sorted(unknown)}")
         d["sim"] = SimConfig.from_dict(d.get("sim", {}))
-        if "obstacle_split_weights" in d:
-            d["obstacle_split_weights"] = tuple(d["obstacle_split_weights"])
         return cls(**d)
 
     def validate(self, sync: bool = False) -> None:
@@ -150,8 +199,17 @@ class TrainConfig:
             raise bad("collision_radius", "must be > 0 and <= 10 m")
         if self.approach_speed_min > 100:
             raise bad("approach_speed_min", "must be <= 100 m/s")
-        if any(w < 0 for w in self.obstacle_split_weights):
-            raise bad("obstacle_split_weights", "weights must be >= 0")
+        for name, allowed in (("obstacle_loss", OBSTACLE_LOSSES), ("velocity_window", VELOCITY_WINDOWS),
+                              ("smoothness_on", SMOOTHNESS_TARGETS), ("depth_timing", DEPTH_TIMINGS),
+                              ("scene_distribution", SCENE_DISTRIBUTIONS)):
+            if getattr(self, name) not in allowed:
+                raise bad(name, f"must be one of {', '.join(allowed)}")
+        if not 0 <= self.yaw_drift_deg_per_s <= 90:
+            raise bad("yaw_drift_deg_per_s", "must be in [0, 90] deg/s")
+        if not 0 <= self.ground_bumps <= 100:
+            raise bad("ground_bumps", "must be in [0, 100]")
+        if self.scene_distribution == "legacy" and (self.ground_voxels or self.scaffold):
+            raise bad("scene_distribution", "ground_voxels and scaffold need the code distribution")
         for name in defaults:
             if name.startswith("loss_") and getattr(self, name) < 0:
                 raise bad(name, "a loss weight must be >= 0")
@@ -173,9 +231,13 @@ class TrainConfig:
                                  f"first_stride {self.first_stride} (needs >= {pool * (4 * self.first_stride + 2)})")
 
 PRESETS = {
-    "paper": "Table S1: B 64, 150 steps, 50 000 iterations, AdamW lr 1e-3, alpha 0.92",
+    "paper": "Table S1 with the published code's defaults: B 64, 150 steps, 50 000 iterations, "
+             "AdamW lr 1e-3 cosine to 1%, alpha 0.92, camera pitch 10 deg",
+    "single-agent": "the published single_agent.args: speed multiplier 4, camera pitch 20 deg, ground "
+                    "voxels, random scene yaw, yaw drift, code-form avoidance with clearance 3.0, collision 7.5",
     "quick": "a CPU-sized run that learns visibly in minutes: B 32, 90 steps, 300 iterations, lr 2e-3",
-    "odometry-free": "paper, without the velocity input; velocity-estimate MSE at weight 2",
+    "odometry-free": "paper without the velocity input, with yaw drift (no position either); "
+                     "velocity-estimate MSE at weight 2",
     "bptt": "paper without gradient decay (alpha = 0): the paper's ablation",
     "tiny": "seconds, for tests: B 4, 12 steps, 4 iterations",
 }
@@ -186,8 +248,12 @@ def preset(name: str) -> TrainConfig:
     """The TrainConfig of a preset in `PRESETS`."""
     if name == "paper":
         return TrainConfig()
+    if name == "single-agent":
+        return TrainConfig(speed_multiplier=4.0, ground_voxels=True, scene_yaw_rotation=True, yaw_drift=True,
+                           obstacle_loss="code", loss_clearance=3.0, loss_collision=7.5,
+                           sim=SimConfig(camera_pitch_deg=20.0, camera_fov_x_half_tan=0.82))
     if name == "odometry-free":
-        return TrainConfig(use_velocity=False, loss_velocity_estimate=2.0)
+        return TrainConfig(use_velocity=False, yaw_drift=True)
     if name == "bptt":
         return TrainConfig(sim=SimConfig(decay_alpha=0.0))
     if name == "quick":

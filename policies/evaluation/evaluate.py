@@ -87,7 +87,8 @@ def evaluate_batch(policy, cfg: TrainConfig, scene, start, goal, speed: float, s
 
     with torch.no_grad():
         traj = rollout(policy, env, T, torch.full((B,), float(speed)), torch.full((B,), margin_value),
-                       generator, substeps=cfg.substeps, record_depth=record_depth, done_fn=done)
+                       generator, substeps=cfg.substeps, distance_sampling="chord", depth_timing=cfg.depth_timing,
+                       damped_command=cfg.damped_command, record_depth=record_depth, done_fn=done)
     return traj, classify(traj, drone_radius, goal_radius), env
 
 
