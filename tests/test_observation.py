@@ -92,3 +92,29 @@ def test_train_config_batch_size_is_the_simulators():
     cfg = TrainConfig(batch_size=16)
     assert cfg.sim.batch_size == 16
     assert cfg.replace(batch_size=5).sim.batch_size == 5
+
+
+def test_odometry_free_observation_carries_no_position():
+    """Two episodes in empty space whose start and goal are shifted by the same horizontal
+    offset see the same thing at every step (the drifting target is frozen at goal - p_0)."""
+    from policies.bptt.config import preset
+    from policies.bptt.trainer import Episodes, fly
+    from policies.rollout import yaw_drift_angles
+
+    cfg = preset("odometry-free").replace(batch_size=3, horizon=20)
+    torch.manual_seed(0)
+    policy = policy_for(cfg).double()
+    runs = []
+    for offset in (torch.zeros(3), torch.tensor([37.5, -12.25, 0.0])):
+        g = torch.Generator().manual_seed(5)
+        start = torch.tensor([[0.0, 0.0, 0.0], [1.0, 2.0, 0.5], [-3.0, 1.0, -0.25]], dtype=torch.float64) + offset
+        goal = start + torch.tensor([[20.0, 3.0, 0.0], [15.0, -4.0, 0.5], [25.0, 0.0, 0.0]], dtype=torch.float64)
+        env = QuadEnv(cfg.sim, seed=3, dtype=torch.float64).reset(start=start, goal=goal, scene=None)
+        drift = yaw_drift_angles(3, 5.0, cfg.sim.dt, g, dtype=torch.float64)
+        episodes = Episodes(env, torch.full((3,), 4.0, dtype=torch.float64), torch.full((3,), 0.2, dtype=torch.float64),
+                            drift, g)
+        with torch.no_grad():
+            runs.append(fly(cfg, policy, episodes))
+    torch.testing.assert_close(runs[1].action, runs[0].action, rtol=0, atol=1e-12)
+    torch.testing.assert_close(runs[1].v_set, runs[0].v_set, rtol=0, atol=0)
+    assert not torch.allclose(runs[0].v_set[0], runs[0].v_set[-1])   # the target did drift
