@@ -206,8 +206,9 @@ class _MapPanel:
         B = p.shape[1]
         self.lines, self.markers = [], []
         for b in range(B):
-            line, = ax.plot([], [], color=drone_colour(b), lw=1.4, zorder=3)
-            marker, = ax.plot([], [], "o", color=drone_colour(b), ms=4, zorder=4)
+            top = 2 if b == flight.view else 0  # the drone in the first-person view on top
+            line, = ax.plot([], [], color=drone_colour(b), lw=1.4, zorder=3 + top)
+            marker, = ax.plot([], [], "o", color=drone_colour(b), ms=4, zorder=4 + top)
             self.lines.append(line)
             self.markers.append(marker)
             ax.plot(flight.goal[b, 0], flight.goal[b, 1], "g*", ms=9, zorder=2)
@@ -290,14 +291,14 @@ def frames(flight: Flight):
     try:
         for k in range(flight.frames):
             frame = np.full((*lay.size, 3), 255, dtype=np.uint8)
-            t, l, h, w = lay.fpv
-            frame[t:t + h, l:l + w] = shade_depth(flight.fpv[k])
-            t, l, h, w = lay.policy_input
-            frame[t:t + h, l:l + w] = shade_input(flight.policy_input[k])
-            t, l, h, w = lay.readout
-            frame[t:t + h, l:l + w] = _readout(flight, k, h, w)
-            t, l, h, w = lay.map
-            frame[t:t + h, l:l + w] = mp.draw(k)
+            t, x, h, w = lay.fpv
+            frame[t:t + h, x:x + w] = shade_depth(flight.fpv[k])
+            t, x, h, w = lay.policy_input
+            frame[t:t + h, x:x + w] = shade_input(flight.policy_input[k])
+            t, x, h, w = lay.readout
+            frame[t:t + h, x:x + w] = _readout(flight, k, h, w)
+            t, x, h, w = lay.map
+            frame[t:t + h, x:x + w] = mp.draw(k)
             yield frame
     finally:
         mp.close()
