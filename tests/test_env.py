@@ -1,5 +1,7 @@
 """QuadEnv: the randomisation drawn at reset (statistics, nominal values when off,
-determinism), the disturbance process, and the camera the depth is rendered with."""
+determinism), the disturbance process, the camera the depth is rendered with, and the
+environment's stepping (scenes, attitude, input checks). The kernel's own tests, and the
+gradient and decay tests, are in test_dynamics.py."""
 import math
 
 import pytest
@@ -223,3 +225,120 @@ def test_draws_and_flight_are_deterministic_given_the_seed():
 def test_invalid_randomisation_config_raises_value_error_naming_field(field, value):
     with pytest.raises(ValueError, match=field):
         SimConfig(**{field: value})
+
+
+# -- stepping (moved from test_dynamics.py) ------------------------------------------------
+def test_env_is_deterministic_given_seed_and_actions():
+    def run(seed):
+        env = QuadEnv(SimConfig(batch_size=4), seed=seed).reset()  # fresh random scenes
+        for _k in range(20):
+            env.step(torch.tensor([[1.0, 0.0, 9.8]] * 4))
+        return env.state.clone(), env.render_depth()
+
+    (state_a, depth_a), (state_b, depth_b) = run(3), run(3)
+    assert torch.equal(state_a, state_b) and torch.equal(depth_a, depth_b)
+    assert not torch.equal(run(3)[0], run(4)[0])
+
+
+def test_reset_draws_a_fresh_scene_per_environment():
+    env = QuadEnv(SimConfig(batch_size=3), seed=0).reset()
+    assert env.scene.batch_size == 3 and env.max_speed.shape == (3,)
+    torch.testing.assert_close(env.p, env.scene.start)
+    torch.testing.assert_close(env.goal, env.scene.goal)
+    first = env.scene.spheres.clone()
+    env.reset()
+    assert not torch.equal(first, env.scene.spheres)
+    # starts clear: obstacles >= 1 m away, the ground (z = -1) >= 0.5 m below
+    assert (env.obstacle_distance(env.p[:, None])[:, 0] >= 0.5 - 1e-6).all()
+    with pytest.raises(ValueError, match="scene"):
+        env.reset(scene="forest")
+
+
+def test_float32_follows_float64():
+    def run(dtype):
+        env = QuadEnv(SimConfig(batch_size=4), seed=11, dtype=dtype).reset(scene=None)
+        for _k in range(50):
+            env.step(torch.tensor([[1.0, 0.5, 9.8]] * 4, dtype=dtype))
+        return env.state.double()
+
+    torch.testing.assert_close(run(torch.float32), run(torch.float64), rtol=1e-4, atol=1e-4)
+
+
+def test_hover_command_holds_position_without_noise():
+    cfg = SimConfig(batch_size=2, randomize=False, dt_jitter=0.0)
+    env = QuadEnv(cfg, dtype=torch.float64).reset(scene=None)
+    hover = torch.tensor([[0.0, 0.0, cfg.gravity]] * 2, dtype=torch.float64)
+    for _ in range(100):
+        env.step(hover)
+    assert env.p.abs().max() < 1e-9
+    torch.testing.assert_close(env.R[0], torch.eye(3, dtype=torch.float64))
+
+
+def test_attitude_up_axis_follows_thrust_and_forward_follows_heading():
+    cfg = SimConfig(batch_size=1, randomize=False, dt_jitter=0.0)
+    goal = torch.tensor([[0.0, 1000.0, 0.0]], dtype=torch.float64)
+    env = QuadEnv(cfg, dtype=torch.float64).reset(goal=goal, scene=None)
+    thrust = torch.tensor([[0.0, 3.0, 9.8]], dtype=torch.float64)
+    for _ in range(60):
+        env.step(thrust)
+    R = env.R[0]
+    torch.testing.assert_close(R[:, 2], thrust[0] / thrust[0].norm(), atol=1e-6, rtol=0)
+    torch.testing.assert_close(R.T @ R, torch.eye(3, dtype=torch.float64), atol=1e-9, rtol=0)
+    # forward axis: the goal's direction +y, made orthogonal to the tilted up axis
+    h = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+    up = R[:, 2]
+    expected = (h - (h @ up) * up) / (h - (h @ up) * up).norm()
+    torch.testing.assert_close(R[:, 0], expected, atol=1e-6, rtol=0)
+
+
+def test_constant_command_reaches_drag_limited_speed():
+    """With linear drag only, a constant horizontal thrust a_x settles at v = a_x / theta_2."""
+    cfg = SimConfig(batch_size=1, randomize=False, dt_jitter=0.0, drag_quadratic=0.0)
+    env = QuadEnv(cfg, dtype=torch.float64).reset(scene=None)
+    cmd = torch.tensor([[1.5, 0.0, cfg.gravity]], dtype=torch.float64)
+    for _ in range(600):
+        env.step(cmd)
+    assert abs(env.v[0, 0].item() - 1.5 / cfg.drag_linear) < 2e-2
+
+
+BAD_ACTIONS = {
+    "shape": (torch.zeros(4, 2), "shape"),
+    "batch": (torch.zeros(3, 3), "shape"),
+    "dtype": (torch.zeros(4, 3, dtype=torch.float64), "dtype"),
+    "noncontig": (torch.zeros(3, 4).t(), "contiguous"),
+    "nan": (torch.full((4, 3), float("nan")), "NaN"),
+    "type": (None, "torch.Tensor"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_ACTIONS))
+def test_bad_action_raises_value_error_naming_problem(case):
+    env = QuadEnv(SimConfig(batch_size=4)).reset()
+    action, word = BAD_ACTIONS[case]
+    with pytest.raises(ValueError, match=word):
+        env.step(action)
+
+
+def test_action_on_other_device_is_rejected():
+    env = QuadEnv(SimConfig(batch_size=4)).reset()
+    with pytest.raises(ValueError, match="device"):
+        env.step(torch.zeros(4, 3, device="meta"))
+
+
+@pytest.mark.parametrize("field, value", [("dt", 0.0), ("dt", -0.1), ("latency_lambda", -1.0),
+                                          ("batch_size", 0), ("decay_mode", "bogus"),
+                                          ("decay_alpha", -1.0), ("drag_linear", -0.1)])
+def test_invalid_config_raises_value_error_naming_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        SimConfig(**{field: value})
+
+
+def test_a_moving_scene_of_batch_one_is_shared_by_every_environment():
+    from taichi_quad import Scene
+    scene = Scene.create(spheres=[[5.0, 0.0, 0.0, 0.5]], sphere_velocities=[[0.0, 1.0, 0.0]])
+    env = QuadEnv(SimConfig(batch_size=3), seed=0).reset(scene=scene)
+    for _ in range(15):
+        env.step(torch.tensor([[0.0, 0.0, 9.80665]] * 3))
+    assert env.scene.batch_size == 3
+    moved = env.scene.spheres[:, 0, 1]
+    torch.testing.assert_close(moved, env.time.to(moved.dtype))  # y = v t, each env its own clock
