@@ -3,16 +3,14 @@ from __future__ import annotations
 
 import sys
 
-from ..bptt.config import PRESETS, preset
+from ..bptt.config import preset
 from ..checkpoint import load_checkpoint
-from .options import add_config_options, apply_config_options
+from .options import add_command, add_config_options, add_preset_option, apply_config_options
 
 
 def add_parser(sub) -> None:
-    presets = "; ".join(f"{name}: {what}" for name, what in PRESETS.items())
-    p = sub.add_parser("train", help="train the CRNN policy by BPTT through the simulator")
-    p.add_argument("--preset", default="quick", choices=list(PRESETS),
-                   help=f"starting configuration (default quick). {presets}")
+    p = add_command(sub, "train", help="train the CRNN policy by BPTT through the simulator")
+    add_preset_option(p)
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("--resume", metavar="CKPT", help="continue from a checkpoint (its config)")
     p.add_argument("--stop-at", type=int, metavar="ITER",
