@@ -1,0 +1,322 @@
+"""A Gymnasium vector environment over `QuadEnv` (the optional extra `[gym]`).
+
+`QuadVectorEnv` flies B drones as one batched `QuadEnv`, without gradients, one episode
+per environment over fresh training scenes (`random_scenes`):
+
+- observation: a `Dict` of `depth`, the policy's depth input `Box(H/4, W/4)` (12 x 16 for
+  the default camera: `QuadEnv.depth_input`), and `state`, a vector of the task's size;
+- action: a `Box(3)` command that the task turns into the environment's thrust;
+- reward: the task's function of the episode so far;
+- `terminated` when an environment's centre comes closer than `collision_radius` to an
+  obstacle (collision) or within `goal_radius` of its goal (arrival), `truncated` after
+  `max_steps` steps; finished environments are reset as Gymnasium's `autoreset_mode`
+  says: SAME_STEP (the default: reset within the step that ended the episode, the last
+  observation in `info["final_obs"]`, which is what Stable-Baselines3 needs), NEXT_STEP,
+  or DISABLED (`reset(options={"reset_mask": mask})` resets some environments).
+
+The observation's state vector, the meaning of the action and the reward are a
+`FlightTask`: three functions of the vector environment. This package knows nothing
+of the learning side, so its default task (`goal_task`) is built from the simulator's
+state alone (world-frame goal offset, velocity and up axis; the command is the world-frame
+net acceleration; the reward is the progress towards the goal). The learning side
+passes its own: `policies.ppo.task` wires in the policy's observation contract and minus
+the trainer's per-step physics loss, so that `taichi_quad` never imports `policies`.
+
+Every episode quantity the reward may need is kept per environment in `history`
+(`[max_steps, B, ...]`, row k = the state after the episode's step k) with
+`episode_step [B]` (steps flown in the current episode), `max_speed [B]` (the scene's
+speed limit) and `margin [B]` (the drone's radius r_q, drawn per episode from
+`margin_range`).
+"""
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import gymnasium
+import numpy as np
+import torch
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from .config import SimConfig
+from .env import QuadEnv
+from .render import POLICY_POOL
+from .training_scenes import random_scenes
+
+COMMAND_LIMIT = 20.0
+"""Bound (m/s^2, about 2 g) of each component of the action box."""
+START_GOAL_PATTERNS = 8
+"""`random_scenes` gives environment b the start/goal pattern b mod 8: an environment reset
+on its own takes a random row of a batch of this many, so that every pattern stays drawn."""
+VECTOR_FIELDS = ("p_observed", "v_observed", "p", "v", "a", "action")
+"""Per-step [T, B, 3] records in `QuadVectorEnv.history`: position and velocity of the
+state the command was chosen in, position, velocity and acceleration after the step, the
+thrust sent to the simulator. Besides them: `sample_distance [T, B, S]` (obstacle distance
+at the step's S samples) and `dt [T, B]`."""
+DISTANCE_SAMPLINGS = ("chord", "velocity")
+"""Where a step's S distance samples lie: "chord", on the flown segment p_{k-1} -> p_k
+(fractions 1/S .. 1); "velocity", at p_k + v_k tau, tau evenly in [0, dt]."""
+
+
+@dataclass(frozen=True)
+class FlightTask:
+    """What a learner observes, commands and is rewarded for in a `QuadVectorEnv`.
+    Every function takes the vector environment (its `env: QuadEnv` and episode records)
+    and works on torch tensors of the batch."""
+    state_dim: int
+    observe_state: Callable[[QuadVectorEnv], torch.Tensor]
+    """-> [B, state_dim], the observation's state vector now."""
+    command_to_thrust: Callable[[QuadVectorEnv, torch.Tensor], torch.Tensor]
+    """(venv, command [B, 3]) -> the thrust acceleration [B, 3] that `QuadEnv.step` takes."""
+    reward: Callable[[QuadVectorEnv], torch.Tensor]
+    """-> [B], the reward of the step just flown (called after the history holds it,
+    before any environment is reset)."""
+    command_limit: float = COMMAND_LIMIT
+
+
+def goal_task() -> FlightTask:
+    """The simulator-side default: state = (goal - p, v, body up axis) in the world frame;
+    command = the net acceleration in the world frame (thrust = command + (0, 0, g));
+    reward = progress towards the goal, |goal - p_{k-1}| - |goal - p_k| (m)."""
+    def observe_state(venv):
+        env = venv.env
+        return torch.cat([env.goal - env.p, env.v, env.R[:, :, 2]], dim=1)
+
+    def command_to_thrust(venv, command):
+        gravity = torch.tensor([0.0, 0.0, venv.env.config.gravity], dtype=command.dtype)
+        return (command + gravity).contiguous()
+
+    def reward(venv):
+        rows, cols = venv.episode_step - 1, torch.arange(venv.num_envs)
+        goal = venv.env.goal
+        before, after = venv.history["p_observed"][rows, cols], venv.history["p"][rows, cols]
+        return (goal - before).norm(dim=1) - (goal - after).norm(dim=1)
+
+    return FlightTask(state_dim=9, observe_state=observe_state, command_to_thrust=command_to_thrust, reward=reward)
+
+
+def _rows(x, idx):
+    return None if not isinstance(x, torch.Tensor) else x[idx].clone()
+
+
+def _splice_rows(full, part, rows: torch.Tensor):
+    """`full` with `part`'s rows written at `rows`; both tensors with a leading batch axis."""
+    out = full.clone()
+    out[rows] = part.to(full.dtype)
+    return out
+
+
+class QuadVectorEnv(VectorEnv):
+    """`num_envs` quadrotors in training scenes as a Gymnasium vector environment (see
+    the module docstring). Deterministic given the seed of the first `reset` and the
+    actions."""
+
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
+
+    def __init__(self, num_envs: int, max_steps: int, *, collision_radius: float, goal_radius: float,
+                 sim: SimConfig | None = None, task: FlightTask | None = None, substeps: int = 1,
+                 distance_sampling: str = "chord",
+                 speed_multiplier: float = 1.0, margin_range: tuple[float, float] = (0.0, 0.0),
+                 autoreset_mode: AutoresetMode | str = AutoresetMode.SAME_STEP):
+        if not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        if not isinstance(max_steps, int) or max_steps < 2:
+            raise ValueError(f"max_steps must be an integer >= 2, got {max_steps!r}")
+        if collision_radius < 0 or goal_radius <= 0:
+            raise ValueError(f"need collision_radius >= 0 and goal_radius > 0, got {collision_radius}, {goal_radius}")
+        if substeps < 1:
+            raise ValueError(f"substeps must be >= 1, got {substeps}")
+        if distance_sampling not in DISTANCE_SAMPLINGS:
+            raise ValueError(f"distance_sampling must be one of {DISTANCE_SAMPLINGS}, got {distance_sampling!r}")
+        if not 0 <= margin_range[0] <= margin_range[1]:
+            raise ValueError(f"margin_range must be (low, high) with 0 <= low <= high, got {margin_range}")
+        self.num_envs = num_envs
+        self.max_steps = max_steps
+        self.collision_radius = float(collision_radius)
+        self.goal_radius = float(goal_radius)
+        self.sim = (sim if sim is not None else SimConfig()).replace(batch_size=num_envs)
+        self.sim.validate()
+        self.task = task if task is not None else goal_task()
+        self.substeps = substeps
+        self.distance_sampling = distance_sampling
+        self.sample_dt = self.sim.dt / max(substeps - 1, 1)
+        self.speed_multiplier = speed_multiplier
+        self.margin_range = tuple(float(x) for x in margin_range)
+        self.autoreset_mode = AutoresetMode(autoreset_mode)
+        self.metadata = {**type(self).metadata, "autoreset_mode": self.autoreset_mode}
+        h, w = self.sim.depth_height // POLICY_POOL, self.sim.depth_width // POLICY_POOL
+        self.single_observation_space = spaces.Dict({
+            "depth": spaces.Box(-np.inf, np.inf, (h, w), np.float32),
+            "state": spaces.Box(-np.inf, np.inf, (self.task.state_dim,), np.float32)})
+        limit = self.task.command_limit
+        self.single_action_space = spaces.Box(-limit, limit, (3,), np.float32)
+        self.observation_space = batch_space(self.single_observation_space, num_envs)
+        self.action_space = batch_space(self.single_action_space, num_envs)
+        self.env: QuadEnv | None = None
+        self.generator: torch.Generator | None = None
+        self._needs_reset = torch.zeros(num_envs, dtype=torch.bool)
+        self.collided = torch.zeros(num_envs, dtype=torch.bool)
+        self.arrived = torch.zeros(num_envs, dtype=torch.bool)
+
+    # -- episodes ------------------------------------------------------------------------
+    def _draw(self, n: int):
+        """n fresh episodes: a reset QuadEnv of batch n, its max speeds and margins."""
+        g = self.generator
+        if n == self.num_envs:
+            scene, start, goal, max_speed = random_scenes(n, g, speed_multiplier=self.speed_multiplier)
+        else:
+            m = START_GOAL_PATTERNS * -(-n // START_GOAL_PATTERNS)
+            scene, start, goal, max_speed = random_scenes(m, g, speed_multiplier=self.speed_multiplier)
+            pick = torch.randperm(m, generator=g)[:n]
+            scene = dataclasses.replace(scene, **{f.name: _rows(getattr(scene, f.name), pick)
+                                                  for f in dataclasses.fields(scene) if f.name != "name"})
+            start, goal, max_speed = start[pick], goal[pick], max_speed[pick]
+        low, high = self.margin_range
+        margin = low + (high - low) * torch.rand(n, generator=g)
+        env = QuadEnv(self.sim.replace(batch_size=n), seed=int(torch.randint(0, 2**62, (1,), generator=g)))
+        env.reset(start=start.float().contiguous(), goal=goal.float().contiguous(), scene=scene)
+        return env, max_speed.float(), margin.float()
+
+    def _reset_all(self) -> torch.Tensor:
+        self.env, self.max_speed, self.margin = self._draw(self.num_envs)
+        B, T = self.num_envs, self.max_steps
+        self.history = {name: torch.zeros(T, B, 3) for name in VECTOR_FIELDS}
+        self.history["sample_distance"] = torch.zeros(T, B, self.substeps)
+        self.history["dt"] = torch.zeros(T, B)
+        self.episode_step = torch.zeros(B, dtype=torch.long)
+        self._needs_reset[:] = False
+        return self.env.depth_input(self.generator)
+
+    def _reset_rows(self, rows: torch.Tensor) -> torch.Tensor:
+        """Start new episodes in environments `rows` (the others fly on untouched);
+        returns their depth input."""
+        n = int(rows.numel())
+        fresh, max_speed, margin = self._draw(n)
+        env = self.env
+        # Every per-environment tensor of the QuadEnv (state, goal, dynamics parameters, ...).
+        for name, value in vars(fresh).items():
+            if isinstance(value, torch.Tensor) and value.dim() >= 1 and value.shape[0] == n:
+                setattr(env, name, _splice_rows(getattr(env, name), value, rows))
+        scene = env.scene
+        env.scene = dataclasses.replace(scene, **{
+            f.name: _splice_rows(getattr(scene, f.name), getattr(fresh.scene, f.name), rows)
+            for f in dataclasses.fields(scene) if isinstance(getattr(scene, f.name), torch.Tensor)})
+        self.max_speed[rows] = max_speed
+        self.margin[rows] = margin
+        for record in self.history.values():
+            record[:, rows] = 0
+        self.episode_step[rows] = 0
+        self._needs_reset[rows] = False
+        return fresh.depth_input(self.generator)
+
+    def _observation(self, depth: torch.Tensor) -> dict:
+        state = self.task.observe_state(self)
+        return {"depth": depth.detach().numpy().astype(np.float32),
+                "state": state.detach().numpy().astype(np.float32)}
+
+    # -- the Gymnasium API ---------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Reset every environment, or with `options={"reset_mask": bool array [B]}` only
+        those marked. `seed` reseeds every random draw (scenes, dynamics, noise)."""
+        super().reset(seed=seed)
+        if seed is not None or self.generator is None:
+            self.generator = torch.Generator().manual_seed(int(self.np_random.integers(0, 2**62)))
+        mask = None if options is None else options.get("reset_mask")
+        with torch.no_grad():
+            if mask is None or self.env is None:
+                depth = self._reset_all()
+            else:
+                mask = np.asarray(mask)
+                if mask.shape != (self.num_envs,) or mask.dtype != np.bool_:
+                    raise ValueError(f"reset_mask must be a bool array of shape ({self.num_envs},)")
+                rows = torch.from_numpy(np.flatnonzero(mask))
+                depth = self.env.depth_input(self.generator)
+                depth[rows] = self._reset_rows(rows)
+            return self._observation(depth), {}
+
+    def step(self, actions):
+        if self.env is None:
+            raise RuntimeError("call reset() before step()")
+        actions = np.asarray(actions, dtype=np.float32)
+        if actions.shape != (self.num_envs, 3):
+            raise ValueError(f"actions must have shape ({self.num_envs}, 3), got {actions.shape}")
+        limit = self.task.command_limit
+        command = torch.from_numpy(np.clip(actions, -limit, limit))
+        with torch.no_grad():
+            return self._step(command)
+
+    def _step(self, command: torch.Tensor):
+        B, env = self.num_envs, self.env
+        cols = torch.arange(B)
+        restart = self._needs_reset.clone() if self.autoreset_mode == AutoresetMode.NEXT_STEP else None
+        thrust = self.task.command_to_thrust(self, command)
+        p_prev, v_prev = env.p.clone(), env.v.clone()
+        env.step(thrust)
+        if self.distance_sampling == "chord":
+            fractions = torch.arange(1, self.substeps + 1, dtype=env.dtype) / self.substeps
+            points = p_prev[:, None, :] + (env.p - p_prev)[:, None, :] * fractions[None, :, None]
+        else:
+            tau = torch.arange(self.substeps, dtype=env.dtype) * self.sample_dt
+            points = env.p[:, None, :] + env.v[:, None, :] * tau[None, :, None]
+        sample_distance = env.obstacle_distance(points.contiguous())
+        # The collision test reads where the drone has been: the flown segment, or p_k.
+        distance = sample_distance.min(dim=1).values if self.distance_sampling == "chord" else sample_distance[:, 0]
+        rows = self.episode_step.clamp(max=self.max_steps - 1)
+        for name, value in (("p_observed", p_prev), ("v_observed", v_prev), ("p", env.p), ("v", env.v),
+                            ("a", env.a), ("action", thrust), ("sample_distance", sample_distance),
+                            ("dt", env.last_dt)):
+            self.history[name][rows, cols] = value.float()
+        self.episode_step = self.episode_step + 1
+        self.collided = distance < self.collision_radius
+        self.arrived = (env.p - env.goal).norm(dim=1) < self.goal_radius
+        terminated = self.collided | self.arrived
+        truncated = ~terminated & (self.episode_step >= self.max_steps)
+        reward = self.task.reward(self).float()
+        depth = env.depth_input(self.generator)
+        done = terminated | truncated
+        infos = {}
+        if restart is not None and restart.any():  # NEXT_STEP: this step only resets them
+            reward[restart], terminated[restart], truncated[restart] = 0.0, False, False
+            depth[restart] = self._reset_rows(torch.nonzero(restart)[:, 0])
+            done &= ~restart
+        if self.autoreset_mode == AutoresetMode.SAME_STEP and done.any():
+            final = self._observation(depth)
+            final_obs = np.empty(B, dtype=object)
+            final_info = np.empty(B, dtype=object)
+            for b in torch.nonzero(done)[:, 0].tolist():
+                final_obs[b] = {k: v[b] for k, v in final.items()}
+                final_info[b] = {"collided": bool(self.collided[b]), "arrived": bool(self.arrived[b]),
+                                 "episode_steps": int(self.episode_step[b])}
+            mask = done.numpy().copy()
+            infos = {"final_obs": final_obs, "_final_obs": mask, "final_info": final_info, "_final_info": mask}
+            depth[done] = self._reset_rows(torch.nonzero(done)[:, 0])
+        elif self.autoreset_mode == AutoresetMode.NEXT_STEP:
+            self._needs_reset = done
+        obs = self._observation(depth)
+        return obs, reward.numpy().astype(np.float64), terminated.numpy(), truncated.numpy(), infos
+
+
+class QuadSingleEnv(gymnasium.Env):
+    """One environment of a `QuadVectorEnv` as a `gymnasium.Env` (no autoreset): the
+    single-environment view that `gymnasium.utils.env_checker.check_env` checks."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, max_steps: int, **vector_kwargs):
+        self.vector = QuadVectorEnv(1, max_steps, autoreset_mode=AutoresetMode.DISABLED, **vector_kwargs)
+        self.observation_space = self.vector.single_observation_space
+        self.action_space = self.vector.single_action_space
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        vector_seed = None if seed is None else int(self.np_random.integers(0, 2**62))
+        obs, _ = self.vector.reset(seed=vector_seed)
+        return {k: v[0] for k, v in obs.items()}, {}
+
+    def step(self, action):
+        obs, reward, terminated, truncated, _ = self.vector.step(np.asarray(action, dtype=np.float32)[None])
+        info = {"collided": bool(self.vector.collided[0]), "arrived": bool(self.vector.arrived[0])}
+        return ({k: v[0] for k, v in obs.items()}, float(reward[0]), bool(terminated[0]), bool(truncated[0]), info)

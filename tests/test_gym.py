@@ -1,0 +1,109 @@
+"""taichi_quad.gym: Gymnasium's own checks on the single-environment view, and the vector
+API's spaces, seeding and reset semantics."""
+import numpy as np
+import pytest
+
+gymnasium = pytest.importorskip("gymnasium")
+
+from gymnasium.utils.env_checker import check_env  # noqa: E402
+from gymnasium.vector import AutoresetMode  # noqa: E402
+
+from taichi_quad.gym import QuadSingleEnv, QuadVectorEnv  # noqa: E402
+
+RADII = dict(collision_radius=0.15, goal_radius=1.0)
+
+
+def hover(n):
+    return np.zeros((n, 3), np.float32)
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_single_env_view_passes_gymnasium_check_env():
+    check_env(QuadSingleEnv(8, **RADII), skip_render_check=True)
+
+
+def test_observations_lie_in_the_batched_spaces():
+    venv = QuadVectorEnv(3, 10, **RADII)
+    obs, info = venv.reset(seed=1)
+    assert venv.observation_space.contains(obs) and info == {}
+    assert obs["depth"].shape == (3, 12, 16) and obs["state"].shape == (3, 9)
+    assert venv.single_action_space.shape == (3,)
+    obs, reward, terminated, truncated, _ = venv.step(venv.action_space.sample())
+    assert venv.observation_space.contains(obs)
+    assert reward.shape == terminated.shape == truncated.shape == (3,)
+
+
+def test_same_seed_same_episodes_other_seed_other_episodes():
+    def run(seed):
+        venv = QuadVectorEnv(2, 10, **RADII)
+        obs, _ = venv.reset(seed=seed)
+        out = [obs["state"]]
+        for _ in range(3):
+            obs, reward, *_ = venv.step(hover(2))
+            out += [obs["depth"], reward]
+        return out
+    a, b, c = run(5), run(5), run(6)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+    assert not np.array_equal(a[0], c[0])
+
+
+def test_time_limit_truncates_and_same_step_autoreset_starts_new_episodes():
+    venv = QuadVectorEnv(4, 3, collision_radius=0.0, goal_radius=1e-3)
+    venv.reset(seed=0)
+    for _ in range(2):
+        _, _, terminated, truncated, info = venv.step(hover(4))
+        assert not truncated.any()
+    obs, _, terminated, truncated, info = venv.step(hover(4))
+    done = terminated | truncated
+    assert truncated[~terminated].all() and done.all()
+    assert info["_final_obs"].all() and info["final_info"][0]["episode_steps"] == 3
+    assert (venv.episode_step == 0).all()
+    assert not np.array_equal(info["final_obs"][0]["state"], obs["state"][0])
+
+
+def test_arrival_terminates():
+    venv = QuadVectorEnv(2, 5, collision_radius=0.0, goal_radius=1e6)
+    venv.reset(seed=0)
+    _, _, terminated, truncated, info = venv.step(hover(2))
+    assert terminated.all() and not truncated.any() and info["final_info"][1]["arrived"]
+
+
+def test_reset_mask_restarts_only_the_marked_environments():
+    def run(mask):
+        venv = QuadVectorEnv(3, 20, autoreset_mode=AutoresetMode.DISABLED, **RADII)
+        venv.reset(seed=2)
+        venv.step(hover(3))
+        if mask is not None:
+            venv.reset(options={"reset_mask": np.array(mask)})
+        for _ in range(2):
+            obs, *_ = venv.step(hover(3))
+        return obs, venv
+    (kept, _), (masked, venv) = run(None), run([True, False, False])
+    assert np.array_equal(kept["state"][1:], masked["state"][1:])
+    assert not np.array_equal(kept["state"][0], masked["state"][0])
+    assert venv.episode_step.tolist() == [2, 3, 3]
+    with pytest.raises(ValueError, match="reset_mask"):
+        venv.reset(options={"reset_mask": np.array([1, 0, 0])})
+
+
+def test_next_step_autoreset_spends_one_step_on_the_reset():
+    venv = QuadVectorEnv(2, 5, collision_radius=0.0, goal_radius=1e6, autoreset_mode="NextStep")
+    venv.reset(seed=0)
+    _, _, terminated, _, info = venv.step(hover(2))
+    assert terminated.all() and info == {}
+    _, reward, terminated, truncated, _ = venv.step(hover(2))
+    assert (reward == 0).all() and not (terminated | truncated).any()
+    assert (venv.episode_step == 0).all()
+
+
+def test_bad_arguments_raise_one_line_errors():
+    with pytest.raises(ValueError, match="num_envs"):
+        QuadVectorEnv(0, 10, **RADII)
+    with pytest.raises(ValueError, match="max_steps"):
+        QuadVectorEnv(2, 1, **RADII)
+    venv = QuadVectorEnv(2, 10, **RADII)
+    with pytest.raises(RuntimeError, match="reset"):
+        venv.step(hover(2))
+    venv.reset(seed=0)
+    with pytest.raises(ValueError, match="shape"):
+        venv.step(np.zeros((3, 3), np.float32))
