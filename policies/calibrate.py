@@ -299,13 +299,16 @@ def gradient_fit(log: FlightLog, sim: SimConfig | None = None, max_runs: int = G
     return Fit("gradient", {n: best[n] for n in PARAMETERS}, best["rmse"], len(history), history)
 
 
-def runs_to_reach(fit: Fit, error_of) -> list:
-    """Running minimum of `error_of(history entry)` against simulator runs."""
-    out, best = [], math.inf
+def runs_to_reach(fit: Fit, error_of, target: float) -> int | None:
+    """Simulator runs after which the fit's best entry so far (smallest RMSE, what the
+    fit would report if stopped there) has `error_of(entry) <= target`; None if never."""
+    best = None
     for h in fit.history:
-        best = min(best, error_of(h))
-        out.append((h["runs"], best))
-    return out
+        if best is None or h["rmse"] < best["rmse"]:
+            best = h
+        if error_of(best) <= target:
+            return h["runs"]
+    return None
 
 
 def sim_config_snippet(fit: Fit) -> dict:
@@ -403,14 +406,13 @@ def calibrate(log_path: str, out_dir: str, grid_points: int = GRID_POINTS, grid_
     sim = SimConfig()
     grid = grid_search(log, grid_points, grid_levels, sim)
     grad = gradient_fit(log, sim, max_runs)
-    reached = [runs for runs, rmse in runs_to_reach(grad, lambda h: h["rmse"]) if rmse <= grid.rmse]
     report = {
         "log": os.path.abspath(log_path), "rows": int(log.t.shape[0]),
         "sim_config": sim_config_snippet(grad),
         "thrust_scale": grad.parameters["thrust_scale"],
         "fits": {f.method: {"parameters": f.parameters, "rmse": f.rmse, "runs": f.runs, "history": f.history}
                  for f in (grid, grad)},
-        "gradient_runs_to_grid_rmse": reached[0] if reached else None,
+        "gradient_runs_to_grid_rmse": runs_to_reach(grad, lambda h: h["rmse"], grid.rmse),
     }
     os.makedirs(out_dir, exist_ok=True)
     with open(os.path.join(out_dir, "calibration.json"), "w") as f:

@@ -51,16 +51,16 @@ def test_simulating_the_log_with_the_true_parameters_leaves_only_the_measurement
     assert abs(rmse - noise_rmse) < 0.1 * noise_rmse
 
 
-def test_gradient_fit_recovers_the_parameters_in_fewer_runs_than_the_grid(synthetic):
+def test_gradient_fit_gets_within_5_percent_in_fewer_simulator_runs_than_the_grid(synthetic):
     log, truth = synthetic
     grad = cal.gradient_fit(log)
     errors = relative_errors(grad.parameters, truth)
     assert max(errors.values()) < FIT_TOLERANCE, errors
     grid = cal.grid_search(log)
     worst = lambda h: max(relative_errors(h, truth).values())
-    grid_error = worst(grid.parameters)
-    reached = [runs for runs, err in cal.runs_to_reach(grad, worst) if err <= grid_error]
-    assert reached and reached[0] < grid.runs, (grid_error, grid.runs, reached)
+    grid_runs = cal.runs_to_reach(grid, worst, FIT_TOLERANCE)
+    gradient_runs = cal.runs_to_reach(grad, worst, FIT_TOLERANCE)
+    assert grid_runs is not None and gradient_runs < grid_runs, (gradient_runs, grid_runs)
 
 
 def test_log_file_round_trip_and_the_net_acceleration_form(synthetic, tmp_path):
