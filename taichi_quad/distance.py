@@ -96,7 +96,7 @@ def _query(scene: Scene, pos: torch.Tensor) -> torch.Tensor:
         raise ValueError(f"scene batch size {scene.batch_size} matches neither 1 nor B = {B}")
     if not bool(torch.isfinite(pos).all()):
         raise ValueError("pos contains NaN or inf")
-    points = pos.detach().reshape(B, -1, 3).contiguous()
+    points = pos.detach().reshape(B, -1 if B else (pos.shape[1] if pos.dim() == 3 else 1), 3).contiguous()
     out = torch.empty(B, points.shape[1], OUT_WIDTH, dtype=pos.dtype)
     if out.numel():
         nearest_kernel(scene.packed(), points, out)

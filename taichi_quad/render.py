@@ -270,6 +270,10 @@ def check_camera(scene: Scene, pos: torch.Tensor, R: torch.Tensor) -> int:
     err = (R.transpose(1, 2) @ R - eye).abs().amax().item() if B else 0.0
     if err > ORTHONORMAL_TOL:
         raise ValueError(f"R is not orthonormal: max |R^T R - I| = {err:.3g} > {ORTHONORMAL_TOL}")
+    if B and bool((torch.linalg.det(R.double()) < 0).any()):
+        b = int((torch.linalg.det(R.double()) < 0).nonzero()[0, 0])
+        raise ValueError(f"R[{b}] has det -1: a reflection, not a rotation (columns forward, left, up "
+                         f"must be right-handed)")
     return B
 
 

@@ -17,15 +17,20 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
+import threading
 import time
 
 import torch
 
 from taichi_quad import QuadEnv, random_scenes
+from taichi_quad.env import NonFiniteStateError
 
-from ..checkpoint import load_checkpoint, save_checkpoint
+from .. import runfolder
+from ..checkpoint import load_checkpoint, restore_training_state, save_checkpoint
 from ..network import CRNNPolicy, policy_for
 from ..rollout import Trajectory, replay_stem, rollout
+from ..runfolder import OutputWriteError
 from .config import TrainConfig
 from .losses import loss_terms
 
@@ -116,73 +121,204 @@ def train_iteration(cfg: TrainConfig, policy: CRNNPolicy, optimizer, iteration: 
 
 
 # -- the loop --------------------------------------------------------------------------------
+MAX_WEIGHT = 100.0
+"""|w| above which a policy weight counts as diverged (trained weights stay below 1)."""
+STATE_LIMITS = {"position": 1e4, "velocity": 500.0, "acceleration": 1e4}
+"""|p| (m), |v| (m/s), |a| (m/s^2) above which the simulated state counts as diverged."""
+
+
+class TrainingInterrupted(Exception):
+    """SIGINT or SIGTERM stopped the run; a final checkpoint was written (see message)."""
+
+    def __init__(self, message: str, signum: int):
+        super().__init__(message)
+        self.signum = signum
+
+    @property
+    def exit_status(self) -> int:
+        return 128 + self.signum
+
+
+def weights_divergence(policy) -> str | None:
+    """Why the policy's weights have diverged (non-finite or |w| > MAX_WEIGHT), or None."""
+    worst, worst_name = 0.0, ""
+    for name, w in policy.state_dict().items():
+        if not w.is_floating_point():
+            continue
+        if not bool(torch.isfinite(w).all()):
+            return f"weight {name} is not finite"
+        m = w.abs().max().item() if w.numel() else 0.0
+        if m > worst:
+            worst, worst_name = m, name
+    if worst > MAX_WEIGHT:
+        return f"weight {worst_name} reached |w| = {worst:.3g} > {MAX_WEIGHT:g}"
+    return None
+
+
+def state_divergence(traj: Trajectory) -> str | None:
+    """Why the simulated state of a rollout has diverged (non-finite or beyond
+    STATE_LIMITS), or None."""
+    for name, x in (("position", traj.p), ("velocity", traj.v), ("acceleration", traj.a)):
+        x = x.detach()
+        if not bool(torch.isfinite(x).all()):
+            return f"the simulated {name} is not finite"
+        m = x.norm(dim=-1).max().item() if x.numel() else 0.0
+        if m > STATE_LIMITS[name]:
+            return f"the simulated {name} reached {m:.3g} (limit {STATE_LIMITS[name]:g})"
+    return None
+
+
+class _StopSignals:
+    """While training: the first SIGINT/SIGTERM asks the loop to stop after the current
+    iteration (it then writes a checkpoint); a second one stops at once."""
+
+    def __init__(self):
+        self.signum: int | None = None
+        self._previous: dict = {}
+
+    def _handle(self, signum, frame):
+        if self.signum is not None:
+            raise TrainingInterrupted(f"stopped at once by a second {signal.Signals(signum).name}", signum)
+        self.signum = signum
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc):
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        return False
+
+
+def _kept_checkpoint(path: str, iteration: int | None, checkpoint_every_s: float) -> str:
+    if iteration is None:
+        return (f"no checkpoint was written yet (one is written every {checkpoint_every_s:g} s), "
+                f"so none is kept")
+    return f"the checkpoint of iteration {iteration} (before it) is kept in {path}"
+
+
 def train(cfg: TrainConfig, out_dir: str, resume: str | None = None, progress: bool = True,
-          stop_at: int | None = None) -> dict:
+          stop_at: int | None = None, force: bool = False) -> dict:
     """Train and write metrics.jsonl, TensorBoard events and checkpoint.pt to `out_dir`.
     `stop_at` ends this run after that iteration (as if interrupted; the learning-rate
-    schedule still spans `cfg.iters`), so that `resume` can continue it."""
+    schedule still spans `cfg.iters`), so that `resume` can continue it.
+
+    The run folder's rules (`policies.runfolder`): it is locked while the run lasts; a
+    folder that holds a run needs `resume` (its own checkpoint) or `force`. Raises
+    RunFolderError or ValueError (bad folder, checkpoint or `stop_at`; nothing written),
+    TrainingDiverged (loss, gradient, weights or simulated state; the last checkpoint
+    from before is kept), TrainingInterrupted (SIGINT/SIGTERM; a final checkpoint is
+    written) and OutputWriteError (full disk; the previous checkpoint is kept)."""
+    cfg.validate()
+    start_iter, payload = 0, None
+    if resume:
+        payload = load_checkpoint(resume, for_resume=True)
+        start_iter = payload["iteration"]
+    end_iter = cfg.iters if stop_at is None else stop_at
+    if isinstance(stop_at, bool) or (stop_at is not None and not isinstance(stop_at, int)):
+        raise ValueError(f"--stop-at must be an integer, got {stop_at!r}")
+    if start_iter > cfg.iters:
+        raise ValueError(f"the checkpoint is at iteration {start_iter}, past --iters {cfg.iters}; "
+                         f"a resumed run never moves backwards (raise --iters)")
+    if stop_at is not None and not start_iter <= stop_at <= cfg.iters:
+        raise ValueError(f"--stop-at {stop_at} is outside the iteration range [{start_iter}, {cfg.iters}]"
+                         + (f" (the checkpoint is at iteration {start_iter}; a resumed run never "
+                            f"moves backwards)" if stop_at < start_iter else f" (--iters is {cfg.iters})"))
+    with runfolder.prepare(out_dir, resume, force), _StopSignals() as signals:
+        return _train_locked(cfg, out_dir, payload, resume, start_iter, end_iter, progress, signals)
+
+
+def _train_locked(cfg, out_dir, payload, resume, start_iter, end_iter, progress, signals) -> dict:
     from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
 
     from ..evaluation.figures import trajectory_figures
 
-    cfg.validate()
-    os.makedirs(out_dir, exist_ok=True)
     torch.manual_seed(cfg.seed)
     policy = policy_for(cfg)
     optimizer, scheduler = make_optimizer(cfg, policy)
-    start_iter = 0
-    if resume:
-        payload = load_checkpoint(resume)
-        policy.load_state_dict(payload["model"])
-        optimizer.load_state_dict(payload["optimizer"])
-        scheduler.load_state_dict(payload["scheduler"])
-        torch.set_rng_state(payload["torch_rng"])
-        start_iter = payload["iteration"]
     ckpt_path = os.path.join(out_dir, "checkpoint.pt")
     metrics_path = os.path.join(out_dir, "metrics.jsonl")
-    if resume and os.path.exists(metrics_path):  # drop lines past the resumed iteration
-        with open(metrics_path) as f:
-            kept = [line for line in f if line.strip() and json.loads(line)["iter"] < start_iter]
-        with open(metrics_path, "w") as f:
-            f.writelines(kept)
-    elif not resume and os.path.exists(metrics_path):
-        os.remove(metrics_path)
-    with open(os.path.join(out_dir, "config.json"), "w") as f:
-        json.dump(cfg.to_dict(), f, indent=2)
-    writer = SummaryWriter(os.path.join(out_dir, "tb"))
-    end_iter = cfg.iters if stop_at is None else min(stop_at, cfg.iters)
+    saved_iter = None  # iteration of the checkpoint now in ckpt_path written by/for this run
+    if payload is not None:
+        restore_training_state(payload, resume, policy, optimizer, scheduler)
+        why = weights_divergence(policy)
+        if why:
+            raise ValueError(f"checkpoint {resume!r} cannot be resumed: {why} (a diverged run)")
+        if os.path.exists(ckpt_path) and os.path.samefile(resume, ckpt_path):
+            saved_iter = start_iter
+    if resume:
+        runfolder.trim_metrics(metrics_path, start_iter)
+    runfolder.atomic_write_text(os.path.join(out_dir, "config.json"), json.dumps(cfg.to_dict(), indent=2))
+
+    def save(iteration: int, extra: dict | None = None) -> None:
+        nonlocal saved_iter
+        save_checkpoint(ckpt_path, cfg, policy, optimizer, scheduler, iteration=iteration, extra=extra)
+        saved_iter = iteration
+
+    # purge_step: TensorBoard drops the events of iterations >= start_iter that a killed
+    # run had written past its checkpoint, so re-run iterations show once.
+    writer = SummaryWriter(os.path.join(out_dir, "tb"), purge_step=start_iter if resume else None)
     bar = tqdm(range(start_iter, end_iter), initial=start_iter, total=cfg.iters,
                disable=not progress, dynamic_ncols=True)
     last_save = time.time()
     metrics, traj = {}, None
     t_start = time.time()
-    for it in bar:
-        t0 = time.time()
-        try:
-            metrics, traj = train_iteration(cfg, policy, optimizer, it)
-        except TrainingDiverged:
-            writer.close()
-            raise
-        scheduler.step()
-        metrics = {"iter": it, **metrics, "lr": scheduler.get_last_lr()[0], "wall_s": time.time() - t0}
-        with open(metrics_path, "a") as f:
-            f.write(json.dumps(metrics) + "\n")
-        for k, v in metrics.items():
-            if k != "iter":
-                writer.add_scalar(k, v, it)
-        bar.set_postfix(loss=f"{metrics['loss']:.3f}", success=f"{metrics['success']:.2f}",
-                        speed=f"{metrics['avg_speed']:.2f}")
-        if cfg.figure_every and (it + 1) % cfg.figure_every == 0:
+    done = start_iter  # iterations completed
+    try:
+        for it in bar:
+            if signals.signum is not None:
+                break
+            t0 = time.time()
+            try:
+                metrics, traj = train_iteration(cfg, policy, optimizer, it)
+                why = state_divergence(traj) or weights_divergence(policy)
+                if why:
+                    raise TrainingDiverged(f"iteration {it}: {why} (loss and gradient were finite)")
+            except (NonFiniteStateError, TrainingDiverged) as exc:
+                what = str(exc) if isinstance(exc, TrainingDiverged) else f"iteration {it}: {exc}"
+                kept = _kept_checkpoint(ckpt_path, saved_iter, cfg.checkpoint_every_s)
+                raise TrainingDiverged(f"{what}; {kept}") from None
+            scheduler.step()
+            metrics = {"iter": it, **metrics, "lr": scheduler.get_last_lr()[0], "wall_s": time.time() - t0}
+            try:
+                with open(metrics_path, "a") as f:
+                    f.write(json.dumps(metrics) + "\n")
+            except OSError as exc:
+                raise OutputWriteError(exc.errno, runfolder.write_error_message(
+                    metrics_path, exc, _kept_checkpoint(ckpt_path, saved_iter, cfg.checkpoint_every_s))) from None
+            done = it + 1
+            for k, v in metrics.items():
+                if k != "iter":
+                    writer.add_scalar(k, v, it)
+            bar.set_postfix(loss=f"{metrics['loss']:.3f}", success=f"{metrics['success']:.2f}",
+                            speed=f"{metrics['avg_speed']:.2f}")
+            if cfg.figure_every and (it + 1) % cfg.figure_every == 0:
+                for name, fig in trajectory_figures(traj).items():
+                    writer.add_figure(name, fig, it)
+            if time.time() - last_save > cfg.checkpoint_every_s:
+                save(it + 1)
+                last_save = time.time()
+        if signals.signum is not None:
+            save(done, extra={"train_wall_s": time.time() - t_start, "interrupted": True})
+            name = signal.Signals(signals.signum).name
+            raise TrainingInterrupted(f"stopped by {name} after iteration {done - 1}; the checkpoint of "
+                                      f"iteration {done} is in {ckpt_path} (continue with --resume {ckpt_path})"
+                                      if done else f"stopped by {name} before the first iteration; "
+                                      f"checkpoint of iteration 0 in {ckpt_path}", signals.signum)
+        if traj is not None:
             for name, fig in trajectory_figures(traj).items():
-                writer.add_figure(name, fig, it)
-        if time.time() - last_save > cfg.checkpoint_every_s:
-            save_checkpoint(ckpt_path, cfg, policy, optimizer, scheduler, iteration=it + 1)
-            last_save = time.time()
-    if traj is not None:
-        for name, fig in trajectory_figures(traj).items():
-            writer.add_figure(name, fig, end_iter)
-    save_checkpoint(ckpt_path, cfg, policy, optimizer, scheduler, iteration=end_iter,
-                    extra={"train_wall_s": time.time() - t_start})
-    writer.close()
+                writer.add_figure(name, fig, end_iter)
+        save(end_iter, extra={"train_wall_s": time.time() - t_start})
+    except TrainingInterrupted as exc:
+        if "second" in str(exc):  # a second signal: no new checkpoint
+            kept = _kept_checkpoint(ckpt_path, saved_iter, cfg.checkpoint_every_s).replace(" (before it)", "")
+            raise TrainingInterrupted(f"{exc}; {kept}", exc.signum) from None
+        raise
+    finally:
+        bar.close()
+        writer.close()
     return metrics
