@@ -1,0 +1,184 @@
+"""`taichi-quad compare`: BPTT with gradient decay, plain BPTT (alpha = 0) and PPO on the
+same simulator, the same seeds and the same budget of simulated environment steps (paper
+Fig. 6E).
+
+Every method flies B = `TrainConfig.batch_size` environments for N = `TrainConfig.horizon`
+steps per iteration (B N samples: one BPTT rollout, one PPO rollout), so the budget buys
+each the same number of iterations. Every `eval_every` samples (and before the first
+iteration) the policy flies the same held-out `random` scenes (`policies.evaluation`:
+success = the goal reached without collision) at one target speed. `compare.json`:
+    {"curves": {method: [[samples, success_rate, avg_speed], ...]},
+     "samples_to_reach_ppo_best": {method: samples or null}}
+where a method reaches PPO's best when its success rate first is at least PPO's highest
+(avg_speed: mean speed of the successful episodes, null if none succeeded).
+"""
+from __future__ import annotations
+
+import inspect
+import json
+import math
+import os
+import time
+
+import torch
+
+from taichi_quad import scene_family
+
+from .bptt.config import TrainConfig
+from .bptt.trainer import make_optimizer, train_iteration
+from .evaluation.evaluate import DEFAULT_SPEEDS, evaluate, evaluate_batch, summarize
+from .network import policy_for
+
+METHODS = ("bptt_decay", "bptt_no_decay", "ppo")
+LABELS = {"bptt_decay": "BPTT with decay", "bptt_no_decay": "BPTT (alpha = 0)", "ppo": "PPO"}
+HELD_OUT_SEED = 7_777_777
+"""Seed offset of the evaluation scenes (training draws from other generators)."""
+GOAL_RADIUS = inspect.signature(evaluate).parameters["goal_radius"].default
+"""The evaluator's success radius."""
+
+
+def evaluate_policy(policy, cfg: TrainConfig, speed: float, episodes: int, seed: int) -> tuple[float, float | None]:
+    """(success rate, avg speed of the successful episodes) on `episodes` held-out
+    `random` scenes at target `speed`, the same scenes at every call."""
+    g = torch.Generator().manual_seed(HELD_OUT_SEED + seed)
+    scene, start, goal, _ = scene_family("random", episodes, g, max_speed=speed)
+    was_training = policy.training
+    policy.eval()
+    _, outcome, _ = evaluate_batch(policy, cfg, scene, start, goal, speed, HELD_OUT_SEED + seed,
+                                   drone_radius=cfg.collision_radius, goal_radius=GOAL_RADIUS)
+    policy.train(was_training)
+    s = summarize(outcome)
+    return s["success_rate"], s["avg_speed"]
+
+
+def run_bptt(cfg: TrainConfig, iters: int, eval_at, evaluate_fn, log_path: str, progress=print) -> list:
+    """`iters` BPTT iterations of `cfg` (cosine schedule over them); evaluates before
+    iteration i when `eval_at(i)` and after the last. Returns the curve."""
+    cfg = cfg.replace(iters=iters)
+    torch.manual_seed(cfg.seed)
+    policy = policy_for(cfg)
+    optimizer, scheduler = make_optimizer(cfg, policy)
+    samples_per_iter = cfg.batch_size * cfg.horizon
+    curve = []
+    with open(log_path, "w") as log:
+        for it in range(iters + 1):
+            if eval_at(it) or it == iters:
+                point = [it * samples_per_iter, *evaluate_fn(policy, cfg)]
+                curve.append(point)
+                progress(f"  samples {point[0]:>9d}  success {point[1]:.2f}  avg speed {point[2]}")
+            if it == iters:
+                break
+            t0 = time.time()
+            metrics, _ = train_iteration(cfg, policy, optimizer, it)
+            scheduler.step()
+            log.write(json.dumps({"iter": it, "samples": (it + 1) * samples_per_iter, **metrics,
+                                  "wall_s": time.time() - t0}) + "\n")
+            log.flush()
+    return curve
+
+
+def run_ppo(cfg: TrainConfig, iters: int, eval_at, evaluate_fn, out_dir: str, progress=print) -> list:
+    from .ppo.config import PPOConfig
+    from .ppo.network import actor_for
+    from .ppo.task import ppo_train_config
+    from .ppo.trainer import train_ppo
+
+    ppo = PPOConfig(total_steps=iters * cfg.batch_size * cfg.horizon)
+    ppo_cfg = ppo_train_config(cfg)
+    torch.manual_seed(cfg.seed)
+    curve = [[0, *evaluate_fn(actor_for(ppo_cfg, ppo), ppo_cfg)]]   # an untrained actor, as BPTT's first point
+    progress(f"  samples {0:>9d}  success {curve[0][1]:.2f}  avg speed {curve[0][2]}")
+
+    def on_iteration(it, samples, actor):
+        if eval_at(it + 1) or it + 1 == iters:
+            curve.append([samples, *evaluate_fn(actor, ppo_cfg)])
+            progress(f"  samples {samples:>9d}  success {curve[-1][1]:.2f}  avg speed {curve[-1][2]}")
+
+    train_ppo(cfg, ppo, out_dir, progress=False, on_iteration=on_iteration)
+    return curve
+
+
+def samples_to_reach(curve: list, level: float) -> int | None:
+    return next((samples for samples, success, _ in curve if success >= level), None)
+
+
+def compare(cfg: TrainConfig, budget: int, out_dir: str, eval_every: int, episodes: int = 32,
+            speed: float = DEFAULT_SPEEDS[0], methods=METHODS, progress=print) -> dict:
+    """Train every method of `methods` for `budget` samples from `cfg` (its seed, batch,
+    horizon; decay from `cfg.sim.decay_alpha`, which must be > 0); write
+    `out_dir/compare.json`, `out_dir/compare.png` and each method's log. Returns the JSON."""
+    samples_per_iter = cfg.batch_size * cfg.horizon
+    if budget < samples_per_iter:
+        raise ValueError(f"budget {budget} is below one iteration ({samples_per_iter} samples: "
+                         f"batch_size {cfg.batch_size} x horizon {cfg.horizon})")
+    if eval_every < samples_per_iter:
+        raise ValueError(f"eval_every {eval_every} is below one iteration ({samples_per_iter} samples)")
+    if cfg.sim.decay_alpha <= 0:
+        raise ValueError("the decay run needs decay_alpha > 0 (bptt_no_decay is the alpha = 0 run)")
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    unknown = set(methods) - set(METHODS)
+    if unknown:
+        raise ValueError(f"unknown methods {sorted(unknown)}; known: {', '.join(METHODS)}")
+    iters = math.ceil(budget / samples_per_iter)
+    every = eval_every // samples_per_iter
+    eval_at = lambda it: it % every == 0
+    evaluate_fn = lambda policy, c: evaluate_policy(policy, c, speed, episodes, cfg.seed)
+    os.makedirs(out_dir, exist_ok=True)
+    curves, wall = {}, {}
+    for method in methods:
+        progress(f"{method}: {iters} iterations of {samples_per_iter} samples")
+        t0 = time.time()
+        folder = os.path.join(out_dir, method)
+        os.makedirs(folder, exist_ok=True)
+        if method == "ppo":
+            curves[method] = run_ppo(cfg, iters, eval_at, evaluate_fn, folder, progress)
+        else:
+            run_cfg = cfg if method == "bptt_decay" else cfg.replace(sim=cfg.sim.replace(decay_alpha=0.0))
+            curves[method] = run_bptt(run_cfg, iters, eval_at, evaluate_fn, os.path.join(folder, "metrics.jsonl"),
+                                      progress)
+        wall[method] = time.time() - t0
+        with open(os.path.join(folder, "curve.json"), "w") as f:
+            json.dump({"curve": curves[method], "wall_s": wall[method]}, f)
+    result = {"curves": curves, "samples_to_reach_ppo_best": {}}
+    if "ppo" in curves:
+        best = max(success for _, success, _ in curves["ppo"])
+        result["samples_to_reach_ppo_best"] = {m: samples_to_reach(c, best) for m, c in curves.items()}
+    with open(os.path.join(out_dir, "compare.json"), "w") as f:
+        json.dump(result, f, indent=1)
+    with open(os.path.join(out_dir, "compare_setup.json"), "w") as f:
+        json.dump({"budget": budget, "eval_every": eval_every, "episodes": episodes, "speed": speed,
+                   "samples_per_iteration": samples_per_iter, "wall_s": wall, "config": cfg.to_dict()}, f, indent=1)
+    figure(result, os.path.join(out_dir, "compare.png"), speed)
+    return result
+
+
+def figure(result: dict, path: str, speed: float) -> None:
+    """Success rate against simulated samples per method (paper Fig. 6E style), PPO's best
+    as a dashed line, the average speed of the successful episodes written at each point."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for i, (method, curve) in enumerate(result["curves"].items()):
+        x = [p[0] for p in curve]
+        y = [p[1] for p in curve]
+        ax.plot(x, y, "o-", color=f"C{i}", label=LABELS[method], ms=4)
+        for samples, success, avg in curve:
+            if avg is not None:
+                ax.annotate(f"{avg:.1f}", (samples, success), textcoords="offset points", xytext=(0, 5),
+                            fontsize=7, color=f"C{i}", ha="center")
+    if "ppo" in result["curves"]:
+        best = max(p[1] for p in result["curves"]["ppo"])
+        ax.axhline(best, color="gray", ls="--", lw=0.8, label="PPO's best")
+        reach = result["samples_to_reach_ppo_best"].get("bptt_decay")
+        if reach is not None:
+            ax.axvline(reach, color="C0", ls=":", lw=0.8)
+    ax.set(xlabel="simulated environment steps", ylabel=f"success rate (random scenes, {speed:g} m/s)",
+           ylim=(-0.03, 1.05))
+    ax.legend(fontsize=8, loc="lower right")
+    ax.set_title("numbers: average speed (m/s) of the successful episodes", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

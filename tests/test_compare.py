@@ -1,0 +1,54 @@
+"""`taichi-quad compare` on a tiny budget: its JSON in the contracted form and its figure."""
+import json
+import os
+
+import pytest
+
+pytest.importorskip("gymnasium")
+pytest.importorskip("stable_baselines3")
+
+from policies.bptt.config import preset  # noqa: E402
+from policies.cli.main import main  # noqa: E402
+from policies.compare import METHODS, compare, samples_to_reach  # noqa: E402
+
+
+def test_compare_on_a_tiny_budget_writes_its_json_and_figure(tmp_path):
+    out = str(tmp_path / "cmp")
+    status = main(["compare", "--budget", "96", "--eval-every", "48", "--episodes", "1", "--preset", "tiny",
+                   "--speed", "4", "--out", out])
+    assert status == 0
+    with open(os.path.join(out, "compare.json")) as f:
+        result = json.load(f)
+    assert set(result) == {"curves", "samples_to_reach_ppo_best"}
+    assert set(result["curves"]) == set(METHODS) == set(result["samples_to_reach_ppo_best"])
+    for curve in result["curves"].values():
+        assert [p[0] for p in curve] == [0, 48, 96]
+        assert all(0 <= p[1] <= 1 and (p[2] is None or p[2] > 0) for p in curve)
+    best = max(p[1] for p in result["curves"]["ppo"])
+    assert result["samples_to_reach_ppo_best"]["ppo"] == samples_to_reach(result["curves"]["ppo"], best)
+    assert os.path.getsize(os.path.join(out, "compare.png")) > 10_000
+    for method in METHODS:
+        assert os.path.exists(os.path.join(out, method, "curve.json"))
+
+
+def test_samples_to_reach_is_the_first_evaluation_at_the_level():
+    curve = [[0, 0.0, None], [10, 0.5, 2.0], [20, 0.25, 2.1], [30, 0.75, 2.2]]
+    assert samples_to_reach(curve, 0.5) == 10
+    assert samples_to_reach(curve, 0.75) == 30
+    assert samples_to_reach(curve, 0.8) is None
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(budget=10, eval_every=48), "budget"),
+    (dict(budget=96, eval_every=10), "eval_every"),
+    (dict(budget=96, eval_every=48, methods=("sac",)), "unknown methods"),
+])
+def test_bad_arguments_raise_before_training(tmp_path, kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        compare(preset("tiny"), out_dir=str(tmp_path), **kwargs)
+
+
+def test_cli_reports_bad_budget_in_one_line(tmp_path, capsys):
+    assert main(["compare", "--budget", "1", "--preset", "tiny", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "budget" in err[0]
