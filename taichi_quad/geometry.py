@@ -188,3 +188,112 @@ def nearest_on_primitive(prims: ti.template(), sb, row, p):
         q, n, s = nearest_on_box(p, vec3(a0, a1, a2),
                                  vec3(prims[sb, row, 4], prims[sb, row, 5], prims[sb, row, 6]))
     return q, n, s
+
+
+# --- drones of a swarm group: spheroids of radius r and vertical semi-axis h r --------------
+# Ray: with o' = o - c and z divided by h,
+#   a t^2 + 2 b t + k = 0,  a = d_x^2 + d_y^2 + d_z^2 / h^2,  b = d_x o'_x + d_y o'_y + d_z o'_z / h^2,
+#   k = o'_x^2 + o'_y^2 + o'_z^2 / h^2 - r^2;  the first root > 0 (ray_quadric).
+@ti.func
+def ray_spheroid(o, d, c, r, h):
+    oc = o - c
+    w = 1.0 / (h * h)
+    return ray_quadric(d[0] * d[0] + d[1] * d[1] + w * d[2] * d[2],
+                       d[0] * oc[0] + d[1] * oc[1] + w * d[2] * oc[2],
+                       oc[0] * oc[0] + oc[1] * oc[1] + w * oc[2] * oc[2] - r * r)
+
+
+SPHEROID_MAX_BISECTIONS = 200
+"""Bisection steps of `spheroid_root` at most; it stops earlier, when the midpoint
+equals an end of the bracket (about 60 steps in float64)."""
+
+
+@ti.func
+def spheroid_root(r0, z0, z1, g):
+    """The root s of G(s) = (r0 z0 / (s + r0))^2 + (z1 / (s + 1))^2 - 1 on the bracket
+    [z1 - 1, |(r0 z0, z1)| - 1] (outside, g > 0) or [z1 - 1, 0] (inside, g < 0), by
+    bisection to machine precision. G decreases on s > -1, G(z1 - 1) >= 0, G(upper) <= 0."""
+    n0 = r0 * z0
+    s0 = z1 - 1.0
+    s1 = 0.0
+    if g > 0.0:
+        s1 = ti.sqrt(n0 * n0 + z1 * z1) - 1.0
+    s = 0.5 * (s0 + s1)
+    for _ in range(SPHEROID_MAX_BISECTIONS):
+        s = 0.5 * (s0 + s1)
+        if s == s0 or s == s1:
+            break
+        ratio0 = n0 / (s + r0)
+        ratio1 = z1 / (s + 1.0)
+        value = ratio0 * ratio0 + ratio1 * ratio1 - 1.0
+        if value > 0.0:
+            s0 = s
+        elif value < 0.0:
+            s1 = s
+        else:
+            break
+    return s
+
+
+# Nearest point of the spheroid ((x - c_x)^2 + (y - c_y)^2) / e0^2 + (z - c_z)^2 / e1^2 = 1,
+# e0 = r >= e1 = h r, to p. By symmetry about the vertical axis it is the nearest point
+# of the ellipse (x0 / e0)^2 + (x1 / e1)^2 = 1 to y = (rho, |p_z - c_z|) in the meridian
+# plane (rho = horizontal distance from the axis), mapped back. The nearest point x is
+# where y - x is normal to the ellipse: x_i = e_i^2 y_i / (t + e_i^2) with t the root of
+#   F(t) = (e0 y0 / (t + e0^2))^2 + (e1 y1 / (t + e1^2))^2 - 1 = 0,
+# i.e. with s = t / e1^2, z_i = y_i / e_i, r0 = (e0 / e1)^2, the root of
+# G(s) = (r0 z0 / (s + r0))^2 + (z1 / (s + 1))^2 - 1 (D. Eberly, "Distance from a point
+# to an ellipse, an ellipsoid, or a hyperellipsoid"), found by bisection (`spheroid_root`):
+# x0 = r0 y0 / (s + r0), x1 = y1 / (s + 1). On the axis (y0 = 0): x = (0, e1). In the
+# equatorial plane (y1 = 0): x0 = e0^2 y0 / (e0^2 - e1^2), x1 = e1 sqrt(1 - (x0 / e0)^2)
+# while e0 y0 < e0^2 - e1^2, else x = (e0, 0). Signed distance |y - x|, negative
+# inside (z0^2 + z1^2 < 1); outward normal along (x0 / e0^2, x1 / e1^2).
+@ti.func
+def nearest_on_spheroid(p, c, r, h):
+    e0 = r
+    e1 = h * r
+    v = p - c
+    rho = ti.sqrt(v[0] * v[0] + v[1] * v[1])
+    radial = vec2(1.0, 0.0)
+    if rho > 0.0:
+        radial = vec2(v[0], v[1]) / rho
+    up = 1.0
+    if v[2] < 0.0:
+        up = -1.0
+    y0 = rho
+    y1 = ti.abs(v[2])
+    x0 = 0.0
+    x1 = 0.0
+    inside = (y0 / e0) * (y0 / e0) + (y1 / e1) * (y1 / e1) < 1.0
+    if y1 > 0.0:
+        if y0 > 0.0:
+            z0 = y0 / e0
+            z1 = y1 / e1
+            g = z0 * z0 + z1 * z1 - 1.0
+            if g != 0.0:
+                r0 = (e0 / e1) * (e0 / e1)
+                s = spheroid_root(r0, z0, z1, g)
+                x0 = r0 * y0 / (s + r0)
+                x1 = y1 / (s + 1.0)
+            else:
+                x0 = y0
+                x1 = y1
+        else:
+            x1 = e1
+    else:
+        numer0 = e0 * y0
+        denom0 = e0 * e0 - e1 * e1
+        if numer0 < denom0:
+            xde0 = numer0 / denom0
+            x0 = e0 * xde0
+            x1 = e1 * ti.sqrt(ti.max(1.0 - xde0 * xde0, 0.0))
+        else:
+            x0 = e0
+    dist = ti.sqrt((x0 - y0) * (x0 - y0) + (x1 - y1) * (x1 - y1))
+    n2 = vec2(x0 / (e0 * e0), x1 / (e1 * e1)).normalized()
+    q = c + vec3(x0 * radial[0], x0 * radial[1], up * x1)
+    n = vec3(n2[0] * radial[0], n2[0] * radial[1], up * n2[1])
+    s_signed = dist
+    if inside:
+        s_signed = -dist
+    return q, n, s_signed

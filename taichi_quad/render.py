@@ -28,6 +28,13 @@ half-angle psi with sin(psi) = sin(theta) / |a - (a.e) e| (all directions when t
 exceeds 1). The kept list is sorted by a lower bound on the depth of any hit of the
 tile's rays; each ray then walks it nearest first and stops once the next candidate
 cannot be nearer than the hit found (ground and ceiling are tested first).
+
+Swarms (`swarm=`, taichi_quad/swarm.py): camera b also sees the other cameras of its
+group (b // G == i // G, i != b) as spheroids of radius r and vertical semi-axis h r
+centred on their positions (`geometry.ray_spheroid`), and reads scene b // G of a
+scene batch of B / G. They join the culling lists as rows n_rows + i (n_rows = the
+packed scene's rows), culled by their bounding sphere (centre, r) like spheres; with
+groups of one there are no such rows.
 """
 import math
 
@@ -35,7 +42,7 @@ import taichi as ti
 import torch
 
 from . import _ti
-from .geometry import INF, ray_plane_z, ray_primitive, vec2, vec3
+from .geometry import INF, ray_plane_z, ray_primitive, ray_spheroid, vec2, vec3
 from .scene import (
     HEADER_CEILING,
     HEADER_GROUND,
@@ -46,6 +53,7 @@ from .scene import (
     ROW_BOUND,
     Scene,
 )
+from .swarm import SINGLE, Swarm
 
 _ti.init()
 
@@ -130,6 +138,37 @@ def cull_test(prims: ti.template(), sb, row, o, forward, axis, cos_t, sin_t, d_m
     return keep, t_near
 
 
+@ti.func
+def cull_row(prims: ti.template(), cams: ti.template(), sb, row, o, forward, axis, cos_t, sin_t, d_max,
+             drone_radius):
+    """`cull_test` of a scene row, or of drone i = row - n_rows (a swarm's other drone,
+    culled by its bounding sphere: centre cams[i, 0:3], radius r)."""
+    n_rows = prims.shape[1]
+    keep = False
+    t_near = -INF
+    if row < n_rows:
+        keep, t_near = cull_test(prims, sb, row, o, forward, axis, cos_t, sin_t, d_max)
+    else:
+        i = row - n_rows
+        v = vec3(cams[i, 0], cams[i, 1], cams[i, 2]) - o
+        t_near = v.dot(forward) - drone_radius
+        keep = t_near <= NO_HIT_DEPTH and cone_keeps_ball(v, axis, cos_t, sin_t, drone_radius)
+    return keep, t_near
+
+
+@ti.func
+def ray_row(prims: ti.template(), cams: ti.template(), sb, row, o, d, drone_radius, drone_height):
+    """`ray_primitive` of a scene row, or the ray against drone i = row - n_rows."""
+    n_rows = prims.shape[1]
+    t = INF
+    if row < n_rows:
+        t = ray_primitive(prims, sb, row, o, d)
+    else:
+        i = row - n_rows
+        t = ray_spheroid(o, d, vec3(cams[i, 0], cams[i, 1], cams[i, 2]), drone_radius, drone_height)
+    return t
+
+
 CAM_POS, CAM_ROT, CAM_TAN_X, CAM_DIM = 0, 3, 12, 13
 """Packed camera row: position (3), R row-major (9), tan_x (1)."""
 
@@ -146,22 +185,26 @@ def load_camera(cams: ti.template(), b):
 
 @ti.kernel
 def render_kernel(prims: ti.types.ndarray(), cams: ti.types.ndarray(), lists: ti.types.ndarray(),
-                  depth: ti.types.ndarray(), tile: ti.i32, cull: ti.i32):
-    """prims [Bs, 1 + N, 8] packed scene (Bs = 1 or B); cams [B, 13]: pos, R row-major,
-    tan_x (see CAM_*); lists [B, T + 1, N, 2] float64 scratch: per tile the kept
-    (t_near, row), sorted; slot T holds the whole image's kept rows (column 1; count at
-    [b, T, 0, 0]); depth [B, H, W] out."""
+                  depth: ti.types.ndarray(), tile: ti.i32, cull: ti.i32, group: ti.i32,
+                  drone_radius: ti.f64, drone_height: ti.f64):
+    """prims [Bs, 1 + N, 8] packed scene (Bs = 1, B / group or B); cams [B, 13]: pos, R
+    row-major, tan_x (see CAM_*); lists [B, T + 1, N + group - 1, 2] float64 scratch: per
+    tile the kept (t_near, row), sorted; slot T holds the whole image's kept rows (column
+    1; count at [b, T, 0, 0]); depth [B, H, W] out. group, drone_radius, drone_height:
+    the swarm's G, r, h (G = 1: no drones)."""
     height = depth.shape[1]
     width = depth.shape[2]
     tiles_u = (height + tile - 1) // tile
     tiles_v = (width + tile - 1) // tile
     n_tiles = tiles_u * tiles_v
     n_prims = prims.shape[1] - 1
+    n_rows = prims.shape[1]
+    per_scene = depth.shape[0] // prims.shape[0]
 
     # Pass 1, per environment: the primitives that can meet any ray of the image (the
     # image's cone: axis f, half-angle to the corner rays, |d| <= the corner's).
     for b in range(depth.shape[0]):
-        sb = ti.select(prims.shape[0] > 1, b, 0)
+        sb = b // per_scene
         o, forward, left, up, tan_x = load_camera(cams, b)
         tan_y = tan_x * height / width
         corner = vec3(1.0, pixel_slope(0, width) * tan_x, pixel_slope(0, height) * tan_y)
@@ -173,12 +216,21 @@ def render_kernel(prims: ti.types.ndarray(), cams: ti.types.ndarray(), lists: ti
             if keep or (cull == 0 and prims[sb, i + 1, 0] >= 0.0):
                 lists[b, n_tiles, count, 1] = i + 1
                 count += 1
+        first = (b // group) * group
+        for j in range(group):
+            i = first + j
+            if i != b and i < depth.shape[0]:
+                keep, t_near = cull_row(prims, cams, sb, n_rows + i, o, forward, forward, cos_t, sin_t,
+                                        corner.norm(), drone_radius)
+                if keep or cull == 0:
+                    lists[b, n_tiles, count, 1] = n_rows + i
+                    count += 1
         lists[b, n_tiles, 0, 0] = count
 
     # Pass 2, per environment and tile: cull the image's list with the tile's cone,
     # sort by t_near, cast the tile's rays.
     for b, tile_id in ti.ndrange(depth.shape[0], n_tiles):
-        sb = ti.select(prims.shape[0] > 1, b, 0)
+        sb = b // per_scene
         o, forward, left, up, tan_x = load_camera(cams, b)
         tan_y = tan_x * height / width
         ground = prims[sb, 0, HEADER_GROUND]
@@ -206,7 +258,7 @@ def render_kernel(prims: ti.types.ndarray(), cams: ti.types.ndarray(), lists: ti
         count = 0
         for k in range(ti.cast(lists[b, n_tiles, 0, 0], ti.i32)):
             row = ti.cast(lists[b, n_tiles, k, 1], ti.i32)
-            keep, t_near = cull_test(prims, sb, row, o, forward, axis, cos_t, sin_t, d_max)
+            keep, t_near = cull_row(prims, cams, sb, row, o, forward, axis, cos_t, sin_t, d_max, drone_radius)
             if cull == 0:
                 keep = True
                 t_near = -INF
@@ -232,7 +284,7 @@ def render_kernel(prims: ti.types.ndarray(), cams: ti.types.ndarray(), lists: ti
                     if lists[b, tile_id, k, 0] >= t_best:
                         break
                     row = ti.cast(lists[b, tile_id, k, 1], ti.i32)
-                    t_best = ti.min(t_best, ray_primitive(prims, sb, row, o, d))
+                    t_best = ti.min(t_best, ray_row(prims, cams, sb, row, o, d, drone_radius, drone_height))
                 depth[b, u, v] = ti.min(t_best, NO_HIT_DEPTH)
 
 
@@ -247,8 +299,9 @@ def _tile_lists(batch_size: int, num_tiles: int, num_rows: int) -> torch.Tensor:
     return _scratch[key]
 
 
-def check_camera(scene: Scene, pos: torch.Tensor, R: torch.Tensor) -> int:
-    """Validate a camera batch against a scene batch; returns B. ValueError otherwise."""
+def check_camera(scene: Scene, pos: torch.Tensor, R: torch.Tensor, swarm: Swarm | None = None) -> int:
+    """Validate a camera batch against a scene batch (of 1, B, or B / G with a swarm of
+    groups of G); returns B. ValueError otherwise."""
     if not isinstance(scene, Scene):
         raise ValueError(f"scene must be a taichi_quad.Scene, got {type(scene).__name__}")
     if not isinstance(pos, torch.Tensor) or pos.dim() != 2 or pos.shape[1] != 3:
@@ -260,7 +313,9 @@ def check_camera(scene: Scene, pos: torch.Tensor, R: torch.Tensor) -> int:
                          f"{list(R.shape) if isinstance(R, torch.Tensor) else type(R).__name__}")
     if pos.dtype not in (torch.float32, torch.float64) or R.dtype != pos.dtype:
         raise ValueError(f"pos and R must share a float dtype, got {pos.dtype} and {R.dtype}")
-    if scene.batch_size not in (1, B):
+    if swarm is not None and swarm.group_size > 1:
+        swarm.check_batch(B, scene.batch_size)
+    elif scene.batch_size not in (1, B):
         raise ValueError(f"scene batch size {scene.batch_size} matches neither 1 nor B = {B}")
     if not bool(torch.isfinite(pos).all()):
         raise ValueError("pos contains NaN or inf")
@@ -302,13 +357,15 @@ def check_fov(fov_x_half_tan, batch_size: int, dtype: torch.dtype) -> torch.Tens
 
 def render_depth(scene: Scene, pos: torch.Tensor, R: torch.Tensor, width: int = DEFAULT_WIDTH,
                  height: int = DEFAULT_HEIGHT, fov_x_half_tan: float | torch.Tensor = DEFAULT_FOV_X_HALF_TAN,
-                 tile: int = TILE, cull: bool = True) -> torch.Tensor:
+                 tile: int = TILE, cull: bool = True, swarm: Swarm | None = None) -> torch.Tensor:
     """Depth images [B, height, width] (dtype of pos) of cameras at pos [B, 3] with axes
     R [B, 3, 3] (columns forward, left, up); a scene batch of 1 is shared by all B.
     `fov_x_half_tan`, tan of half the horizontal field of view: one number for every
     camera or a tensor [B], one per camera (one kernel launch either way).
-    `cull=False` casts every ray against every primitive (same image, slower)."""
-    B = check_camera(scene, pos, R)
+    `cull=False` casts every ray against every primitive (same image, slower).
+    `swarm` (groups of G): each camera also sees the other drones of its group, at their
+    positions pos, as spheroids (see the module docstring); the scene batch may be B / G."""
+    B = check_camera(scene, pos, R, swarm)
     if width < 1 or height < 1 or tile < 1:
         raise ValueError(f"width, height and tile must be >= 1, got {width}, {height}, {tile}")
     fov = check_fov(fov_x_half_tan, B, pos.dtype)
@@ -318,8 +375,9 @@ def render_depth(scene: Scene, pos: torch.Tensor, R: torch.Tensor, width: int = 
     prims = scene.packed()
     cams = torch.cat([pos.detach(), R.detach().reshape(B, 9), fov[:, None]], dim=1)
     num_tiles = ((height + tile - 1) // tile) * ((width + tile - 1) // tile)
-    lists = _tile_lists(B, num_tiles + 1, prims.shape[1] - 1)
-    render_kernel(prims, cams, lists, depth, int(tile), int(bool(cull)))
+    group, radius, height_ratio = (swarm or SINGLE).kernel_args()
+    lists = _tile_lists(B, num_tiles + 1, prims.shape[1] - 1 + group - 1)
+    render_kernel(prims, cams, lists, depth, int(tile), int(bool(cull)), group, radius, height_ratio)
     return depth
 
 
