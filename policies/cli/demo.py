@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import time
 
 from taichi_quad import scene_family_names
@@ -18,7 +19,8 @@ def add_parser(sub) -> None:
                     description="The main job: train the quick preset (a few minutes on a CPU), evaluate the "
                                 "result, write the table and the figures.")
     p.add_argument("--out", default="runs/demo", type=writable_dir_path, metavar="DIR",
-                   help="output directory (checkpoint, metrics, eval.json, plots)")
+                   help="output directory (checkpoint, metrics, eval.json, plots); a demo run already in it "
+                        "is replaced (a run still going there is refused)")
     p.add_argument("--iters", type=int_in_range(1, 100_000_000), metavar="N",
                    help="training iterations, at least 1 (default: the quick preset's 300)")
     p.add_argument("--episodes", type=episodes, default=32, metavar="N",
@@ -44,7 +46,11 @@ def run(args) -> int:
     print(f"[1/2] training the quick preset: {cfg.iters} iterations, batch {cfg.batch_size}, "
           f"{cfg.horizon} steps, into {out}", flush=True)
     t0 = time.time()
-    train(cfg, out, progress=not args.quiet)
+    try:
+        train(cfg, out, progress=not args.quiet, force=True)
+    except ValueError as exc:  # the run folder is in use by another run
+        print(f"taichi-quad demo: error: {exc}", file=sys.stderr)
+        return 2
     train_s = time.time() - t0
     with open(os.path.join(out, "metrics.jsonl")) as f:
         rows = [json.loads(line) for line in f]
