@@ -93,3 +93,12 @@ def test_train_ppo_writes_the_bptt_outputs_and_the_evaluator_flies_its_checkpoin
     scene, start, goal, _ = scene_family("random", 2, g, max_speed=3.0)
     traj, outcome, _ = evaluate_batch(policy, loaded_cfg, scene, start, goal, 3.0, 0, 0.15, 5.0, time_limit=1.0)
     assert traj.p.shape[1] == 2 and outcome.success.shape == (2,)
+
+
+def test_train_algo_ppo_on_the_command_line(tmp_path, capsys):
+    from policies.cli.main import main
+    out = str(tmp_path / "run")
+    assert main(["train", "--algo", "ppo", "--preset", "tiny", "--iters", "1", "--out", out, "--no-progress"]) == 0
+    assert "PPO iteration 0, 48 samples" in capsys.readouterr().out
+    assert isinstance(load_policy(os.path.join(out, "checkpoint.pt"))[0], PPOActor)
+    assert main(["train", "--algo", "ppo", "--preset", "tiny", "--stop-at", "1", "--out", out]) == 2

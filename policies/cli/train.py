@@ -24,6 +24,8 @@ def add_parser(sub) -> None:
                    help="end this run after ITER iterations (resume it later); between the "
                         "checkpoint's iteration and --iters")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--algo", choices=("bptt", "ppo"), default="bptt",
+                   help="bptt (default) or ppo: the PPO baseline on the same simulator (policies/cli/ppo.py)")
     add_config_options(p)
     p.set_defaults(func=run)
 
@@ -47,6 +49,9 @@ def _run(args) -> int:
     from ..bptt.trainer import TrainingDiverged, TrainingInterrupted, train
     from ..runfolder import OutputWriteError
 
+    if args.algo == "ppo":
+        from .ppo import run_ppo
+        return run_ppo(args, _fail)
     try:
         cfg = load_checkpoint(args.resume, for_resume=True)["config"] if args.resume else preset(args.preset)
         cfg = apply_config_options(cfg, args)
