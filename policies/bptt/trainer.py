@@ -20,6 +20,7 @@ import os
 import signal
 import threading
 import time
+from dataclasses import dataclass
 
 import torch
 
@@ -29,7 +30,7 @@ from taichi_quad.env import NonFiniteStateError
 from .. import runfolder
 from ..checkpoint import load_checkpoint, restore_training_state, save_checkpoint
 from ..network import CRNNPolicy, policy_for
-from ..rollout import Trajectory, replay_stem, rollout
+from ..rollout import Trajectory, replay_stem, rollout, yaw_drift_angles
 from ..runfolder import OutputWriteError
 from .config import TrainConfig
 from .losses import loss_terms
@@ -46,8 +47,11 @@ def iteration_generator(seed: int, iteration: int) -> torch.Generator:
 def draw_episodes(cfg: TrainConfig, generator: torch.Generator):
     """Random training scenes with start, goal, maximum speed and margin per env."""
     gates = cfg.gate_probability > 0 and bool(torch.rand(1, generator=generator) < cfg.gate_probability)
+    options = {"ground_voxels": cfg.ground_voxels, "scaffold": cfg.scaffold} if cfg.scene_distribution == "code" else {}
     scene, start, goal, max_speed = random_scenes(
-        cfg.batch_size, generator, speed_multiplier=cfg.speed_multiplier, gates=gates)
+        cfg.batch_size, generator, speed_multiplier=cfg.speed_multiplier, gates=gates,
+        distribution=cfg.scene_distribution, yaw_rotation=cfg.scene_yaw_rotation, ground_bumps=cfg.ground_bumps,
+        **options)
     margin = cfg.margin_min + (cfg.margin_max - cfg.margin_min) * torch.rand(
         cfg.batch_size, generator=generator, dtype=torch.float64)
     return scene, start.float(), goal.float(), max_speed.float(), margin.float()
@@ -73,31 +77,48 @@ def make_optimizer(cfg: TrainConfig, policy: CRNNPolicy):
     return optimizer, scheduler
 
 
-def episode_env(cfg: TrainConfig, iteration: int, env_type=QuadEnv):
-    """The environments of `iteration`, reset (scenes, dynamics and noise drawn from
-    (seed, iteration)); returns (env, max_speed, margin, generator for the rollout)."""
+@dataclass
+class Episodes:
+    """The environments of one iteration, reset, and what the rollout needs of them."""
+    env: QuadEnv
+    max_speed: torch.Tensor     # [B]
+    margin: torch.Tensor        # [B]
+    yaw_drift: torch.Tensor | None  # [B] rad per step, or None
+    generator: torch.Generator  # the rest of the iteration's draws (depth noise)
+
+
+def episode_env(cfg: TrainConfig, iteration: int, env_type=QuadEnv) -> Episodes:
+    """The environments of `iteration`, reset: scenes, dynamics and noise drawn from
+    (seed, iteration)."""
     generator = iteration_generator(cfg.seed, iteration)
     scene, start, goal, max_speed, margin = draw_episodes(cfg, generator)
     env = env_type(cfg.sim, seed=int(torch.randint(0, 2**62, (1,), generator=generator)))
     env.reset(start=start, goal=goal, scene=scene)
-    return env, max_speed, margin, generator
+    drift = (yaw_drift_angles(cfg.batch_size, cfg.yaw_drift_deg_per_s, cfg.sim.dt, generator)
+             if cfg.yaw_drift else None)
+    return Episodes(env, max_speed, margin, drift, generator)
+
+
+def fly(cfg: TrainConfig, policy: CRNNPolicy, episodes: Episodes, batched_stem: bool = False) -> Trajectory:
+    """Roll the episodes out for `cfg.horizon` steps with the config's sensing, sampling and command."""
+    return rollout(policy, episodes.env, cfg.horizon, episodes.max_speed, episodes.margin, episodes.generator,
+                   substeps=cfg.substeps, distance_sampling="chord" if cfg.obstacle_loss == "chord" else "velocity",
+                   depth_timing=cfg.depth_timing, damped_command=cfg.damped_command,
+                   yaw_drift=episodes.yaw_drift, batched_stem=batched_stem)
 
 
 def episode_losses(cfg: TrainConfig, policy: CRNNPolicy, iteration: int, batched_stem: bool = False):
     """The loss terms of `iteration`'s episodes flown by `policy`; returns (terms, trajectory)."""
-    env, max_speed, margin, generator = episode_env(cfg, iteration)
-    traj = rollout(policy, env, cfg.horizon, max_speed, margin, generator,
-                   substeps=cfg.substeps, batched_stem=batched_stem)
+    traj = fly(cfg, policy, episode_env(cfg, iteration), batched_stem)
     return loss_terms(cfg, traj), traj
 
 
 def train_iteration(cfg: TrainConfig, policy: CRNNPolicy, optimizer, iteration: int):
     """One iteration; returns (metrics dict, trajectory). Raises TrainingDiverged."""
     # 1. The episodes of this iteration.
-    env, max_speed, margin, generator = episode_env(cfg, iteration)
+    episodes = episode_env(cfg, iteration)
     # 2. Roll out through the differentiable simulator.
-    traj = rollout(policy, env, cfg.horizon, max_speed, margin, generator,
-                   substeps=cfg.substeps, batched_stem=cfg.batched_stem)
+    traj = fly(cfg, policy, episodes, cfg.batched_stem)
     # 3. The physics-driven loss.
     terms = loss_terms(cfg, traj)
     for name, value in terms.items():
