@@ -44,10 +44,10 @@ def _type_error(value, default) -> str | None:
 @dataclass
 class SimConfig:
     """Parameters of the batched point-mass quadrotor (paper: "Differentiable physics
-    simulation", Supplementary S1; ../shared/REFERENCE.md "Point-mass dynamics").
+    simulation", Supplementary S1; the published training code).
 
     Spreads are per-environment randomisation drawn at `QuadEnv.reset()` (the published
-    code's, REFERENCE.md "Randomisation at reset"): latency rate, yaw rate, drag, wind,
+    code's randomisation at reset): latency rate, yaw rate, drag, wind,
     disturbance, thrust error, camera pitch and field of view, initial velocity and
     command. A spread of 0 turns that draw off; `randomize=False` turns them all off and
     flies every environment with the nominal values (the generator still advances by the
@@ -106,7 +106,7 @@ class SimConfig:
     """|g| (m/s^2); gravity is (0, 0, -gravity) in the world frame (z up)."""
     camera_pitch_deg: float = 10.0
     """The depth camera is mounted pitched up by this angle about the body's left axis
-    (REFERENCE: about 10 degrees; 20 in the published single-agent config)."""
+    (paper: about 10 degrees; 20 in the published single-agent config)."""
     camera_pitch_std_deg: float = 1.0
     """Std (degrees) of the per-episode camera pitch: camera_pitch_deg + N(0, std^2),
     per environment (code: N(0, 1))."""

@@ -2,7 +2,7 @@
 (`render_depth`) and the camera helpers the environment uses (`camera_rotation`,
 `depth_to_policy_input`). The tests' eager-PyTorch twins live in `tests/reference/render.py`.
 
-Camera model (REFERENCE.md "Sensor"): R's columns are the camera's forward f, left l
+Camera model (paper, "Sensor"; the published code): R's columns are the camera's forward f, left l
 and up u axes in the world. Pixel (row u from the top, column v from the left) of an
 H x W image casts
     d = f + (1 - 2 (u + 1/2) / H) tan_y u + (1 - 2 (v + 1/2) / W) tan_x l,
