@@ -60,6 +60,7 @@ class QuadEnv:
         self.batch_size = self.config.batch_size
         self.generator = torch.Generator().manual_seed(int(seed))
         self.state: torch.Tensor | None = None
+        self.swarm = None
 
     # -- random draws, all from self.generator -------------------------------------------
     def _randn(self, *shape) -> torch.Tensor:
@@ -95,7 +96,7 @@ class QuadEnv:
 
     # -- episode --------------------------------------------------------------------------
     def reset(self, start: torch.Tensor | None = None, goal: torch.Tensor | None = None,
-              velocity: torch.Tensor | None = None, scene="random") -> QuadEnv:
+              velocity: torch.Tensor | None = None, scene="random", swarm=None) -> QuadEnv:
         """Start a new episode: hover at `start [B, 3]` facing `goal [B, 3]` among the
         obstacles of `scene`:
         - "random" (default): a fresh training scene per environment (`random_scenes`,
@@ -103,6 +104,9 @@ class QuadEnv:
           (`self.max_speed [B]`) unless `start`/`goal` are given;
         - a `Scene` of batch 1 or B;
         - None: empty space (start default origin, goal 20 m ahead along x).
+        `swarm` (a `taichi_quad.swarm.Swarm` of groups of G): the G consecutive
+        environments of a group share one scene (a batch of 1 or B / G) and see each
+        other in depth and distance; the drones of a group share each step's dt.
         Per environment (SimConfig's spreads; nominal with `randomize=False`): the
         dynamics parameters, `yaw_rate [B]`, the camera's `camera_pitch_deg [B]` and
         `camera_fov_x_half_tan [B]`; the initial velocity N(0, initial_velocity_std^2)
@@ -118,8 +122,16 @@ class QuadEnv:
             scene, scene_start, scene_goal, self.max_speed = random_scenes(B, self.generator, dtype=dt)
             start = scene_start if start is None else start
             goal = scene_goal if goal is None else goal
-        if scene is not None and scene.has_motion and scene.batch_size == 1 and B > 1:
-            scene = scene.repeat(B)  # each environment's dt differs: its obstacles move on their own
+        self.swarm = None if swarm is None or swarm.group_size == 1 else swarm
+        groups = B
+        if self.swarm is not None:
+            self.swarm.check_batch(B, None if scene is None else scene.batch_size)
+            groups = B // self.swarm.group_size
+            if scene is None:  # empty space: the drones still see each other
+                from .scene import Scene
+                scene = Scene.create(batch_size=1, dtype=dt)
+        if scene is not None and scene.has_motion and scene.batch_size == 1 and groups > 1:
+            scene = scene.repeat(groups)  # each group's dt differs: its obstacles move on their own
         self.scene = scene
         start = torch.zeros(B, 3, dtype=dt) if start is None else check_tensor("start", start, (B, 3), dt)
         if goal is None:
@@ -160,7 +172,10 @@ class QuadEnv:
 
     def _draw_dt(self) -> torch.Tensor:
         c = self.config
-        return c.dt + c.dt_jitter * self._randn(self.batch_size)
+        dt = c.dt + c.dt_jitter * self._randn(self.batch_size)
+        if self.swarm is not None:  # one clock per group: the draw of its first drone
+            dt = dt[::self.swarm.group_size].repeat_interleave(self.swarm.group_size)
+        return dt
 
     def _advance_disturbance(self, dt: torch.Tensor) -> None:
         """d <- d keep + sigma push xi, xi ~ N(0, 1) per axis (stationary std sigma):
@@ -214,7 +229,7 @@ class QuadEnv:
         self.state = state
         self.step_count += 1
         if self.scene is not None and self.scene.has_motion:
-            self.scene = self.scene.advance(dt)
+            self.scene = self.scene.advance(dt[::self.batch_size // self.scene.batch_size])
         self.time = self.time + dt
         self.last_dt = dt
         return self
@@ -235,7 +250,7 @@ class QuadEnv:
             return torch.full((self.batch_size, c.depth_height, c.depth_width), NO_HIT_DEPTH, dtype=self.dtype)
         return render_depth(self.scene, self.p.detach().contiguous(), self.camera_rotation().contiguous(),
                             width=c.depth_width, height=c.depth_height,
-                            fov_x_half_tan=self.camera_fov_x_half_tan)
+                            fov_x_half_tan=self.camera_fov_x_half_tan, swarm=self.swarm)
 
     def depth_input(self, generator: torch.Generator | None = None) -> torch.Tensor:
         """The policy's depth input `[B, 12, 16]`: normalised, noised, max-pooled."""
@@ -250,7 +265,7 @@ class QuadEnv:
         if self.scene is None:
             return torch.full(points.shape[:2], FAR_DISTANCE, dtype=points.dtype)
         from .distance import obstacle_distance
-        return obstacle_distance(self.scene, points, signed=True)
+        return obstacle_distance(self.scene, points, signed=True, swarm=self.swarm)
 
     # -- views of the packed state (they carry autograd history) -------------------------
     @property

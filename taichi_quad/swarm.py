@@ -72,6 +72,12 @@ class Swarm:
             raise ValueError(f"scene batch size {scene_batch} matches neither 1 nor B / G = {batch_size // G} "
                              f"(B = {batch_size}, groups of {G})")
 
+    def scenes(self, batch_size: int, generator: torch.Generator, **scene_options):
+        """`random_scenes`' signature and returns for B drones in groups of G:
+        `group_scenes(B / G, G, ...)`."""
+        self.check_batch(batch_size)
+        return group_scenes(batch_size // self.group_size, self.group_size, generator, **scene_options)
+
     def kernel_args(self) -> tuple[int, float, float]:
         """(G, r, h) as the kernels take them."""
         return int(self.group_size), float(self.radius), float(self.height_ratio)

@@ -10,6 +10,7 @@ import dataclasses
 from dataclasses import dataclass, field
 
 from taichi_quad import SimConfig
+from taichi_quad.swarm import DRONE_HEIGHT_RATIO, DRONE_RADIUS_RANGE, GROUP_SIZES, MAX_GROUP_SIZE
 
 MAX_SEED = 2**40
 """Largest training seed: iteration seeds are seed * 1 000 003 + iteration."""
@@ -95,6 +96,16 @@ class TrainConfig:
     """Half of the iterations' scenes get a scaffold of thin bars."""
     ground_bumps: int = 0
     """Half-buried spheres on the ground per training scene (legacy distribution)."""
+    group_sizes: tuple = (1, 1)
+    """G, drones per swarm group (consecutive environments that share one scene and see
+    each other, taichi_quad/swarm.py), drawn per iteration with equal probability from
+    this pair; each must divide batch_size. (1, 1): single agent; published swarm (4, 8)."""
+    drone_radius_range: tuple = DRONE_RADIUS_RANGE
+    """r (m) of the spheroid a drone of the group is to the others, drawn per iteration
+    from U(low, high) (published code U(0.1, 0.15))."""
+    drone_height_ratio: float = DRONE_HEIGHT_RATIO
+    """The drone spheroid's vertical semi-axis over r (published code 1/2: the quadric
+    x^2 + y^2 + 4 z^2 = r^2)."""
     loss_velocity: float = 1.0
     """lambda_v, weight of the velocity-tracking term."""
     loss_obstacle: float = 2.0
@@ -147,6 +158,9 @@ class TrainConfig:
         if unknown:
             raise ValueError(f"unknown TrainConfig fields: {sorted(unknown)}")
         d["sim"] = SimConfig.from_dict(d.get("sim", {}))
+        for name in ("group_sizes", "drone_radius_range"):  # JSON gives lists
+            if isinstance(d.get(name), list):
+                d[name] = tuple(d[name])
         return cls(**d)
 
     def validate(self, sync: bool = False) -> None:
@@ -208,6 +222,15 @@ class TrainConfig:
             raise bad("yaw_drift_deg_per_s", "must be in [0, 90] deg/s")
         if not 0 <= self.ground_bumps <= 100:
             raise bad("ground_bumps", "must be in [0, 100]")
+        for size in self.group_sizes:
+            if isinstance(size, float) or not 1 <= size <= MAX_GROUP_SIZE:
+                raise bad("group_sizes", f"must hold integers in [1, {MAX_GROUP_SIZE}]")
+            if self.batch_size % size:
+                raise bad("group_sizes", f"each must divide batch_size = {self.batch_size}")
+        if not 0 < self.drone_radius_range[0] <= self.drone_radius_range[1] <= 1:
+            raise bad("drone_radius_range", "need 0 < low <= high <= 1 m")
+        if not 0 < self.drone_height_ratio <= 1:
+            raise bad("drone_height_ratio", "must be in (0, 1]")
         if self.scene_distribution == "legacy" and (self.ground_voxels or self.scaffold):
             raise bad("scene_distribution", "ground_voxels and scaffold need the code distribution")
         for name in defaults:
@@ -240,6 +263,10 @@ PRESETS = {
                      "velocity-estimate MSE at weight 2",
     "bptt": "paper without gradient decay (alpha = 0): the paper's ablation",
     "tiny": "seconds, for tests: B 4, 12 steps, 4 iterations",
+    "swarm": "the published multi_agent.args: groups of 4 or 8 drones per scene (drawn per iteration) that "
+             "see each other, gates on, B 256, 180 steps, fov tan 0.82, code-form avoidance with clearance 2.0, "
+             "collision 5.0",
+    "swarm-cpu": "swarm sized for 2 CPU cores: B 32 in groups of 4 or 8, 90 steps, 3000 iterations",
 }
 """Preset name -> what it sets (shown by `taichi-quad train --help`)."""
 
@@ -260,4 +287,9 @@ def preset(name: str) -> TrainConfig:
         return TrainConfig(iters=300, batch_size=32, horizon=90, lr=2e-3)
     if name == "tiny":
         return TrainConfig(iters=4, batch_size=4, horizon=12, substeps=2)
+    if name in ("swarm", "swarm-cpu"):
+        size = {"batch_size": 256, "horizon": 180} if name == "swarm" else {"batch_size": 32, "horizon": 90,
+                                                                              "iters": 3000}
+        return TrainConfig(**size, group_sizes=GROUP_SIZES, gate_probability=1.0, obstacle_loss="code",
+                           loss_clearance=2.0, loss_collision=5.0, sim=SimConfig(camera_fov_x_half_tan=0.82))
     raise ValueError(f"unknown preset {name!r}; known presets: {', '.join(PRESETS)}")

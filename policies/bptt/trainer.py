@@ -26,6 +26,7 @@ import torch
 
 from taichi_quad import QuadEnv, random_scenes
 from taichi_quad.env import NonFiniteStateError
+from taichi_quad.swarm import draw_swarm
 
 from .. import runfolder
 from ..checkpoint import load_checkpoint, restore_training_state, save_checkpoint
@@ -44,11 +45,12 @@ def iteration_generator(seed: int, iteration: int) -> torch.Generator:
     return torch.Generator().manual_seed(seed * 1_000_003 + iteration)
 
 
-def draw_episodes(cfg: TrainConfig, generator: torch.Generator):
-    """Random training scenes with start, goal, maximum speed and margin per env."""
+def draw_episodes(cfg: TrainConfig, generator: torch.Generator, swarm=None):
+    """Random training scenes with start, goal, maximum speed and margin per env (with a
+    `swarm` of groups of G: one scene per group, `taichi_quad.swarm.group_scenes`)."""
     gates = cfg.gate_probability > 0 and bool(torch.rand(1, generator=generator) < cfg.gate_probability)
     options = {"ground_voxels": cfg.ground_voxels, "scaffold": cfg.scaffold} if cfg.scene_distribution == "code" else {}
-    scene, start, goal, max_speed = random_scenes(
+    scene, start, goal, max_speed = (random_scenes if swarm is None else swarm.scenes)(
         cfg.batch_size, generator, speed_multiplier=cfg.speed_multiplier, gates=gates,
         distribution=cfg.scene_distribution, yaw_rotation=cfg.scene_yaw_rotation, ground_bumps=cfg.ground_bumps,
         **options)
@@ -91,9 +93,10 @@ def episode_env(cfg: TrainConfig, iteration: int, env_type=QuadEnv) -> Episodes:
     """The environments of `iteration`, reset: scenes, dynamics and noise drawn from
     (seed, iteration)."""
     generator = iteration_generator(cfg.seed, iteration)
-    scene, start, goal, max_speed, margin = draw_episodes(cfg, generator)
+    swarm = draw_swarm(cfg.group_sizes, cfg.drone_radius_range, cfg.drone_height_ratio, generator)
+    scene, start, goal, max_speed, margin = draw_episodes(cfg, generator, swarm)
     env = env_type(cfg.sim, seed=int(torch.randint(0, 2**62, (1,), generator=generator)))
-    env.reset(start=start, goal=goal, scene=scene)
+    env.reset(start=start, goal=goal, scene=scene, swarm=swarm)
     drift = (yaw_drift_angles(cfg.batch_size, cfg.yaw_drift_deg_per_s, cfg.sim.dt, generator)
              if cfg.yaw_drift else None)
     return Episodes(env, max_speed, margin, drift, generator)

@@ -72,13 +72,34 @@ def _box_t(o, d, c, h):
     return t_best
 
 
-def reference_depth(scene, pos, R, width=64, height=48, tan_x=0.82):
+def _spheroid_t(o, d, c, r, h):
+    """A drone's spheroid (semi-axes r, r, h r): the linear map x -> (x - c) / (r, r, h r)
+    takes it to the unit sphere and keeps t, so the sphere's geometric method applies."""
+    scale = np.array([r, r, h * r])
+    return _sphere_t((o - c) / scale, d / scale, np.zeros(3), 1.0)
+
+
+def _scene_row(x, b, B):
+    """Scene row of environment b: batch 1 shared, B one each, B / G one per group."""
+    return _np(x[b * x.shape[0] // B])
+
+
+def _group_others(b, B, swarm):
+    """The other environments of b's group (none without a swarm)."""
+    if swarm is None:
+        return []
+    G = swarm.group_size
+    return [i for i in range((b // G) * G, (b // G) * G + G) if i != b and i < B]
+
+
+def reference_depth(scene, pos, R, width=64, height=48, tan_x=0.82, swarm=None):
     """[B, H, W] depth by looping over primitives, vectorised over pixels; `tan_x` one
-    number or one per camera [B]."""
+    number or one per camera [B]; with `swarm`, each camera also sees the other drones
+    of its group as spheroids at their positions pos."""
     pos = _np(pos)
     d = reference_rays(R, width, height, tan_x)
     B = pos.shape[0]
-    pick = lambda x, b: _np(x[b if x.shape[0] > 1 else 0])
+    pick = lambda x, b: _scene_row(x, b, B)
     out = np.empty((B, height, width))
     for b in range(B):
         o, db = pos[b], d[b]
@@ -100,13 +121,53 @@ def reference_depth(scene, pos, R, width=64, height=48, tan_x=0.82):
         for row in pick(scene.boxes, b):
             if (row[3:] > 0).all():
                 t = np.minimum(t, _box_t(o, db, row[:3], row[3:]))
+        for i in _group_others(b, B, swarm):
+            t = np.minimum(t, _spheroid_t(o, db, pos[i], swarm.radius, swarm.height_ratio))
         out[b] = np.minimum(t, NO_HIT_DEPTH)
     return out
 
 
-def _nearest_candidates(scene, b, p):
-    """(q, signed distance) of the nearest point of each surface of scene b to p [3]."""
-    pick = lambda x: _np(x[b if x.shape[0] > 1 else 0])
+SPHEROID_SAMPLES = 4001
+SPHEROID_REFINEMENTS = 60
+
+
+def reference_spheroid_nearest(p, c, r, h):
+    """(q, signed distance) of the spheroid (semi-axes r, r, h r) centred at c nearest to p,
+    independently of the kernel's root solve: the meridian quarter-ellipse
+    (r cos a, h r sin a), a in [0, pi/2], sampled densely, then the best sample's
+    neighbourhood narrowed by golden-section search; the sign from the implicit equation."""
+    p, c = np.asarray(p, dtype=np.float64), np.asarray(c, dtype=np.float64)
+    v = p - c
+    rho = np.hypot(v[0], v[1])
+    radial = v[:2] / rho if rho > 0 else np.array([1.0, 0.0])
+    y = np.array([rho, abs(v[2])])
+    e = np.array([r, h * r])
+
+    def dist(a):
+        return np.hypot(e[0] * np.cos(a) - y[0], e[1] * np.sin(a) - y[1])
+
+    grid = np.linspace(0.0, np.pi / 2, SPHEROID_SAMPLES)
+    j = int(np.argmin(dist(grid)))
+    lo, hi = grid[max(j - 1, 0)], grid[min(j + 1, SPHEROID_SAMPLES - 1)]
+    ratio = (np.sqrt(5) - 1) / 2
+    for _ in range(SPHEROID_REFINEMENTS):
+        a1, a2 = hi - ratio * (hi - lo), lo + ratio * (hi - lo)
+        if dist(a1) < dist(a2):
+            hi = a2
+        else:
+            lo = a1
+    a = 0.5 * (lo + hi)
+    x = np.array([e[0] * np.cos(a), e[1] * np.sin(a)])
+    up = 1.0 if v[2] >= 0 else -1.0
+    q = c + np.array([x[0] * radial[0], x[0] * radial[1], up * x[1]])
+    inside = (y[0] / e[0]) ** 2 + (y[1] / e[1]) ** 2 < 1
+    return q, (-1.0 if inside else 1.0) * float(dist(a))
+
+
+def _nearest_candidates(scene, b, p, B=None):
+    """(q, signed distance) of the nearest point of each surface of scene b to p [3]
+    (B: the camera batch, for a scene batch of B / G)."""
+    pick = lambda x: _scene_row(x, b, B if B is not None else x.shape[0])
     cands = []
     g, c = float(pick(scene.ground_z)), float(pick(scene.ceiling_z))
     if np.isfinite(g):
@@ -151,15 +212,19 @@ def _nearest_candidates(scene, b, p):
     return cands
 
 
-def reference_nearest(scene, pos):
-    """(q [..., 3], signed distance [...]) for pos [B, 3] or [B, K, 3]."""
+def reference_nearest(scene, pos, swarm=None):
+    """(q [..., 3], signed distance [...]) for pos [B, 3] or [B, K, 3]; with `swarm`,
+    the other drones of each group at their own points pos[i, k] are surfaces too."""
     pos = _np(pos)
     pts = pos.reshape(pos.shape[0], -1, 3)
     q_out = np.empty_like(pts)
     s_out = np.empty(pts.shape[:2])
-    for b in range(pts.shape[0]):
+    B = pts.shape[0]
+    for b in range(B):
         for k in range(pts.shape[1]):
-            cands = _nearest_candidates(scene, b, pts[b, k])
+            cands = _nearest_candidates(scene, b, pts[b, k], B)
+            cands += [reference_spheroid_nearest(pts[b, k], pts[i, k], swarm.radius, swarm.height_ratio)
+                      for i in _group_others(b, B, swarm)]
             q, s = min(cands, key=lambda c: abs(c[1]))
             inside = any(c[1] < 0 for c in cands)
             q_out[b, k] = q

@@ -57,12 +57,40 @@ def _slice_scene(scene: Scene, i: int, j: int) -> Scene:
                         batch_size=scene.spheres[i:j].shape[0], dtype=scene.dtype)
 
 
+def drone_depth_eager(pos: torch.Tensor, R: torch.Tensor, width: int, height: int, fov_x_half_tan,
+                      swarm) -> torch.Tensor:
+    """[B, H, W] depth of the other drones of each camera's group alone (inf: none hit):
+    the spheroid ((x - c)_x^2 + (x - c)_y^2 + (x - c)_z^2 / h^2) = r^2 as a quadric in t."""
+    B, G = pos.shape[0], swarm.group_size
+    d = pixel_rays(R, width, height, torch.as_tensor(fov_x_half_tan, dtype=torch.float64).reshape(-1).expand(B))
+    d = d.reshape(B, -1, 3)
+    w = torch.tensor([1.0, 1.0, 1.0 / swarm.height_ratio ** 2], dtype=pos.dtype)
+    t_best = torch.full(d.shape[:2], math.inf, dtype=pos.dtype)
+    for j in range(G):
+        other = (torch.arange(B) // G) * G + j
+        oc = pos - pos[other]                                                      # [B, 3]
+        t = _first_positive_root((d * d * w).sum(-1), (d * oc[:, None] * w).sum(-1),
+                                 ((oc * oc * w).sum(-1) - swarm.radius ** 2)[:, None])
+        t_best = torch.where((other != torch.arange(B))[:, None], torch.minimum(t_best, t), t_best)
+    return t_best.reshape(B, height, width)
+
+
 def render_depth_eager(scene: Scene, pos: torch.Tensor, R: torch.Tensor, width: int = DEFAULT_WIDTH,
                        height: int = DEFAULT_HEIGHT,
-                       fov_x_half_tan=DEFAULT_FOV_X_HALF_TAN) -> torch.Tensor:
+                       fov_x_half_tan=DEFAULT_FOV_X_HALF_TAN, swarm=None) -> torch.Tensor:
     """The same images as `render_depth` by vectorised eager PyTorch, every ray against
     every primitive, computed in pos's dtype (EAGER_CHUNK environments at a time, to
-    bound memory); `fov_x_half_tan` one number or one per camera [B]; returns [B, H, W]."""
+    bound memory); `fov_x_half_tan` one number or one per camera [B]; returns [B, H, W].
+    `swarm`: the other drones of each group too (`drone_depth_eager`)."""
+    if swarm is not None and swarm.group_size > 1:
+        B = check_camera(scene, pos, R, swarm)
+        rows = torch.arange(B) * scene.batch_size // B
+        per_env = Scene.create(spheres=scene.spheres[rows], cylinders=scene.cylinders[rows],
+                               cylinders_h=scene.cylinders_h[rows], boxes=scene.boxes[rows],
+                               ground_z=scene.ground_z[rows], ceiling_z=scene.ceiling_z[rows],
+                               batch_size=B, dtype=scene.dtype)
+        alone = render_depth_eager(per_env, pos, R, width, height, fov_x_half_tan)
+        return torch.minimum(alone, drone_depth_eager(pos, R, width, height, fov_x_half_tan, swarm).to(alone.dtype))
     B = check_camera(scene, pos, R)
     fov_x_half_tan = torch.as_tensor(fov_x_half_tan, dtype=torch.float64).reshape(-1).expand(B)
     if scene.batch_size == 1 and B > 1:
