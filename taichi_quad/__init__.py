@@ -8,6 +8,7 @@ _os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")  # keep stdout for our
 # 3.9-4.4 s -> 3.2-3.7 s). Takes effect only when this package is imported before torch;
 # GOMP_SPINCOUNT set by the user wins.
 _os.environ.setdefault("GOMP_SPINCOUNT", "30000")
+from ._ti import device, init
 from .config import SimConfig
 from .distance import nearest_point, obstacle_distance
 from .env import QuadEnv
@@ -17,7 +18,7 @@ from .scene import Scene, load_scene, save_scene
 from .training_scenes import random_scenes
 
 __version__ = "0.1.0"
-__all__ = ["SimConfig", "QuadEnv", "__version__",
+__all__ = ["init", "device", "SimConfig", "QuadEnv", "__version__",
            "Scene", "load_scene", "save_scene", "random_scenes",
            "SCENE_FAMILIES", "scene_family", "scene_family_names",
            "NO_HIT_DEPTH", "camera_rotation", "depth_to_policy_input", "render_depth",

@@ -1,10 +1,20 @@
-"""Taichi runtime: initialised once per process, on the CPU, computing in float64.
+"""Taichi runtime: initialised once per process, on the CPU (default) or a CUDA GPU,
+computing in float64.
 
 Kernels take torch tensors as `ti.types.ndarray()` without a fixed dtype, so each
 kernel is compiled once per tensor dtype and reads/writes float32 or float64 storage
 directly (zero-copy). Arithmetic inside the kernels runs in float64
 (`default_fp=ti.f64`), so float32 tensors only round on load and store.
 
+The arch: `taichi_quad.init(arch="cuda")`, or `TAICHI_QUAD_ARCH=cuda` in the
+environment before `import taichi_quad` (values: cpu, cuda; default cpu). On CUDA the
+kernels read and write CUDA torch tensors in place, and every input must be on
+`device()`; on the CPU, on the CPU. Switching arch after kernels ran re-initialises
+Taichi: kernels recompile on their next call and the fields registered with `on_init`
+are rebuilt.
+
+`TAICHI_QUAD_THREADS` sets the CPU thread pool (default: the CPU count, divided by
+`LOCAL_WORLD_SIZE` under torchrun so the ranks of one machine share its cores).
 `TAICHI_QUAD_DEBUG=1` initialises Taichi in debug mode (bounds-checked array accesses);
 the tests run the step's autodiff backward once in such a process.
 """
@@ -13,22 +23,85 @@ import io
 import os
 
 import taichi as ti
+import torch
 
-_initialised = False
+ARCHES = ("cpu", "cuda")
+ARCH_VARIABLE = "TAICHI_QUAD_ARCH"
+
+_arch: str | None = None
+_on_init: list = []
 
 
-def init() -> None:
-    """Initialise Taichi once for this process (idempotent)."""
-    global _initialised
-    if _initialised:
+def _cpu_threads() -> int:
+    if "TAICHI_QUAD_THREADS" in os.environ:
+        return max(1, int(os.environ["TAICHI_QUAD_THREADS"]))
+    ranks_here = max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
+    return max(1, (os.cpu_count() or 1) // ranks_here)
+
+
+def _requested_arch(arch: str | None) -> str:
+    name = arch if arch is not None else os.environ.get(ARCH_VARIABLE, "cpu")
+    name = str(name).strip().lower()
+    if name not in ARCHES:
+        source = "arch" if arch is not None else ARCH_VARIABLE
+        raise ValueError(f"{source} must be one of {', '.join(ARCHES)}, got {name!r}")
+    return name
+
+
+def init(arch: str | None = None) -> None:
+    """Initialise Taichi for this process on `arch` ("cpu" or "cuda"; None: the arch
+    already running, else `TAICHI_QUAD_ARCH`, else "cpu"). Idempotent for the arch
+    already running; another arch re-initialises Taichi. RuntimeError if CUDA is asked
+    for and Taichi or torch finds no CUDA device."""
+    global _arch
+    if arch is None and _arch is not None:
         return
-    threads = int(os.environ.get("TAICHI_QUAD_THREADS", os.cpu_count() or 1))
+    name = _requested_arch(arch)
+    if name == _arch:
+        return
+    if name == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError("taichi_quad arch 'cuda' needs a CUDA device visible to torch; "
+                           "torch.cuda.is_available() is False")
+    if _arch is not None:
+        ti.reset()
     with contextlib.redirect_stdout(io.StringIO()):  # ti.init prints its arch banner
         ti.init(
-            arch=ti.cpu,
+            arch=ti.cuda if name == "cuda" else ti.cpu,
             default_fp=ti.f64,
             log_level=ti.ERROR,
-            cpu_max_num_threads=max(1, threads),
+            cpu_max_num_threads=_cpu_threads(),
             debug=os.environ.get("TAICHI_QUAD_DEBUG", "0") == "1",
         )
-    _initialised = True
+    if name == "cuda" and ti.lang.impl.current_cfg().arch != ti.cuda:
+        ti.reset()
+        _arch = None
+        raise RuntimeError("taichi_quad arch 'cuda': Taichi found no usable CUDA device "
+                           "(its CUDA backend fell back to the CPU)")
+    _arch = name
+    for build in _on_init:
+        build()
+
+
+def arch() -> str:
+    """The arch Taichi runs on ("cpu" or "cuda"), initialising it if needed."""
+    init()
+    return _arch
+
+
+def device() -> torch.device:
+    """The torch device whose tensors the kernels read and write in place."""
+    return torch.device("cuda") if arch() == "cuda" else torch.device("cpu")
+
+
+def on_init(build) -> None:
+    """Call `build()` now and after every re-initialisation (it creates Taichi fields)."""
+    init()
+    _on_init.append(build)
+    build()
+
+
+def check_device(name: str, x: torch.Tensor) -> None:
+    """ValueError unless tensor `x` is on `device()`."""
+    want = device()
+    if x.device.type != want.type:
+        raise ValueError(f"{name} must be on {want.type} (taichi_quad runs on {arch()}), got device {x.device}")

@@ -123,6 +123,7 @@ def _query(scene: Scene, pos: torch.Tensor, swarm: Swarm | None = None) -> torch
                          f"{list(pos.shape) if isinstance(pos, torch.Tensor) else type(pos).__name__}")
     if pos.dtype not in (torch.float32, torch.float64):
         raise ValueError(f"pos must be float32 or float64, got {pos.dtype}")
+    _ti.check_device("pos", pos)
     B = pos.shape[0]
     if swarm is not None and swarm.group_size > 1:
         swarm.check_batch(B, scene.batch_size)
@@ -131,9 +132,9 @@ def _query(scene: Scene, pos: torch.Tensor, swarm: Swarm | None = None) -> torch
     if not bool(torch.isfinite(pos).all()):
         raise ValueError("pos contains NaN or inf")
     points = pos.detach().reshape(B, -1 if B else (pos.shape[1] if pos.dim() == 3 else 1), 3).contiguous()
-    out = torch.empty(B, points.shape[1], OUT_WIDTH, dtype=pos.dtype)
+    out = torch.empty(B, points.shape[1], OUT_WIDTH, dtype=pos.dtype, device=pos.device)
     if out.numel():
-        nearest_kernel(scene.packed(), points, out, *(swarm or SINGLE).kernel_args())
+        nearest_kernel(scene.packed().to(pos.device), points, out, *(swarm or SINGLE).kernel_args())
     return out
 
 

@@ -58,7 +58,12 @@ DECAY_MODE_IDS = {"state": DECAY_MODE_STATE, "position_velocity": DECAY_MODE_POS
 SERIAL_BELOW = 2048
 """Batches smaller than this run the step (and its gradient kernel) on one thread: well
 under a microsecond of work per environment does not pay for the thread pool's dispatch
-(measured in the README's benchmarks)."""
+(measured in the README's benchmarks). On CUDA the loop is always parallel."""
+
+
+def serial_loop(batch_size: int) -> bool:
+    """Whether a step of `batch_size` environments runs its loop on the calling thread."""
+    return batch_size < SERIAL_BELOW and _ti.arch() == "cpu"
 
 NORM_EPS = 1e-12
 """Regulariser inside every normalisation: n(w) = w / sqrt(w.w + NORM_EPS)."""
@@ -209,9 +214,9 @@ def step_vjp(inputs: torch.Tensor, grad_out: torch.Tensor, decay_alpha: float, d
     B = inputs.shape[0]
     primal_in = inputs.detach().requires_grad_(True)
     primal_in.grad = torch.zeros_like(inputs)
-    primal_out = torch.empty(B, STATE_DIM, dtype=inputs.dtype).requires_grad_(True)
+    primal_out = torch.empty(B, STATE_DIM, dtype=inputs.dtype, device=inputs.device).requires_grad_(True)
     primal_out.grad = grad_out.detach().clone(memory_format=torch.contiguous_format)
-    step_kernel.grad(primal_in, primal_out, B < SERIAL_BELOW)
+    step_kernel.grad(primal_in, primal_out, serial_loop(B))
     grad_in = primal_in.grad
     grad_state = grad_in[:, :STATE_DIM]
     decay_state_gradient(grad_state, inputs[:, IN_PARAMS + PARAM_DT:IN_PARAMS + PARAM_DT + 1], decay_alpha, decay_mode)
@@ -225,7 +230,7 @@ class DynamicsStep(torch.autograd.Function):
     def forward(ctx, state, action, params, decay_alpha: float, decay_mode: int):
         inputs = torch.cat([state.detach(), action.detach(), params.detach()], dim=1)
         out = torch.empty_like(state)
-        step_kernel(inputs, out, inputs.shape[0] < SERIAL_BELOW)
+        step_kernel(inputs, out, serial_loop(inputs.shape[0]))
         ctx.save_for_backward(inputs)
         ctx.decay = (float(decay_alpha), int(decay_mode))
         return out

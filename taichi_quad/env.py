@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import torch
 
+from . import _ti
 from . import dynamics as dyn
 from .config import SimConfig
 
@@ -14,8 +15,7 @@ def check_tensor(name: str, x, shape: tuple, dtype: torch.dtype) -> torch.Tensor
     """Raise ValueError naming what is wrong with a user-supplied tensor."""
     if not isinstance(x, torch.Tensor):
         raise ValueError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
-    if x.device.type != "cpu":
-        raise ValueError(f"{name} must be on the CPU, got device {x.device}")
+    _ti.check_device(name, x)
     if x.dtype != dtype:
         raise ValueError(f"{name} must have dtype {dtype}, got {x.dtype}")
     if tuple(x.shape) != tuple(shape):
@@ -57,6 +57,7 @@ class QuadEnv:
         self.config = config if config is not None else SimConfig()
         self.config.validate()
         self.dtype = dtype
+        self.device = _ti.device()
         self.batch_size = self.config.batch_size
         self.generator = torch.Generator().manual_seed(int(seed))
         self.state: torch.Tensor | None = None
@@ -92,7 +93,7 @@ class QuadEnv:
             drag_quadratic=self.drag_quadratic, drag_linear=self.drag_linear,
             drag_linear_up=self.drag_linear * c.drag_linear_up_scale, wind=self.wind,
             disturbance=self.disturbance, heading=(1.0, 0.0, 0.0), yaw_rate=self.yaw_rate,
-            gravity=(0.0, 0.0, -c.gravity), batch_size=B, dtype=self.dtype)
+            gravity=(0.0, 0.0, -c.gravity), batch_size=B, dtype=self.dtype).to(self.device)
 
     # -- episode --------------------------------------------------------------------------
     def reset(self, start: torch.Tensor | None = None, goal: torch.Tensor | None = None,
@@ -120,8 +121,8 @@ class QuadEnv:
                 raise ValueError(f"scene must be a Scene, None or 'random', got {scene!r}")
             from .training_scenes import random_scenes
             scene, scene_start, scene_goal, self.max_speed = random_scenes(B, self.generator, dtype=dt)
-            start = scene_start if start is None else start
-            goal = scene_goal if goal is None else goal
+            start = scene_start.to(self.device) if start is None else start
+            goal = scene_goal.to(self.device) if goal is None else goal
         self.swarm = None if swarm is None or swarm.group_size == 1 else swarm
         groups = B
         if self.swarm is not None:
@@ -133,20 +134,21 @@ class QuadEnv:
         if scene is not None and scene.has_motion and scene.batch_size == 1 and groups > 1:
             scene = scene.repeat(groups)  # each group's dt differs: its obstacles move on their own
         self.scene = scene
-        start = torch.zeros(B, 3, dtype=dt) if start is None else check_tensor("start", start, (B, 3), dt)
+        start = (torch.zeros(B, 3, dtype=dt, device=self.device) if start is None
+                 else check_tensor("start", start, (B, 3), dt))
         if goal is None:
-            goal = start + torch.tensor([20.0, 0.0, 0.0], dtype=dt)
+            goal = start + torch.tensor([20.0, 0.0, 0.0], dtype=dt, device=self.device)
         goal = check_tensor("goal", goal, (B, 3), dt)
         if velocity is not None:
             velocity = check_tensor("velocity", velocity, (B, 3), dt)
         self._randomize_dynamics()
         c = self.config
         on = 1.0 if c.randomize else 0.0
-        drawn_velocity = (on * c.initial_velocity_std * self._randn(B, 3)).to(dt)
+        drawn_velocity = (on * c.initial_velocity_std * self._randn(B, 3)).to(self.device, dt)
         velocity = drawn_velocity if velocity is None else velocity
-        command_noise = (on * c.initial_command_std * self._randn(B, 3)).to(dt)
+        command_noise = (on * c.initial_command_std * self._randn(B, 3)).to(self.device, dt)
         self.goal = goal.detach().clone()
-        u_hat = torch.tensor([0.0, 0.0, c.gravity], dtype=dt) + command_noise
+        u_hat = torch.tensor([0.0, 0.0, c.gravity], dtype=dt, device=self.device) + command_noise
         # Attitude as the dynamics sets it: up along the thrust, forward the heading
         # made orthogonal to up, left = up x forward.
         up = u_hat / u_hat.norm(dim=1, keepdim=True)
@@ -167,7 +169,7 @@ class QuadEnv:
         d = (self.goal - p.detach()).clone()
         d[:, 2] = 0
         n = d.norm(dim=1, keepdim=True)
-        fallback = torch.tensor([1.0, 0.0, 0.0], dtype=d.dtype).expand_as(d)
+        fallback = torch.tensor([1.0, 0.0, 0.0], dtype=d.dtype, device=d.device).expand_as(d)
         return torch.where(n > 1e-6, d / n.clamp(min=1e-6), fallback)
 
     def _draw_dt(self) -> torch.Tensor:
@@ -200,7 +202,8 @@ class QuadEnv:
         if self.state is None:
             raise RuntimeError("call reset() before step()")
         B = self.batch_size
-        if isinstance(action, torch.Tensor) and tuple(action.shape) == (B, 3) and action.device.type == "cpu":
+        on_device = isinstance(action, torch.Tensor) and action.device.type == self.device.type
+        if on_device and tuple(action.shape) == (B, 3):
             i = _first_nonfinite_row(action)
             if i is not None:
                 raise NonFiniteStateError(f"step {self.step_count}: the action of environment {i} contains "
@@ -213,8 +216,8 @@ class QuadEnv:
         dt = self._draw_dt()
         self._advance_disturbance(dt)
         params = self._params.clone()
-        params[:, dyn.PARAM_DT] = dt
-        params[:, dyn.PARAM_DISTURBANCE:dyn.PARAM_DISTURBANCE + 3] = self.disturbance
+        params[:, dyn.PARAM_DT] = dt.to(params.device)
+        params[:, dyn.PARAM_DISTURBANCE:dyn.PARAM_DISTURBANCE + 3] = self.disturbance.to(params.device)
         params[:, dyn.PARAM_HEADING:dyn.PARAM_HEADING + 3] = heading.detach()
         c = self.config
         state = dyn.dynamics_step(self.state, action, params, c.decay_alpha, c.decay_mode)
@@ -247,7 +250,8 @@ class QuadEnv:
         from .render import NO_HIT_DEPTH, render_depth
         c = self.config
         if self.scene is None:
-            return torch.full((self.batch_size, c.depth_height, c.depth_width), NO_HIT_DEPTH, dtype=self.dtype)
+            return torch.full((self.batch_size, c.depth_height, c.depth_width), NO_HIT_DEPTH, dtype=self.dtype,
+                              device=self.device)
         return render_depth(self.scene, self.p.detach().contiguous(), self.camera_rotation().contiguous(),
                             width=c.depth_width, height=c.depth_height,
                             fov_x_half_tan=self.camera_fov_x_half_tan, swarm=self.swarm)
@@ -263,7 +267,7 @@ class QuadEnv:
         `[B, K]` (negative inside an obstacle, so the avoidance loss pushes outwards),
         differentiable in the points (exact derivative)."""
         if self.scene is None:
-            return torch.full(points.shape[:2], FAR_DISTANCE, dtype=points.dtype)
+            return torch.full(points.shape[:2], FAR_DISTANCE, dtype=points.dtype, device=points.device)
         from .distance import obstacle_distance
         return obstacle_distance(self.scene, points, signed=True, swarm=self.swarm)
 

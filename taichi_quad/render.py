@@ -292,10 +292,11 @@ _scratch: dict = {}
 
 
 def _tile_lists(batch_size: int, num_tiles: int, num_rows: int) -> torch.Tensor:
-    key = (batch_size, num_tiles, num_rows)
+    key = (batch_size, num_tiles, num_rows, _ti.device())
     if key not in _scratch:
         _scratch.clear()
-        _scratch[key] = torch.empty(batch_size, num_tiles, max(num_rows, 1), 2, dtype=torch.float64)
+        _scratch[key] = torch.empty(batch_size, num_tiles, max(num_rows, 1), 2, dtype=torch.float64,
+                                    device=_ti.device())
     return _scratch[key]
 
 
@@ -313,6 +314,8 @@ def check_camera(scene: Scene, pos: torch.Tensor, R: torch.Tensor, swarm: Swarm 
                          f"{list(R.shape) if isinstance(R, torch.Tensor) else type(R).__name__}")
     if pos.dtype not in (torch.float32, torch.float64) or R.dtype != pos.dtype:
         raise ValueError(f"pos and R must share a float dtype, got {pos.dtype} and {R.dtype}")
+    _ti.check_device("pos", pos)
+    _ti.check_device("R", R)
     if swarm is not None and swarm.group_size > 1:
         swarm.check_batch(B, scene.batch_size)
     elif scene.batch_size not in (1, B):
@@ -321,7 +324,7 @@ def check_camera(scene: Scene, pos: torch.Tensor, R: torch.Tensor, swarm: Swarm 
         raise ValueError("pos contains NaN or inf")
     if not bool(torch.isfinite(R).all()):
         raise ValueError("R contains NaN or inf")
-    eye = torch.eye(3, dtype=R.dtype)
+    eye = torch.eye(3, dtype=R.dtype, device=R.device)
     err = (R.transpose(1, 2) @ R - eye).abs().amax().item() if B else 0.0
     if err > ORTHONORMAL_TOL:
         raise ValueError(f"R is not orthonormal: max |R^T R - I| = {err:.3g} > {ORTHONORMAL_TOL}")
@@ -368,11 +371,11 @@ def render_depth(scene: Scene, pos: torch.Tensor, R: torch.Tensor, width: int = 
     B = check_camera(scene, pos, R, swarm)
     if width < 1 or height < 1 or tile < 1:
         raise ValueError(f"width, height and tile must be >= 1, got {width}, {height}, {tile}")
-    fov = check_fov(fov_x_half_tan, B, pos.dtype)
-    depth = torch.empty(B, height, width, dtype=pos.dtype)
+    fov = check_fov(fov_x_half_tan, B, pos.dtype).to(pos.device)
+    depth = torch.empty(B, height, width, dtype=pos.dtype, device=pos.device)
     if B == 0:
         return depth
-    prims = scene.packed()
+    prims = scene.packed().to(pos.device)
     cams = torch.cat([pos.detach(), R.detach().reshape(B, 9), fov[:, None]], dim=1)
     num_tiles = ((height + tile - 1) // tile) * ((width + tile - 1) // tile)
     group, radius, height_ratio = (swarm or SINGLE).kernel_args()
@@ -387,7 +390,7 @@ def camera_rotation(R: torch.Tensor, pitch_deg: float | torch.Tensor) -> torch.T
     i.e. R_cam = R R_pitch. `pitch_deg`: one angle, or a tensor of R's batch shape
     (`[B]` for R [B, 3, 3]), one per camera."""
     p = torch.as_tensor(pitch_deg, dtype=torch.float64).detach() * (math.pi / 180.0)
-    c, s = torch.cos(p).to(R.dtype), torch.sin(p).to(R.dtype)
+    c, s = torch.cos(p).to(R.device, R.dtype), torch.sin(p).to(R.device, R.dtype)
     zero, one = torch.zeros_like(c), torch.ones_like(c)
     pitch = torch.stack([c, zero, -s, zero, one, zero, s, zero, c], dim=-1).reshape(*p.shape, 3, 3)
     return R @ pitch
@@ -401,9 +404,18 @@ def camera_rotation(R: torch.Tensor, pitch_deg: float | torch.Tensor) -> torch.T
 # schedule; the seed comes from a torch.Generator.
 NOISE_TABLE_BITS = 16
 NOISE_TABLE_SEED = 20240402
-_noise_table = ti.field(ti.f32, shape=1 << NOISE_TABLE_BITS)
-_noise_table.from_torch(torch.randn(1 << NOISE_TABLE_BITS,
-                                    generator=torch.Generator().manual_seed(NOISE_TABLE_SEED)))
+_noise_table = None
+
+
+def _build_noise_table() -> None:
+    """The table G as a Taichi field (rebuilt when Taichi is re-initialised on another arch)."""
+    global _noise_table
+    _noise_table = ti.field(ti.f32, shape=1 << NOISE_TABLE_BITS)
+    _noise_table.from_torch(torch.randn(1 << NOISE_TABLE_BITS,
+                                        generator=torch.Generator().manual_seed(NOISE_TABLE_SEED)))
+
+
+_ti.on_init(_build_noise_table)
 
 
 @ti.func
@@ -433,7 +445,7 @@ def pixel_noise_kernel(out: ti.types.ndarray(), seed: ti.u32):
 def pixel_noise(batch_size: int, height: int, width: int, seed: int) -> torch.Tensor:
     """The standard normal noise [B, H, W] that `depth_to_policy_input` adds (times its
     std) to a frame drawn with `seed`."""
-    out = torch.empty(batch_size, height, width, dtype=torch.float64)
+    out = torch.empty(batch_size, height, width, dtype=torch.float64, device=_ti.device())
     pixel_noise_kernel(out, int(seed))
     return out
 
@@ -464,12 +476,13 @@ def depth_to_policy_input(depth: torch.Tensor, noise_std: float = DEPTH_NOISE_ST
     seed = int(torch.randint(0, 2**32 - 1, (1,), generator=generator)) if noise_std > 0 else 0
     depth = depth.detach().contiguous()
     out = torch.empty(depth.shape[0], depth.shape[1] // POLICY_POOL, depth.shape[2] // POLICY_POOL,
-                      dtype=depth.dtype)
+                      dtype=depth.dtype, device=depth.device)
     policy_input_kernel(depth, out, seed, float(noise_std))
     return out
 
 
 def _check_policy_depth(depth: torch.Tensor) -> None:
+    _ti.check_device("depth", depth)
     if depth.dim() != 3 or depth.shape[1] % POLICY_POOL or depth.shape[2] % POLICY_POOL:
         raise ValueError(f"depth must be [B, H, W] with H and W multiples of {POLICY_POOL}, "
                          f"got {list(depth.shape)}")
