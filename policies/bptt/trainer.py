@@ -29,10 +29,11 @@ from taichi_quad.env import NonFiniteStateError
 from taichi_quad.swarm import draw_swarm
 
 from .. import runfolder
-from ..checkpoint import load_checkpoint, restore_training_state, save_checkpoint
+from ..checkpoint import restore_training_state, save_checkpoint
 from ..network import CRNNPolicy, policy_for
 from ..rollout import Trajectory, replay_stem, rollout, yaw_drift_angles
 from ..runfolder import OutputWriteError
+from . import distributed
 from .config import TrainConfig
 from .losses import loss_terms
 
@@ -116,10 +117,13 @@ def episode_losses(cfg: TrainConfig, policy: CRNNPolicy, iteration: int, batched
     return loss_terms(cfg, traj), traj
 
 
-def train_iteration(cfg: TrainConfig, policy: CRNNPolicy, optimizer, iteration: int):
-    """One iteration; returns (metrics dict, trajectory). Raises TrainingDiverged."""
+def train_iteration(cfg: TrainConfig, policy: CRNNPolicy, optimizer, iteration: int,
+                    share: distributed.Share | None = None):
+    """One iteration; returns (metrics dict, trajectory). Raises TrainingDiverged.
+    With `share` (data-parallel, `policies.bptt.distributed`): this rank's share of the
+    episodes, gradients all-reduced over the ranks, metrics of the whole batch."""
     # 1. The episodes of this iteration.
-    episodes = episode_env(cfg, iteration)
+    episodes = episode_env(cfg, iteration) if share is None else share.episodes(cfg, iteration)
     # 2. Roll out through the differentiable simulator.
     traj = fly(cfg, policy, episodes, cfg.batched_stem)
     # 3. The physics-driven loss.
@@ -131,6 +135,8 @@ def train_iteration(cfg: TrainConfig, policy: CRNNPolicy, optimizer, iteration: 
     optimizer.zero_grad(set_to_none=True)
     terms["loss"].backward()
     replay_stem(policy, traj)
+    if share is not None:
+        share.all_reduce_gradients(policy, cfg.batch_size)
     grad_norm = torch.nn.utils.clip_grad_norm_(
         policy.parameters(), cfg.grad_clip if cfg.grad_clip > 0 else float("inf"))
     if not torch.isfinite(grad_norm):
@@ -141,6 +147,8 @@ def train_iteration(cfg: TrainConfig, policy: CRNNPolicy, optimizer, iteration: 
     metrics = {k: v.item() for k, v in terms.items()}
     metrics.update(flight_metrics(traj, cfg.collision_radius))
     metrics["grad_norm"] = grad_norm.item()
+    if share is not None:
+        metrics = share.mean_metrics(metrics, cfg.batch_size)
     return metrics, traj
 
 
@@ -237,9 +245,10 @@ def train(cfg: TrainConfig, out_dir: str, resume: str | None = None, progress: b
     from before is kept), TrainingInterrupted (SIGINT/SIGTERM; a final checkpoint is
     written) and OutputWriteError (full disk; the previous checkpoint is kept)."""
     cfg.validate()
+    share = distributed.setup(cfg)  # None unless run as one of several ranks (torchrun)
     start_iter, payload = 0, None
     if resume:
-        payload = load_checkpoint(resume, for_resume=True)
+        payload = distributed.load_for_resume(resume, share)
         start_iter = payload["iteration"]
     end_iter = cfg.iters if stop_at is None else stop_at
     if isinstance(stop_at, bool) or (stop_at is not None and not isinstance(stop_at, int)):
@@ -251,11 +260,13 @@ def train(cfg: TrainConfig, out_dir: str, resume: str | None = None, progress: b
         raise ValueError(f"--stop-at {stop_at} is outside the iteration range [{start_iter}, {cfg.iters}]"
                          + (f" (the checkpoint is at iteration {start_iter}; a resumed run never "
                             f"moves backwards)" if stop_at < start_iter else f" (--iters is {cfg.iters})"))
+    if share is not None and not share.is_main:  # data-parallel: rank 0 alone writes to out_dir
+        return distributed.follow(share, cfg, payload, resume, start_iter, end_iter)
     with runfolder.prepare(out_dir, resume, force), _StopSignals() as signals:
-        return _train_locked(cfg, out_dir, payload, resume, start_iter, end_iter, progress, signals)
+        return _train_locked(cfg, out_dir, payload, resume, start_iter, end_iter, progress, signals, share)
 
 
-def _train_locked(cfg, out_dir, payload, resume, start_iter, end_iter, progress, signals) -> dict:
+def _train_locked(cfg, out_dir, payload, resume, start_iter, end_iter, progress, signals, share=None) -> dict:
     from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
 
@@ -294,11 +305,12 @@ def _train_locked(cfg, out_dir, payload, resume, start_iter, end_iter, progress,
     done = start_iter  # iterations completed
     try:
         for it in bar:
-            if signals.signum is not None:
+            if (signals.signum if share is None else share.agreed_signal(signals)) is not None:
                 break
             t0 = time.time()
             try:
-                metrics, traj = train_iteration(cfg, policy, optimizer, it)
+                metrics, traj = (train_iteration(cfg, policy, optimizer, it) if share is None
+                                 else train_iteration(cfg, policy, optimizer, it, share))
                 why = state_divergence(traj) or weights_divergence(policy)
                 if why:
                     raise TrainingDiverged(f"iteration {it}: {why} (loss and gradient were finite)")

@@ -1,0 +1,235 @@
+"""Data-parallel BPTT training under torchrun (`torch.distributed`, one process per rank).
+
+`torchrun --nproc_per_node=N -m policies.cli.main train ...` starts N ranks; `train`
+finds them through `setup` (torchrun's RANK / WORLD_SIZE / MASTER_ADDR variables):
+- the iteration's B environments are split across the ranks: every rank draws the
+  whole iteration's swarm, scenes, starts, goals, maximum speeds, margins and yaw drifts
+  from the (seed, iteration) generator as a single process does, and keeps its share of
+  the M = B / G groups of G drones (G = 1 without a swarm): groups [r M / N, (r + 1) M / N)
+  (`Share.episodes`); its environments' dynamics, time steps
+  and depth noise come from seeds of its own (rank 0 keeps the single process's), so on
+  a config without those draws (`randomize=False`, `dt_jitter=0`, `depth_noise_std=0`)
+  N ranks x B/N compute the gradient of 1 rank x B (tested);
+- after the backward and the stem replay, one all-reduce sums the ranks' gradients
+  weighted by their shares n_r / B (`Share.all_reduce_gradients`): every loss term is a
+  mean over environments, so the sum is the gradient of the mean over all B. Every rank
+  then holds the same gradient, clips it the same way and takes the same AdamW step, so
+  the parameters stay identical (tested) without being broadcast;
+- rank 0 runs the whole `train` loop (run folder, metrics, TensorBoard, checkpoints,
+  progress) with the ranks' metrics averaged (`Share.mean_metrics`); the other ranks
+  run `follow`, the same iterations with no output;
+- a SIGINT/SIGTERM seen by any rank stops every rank after the same iteration
+  (`Share.agreed_signal`), and rank 0 writes the final checkpoint;
+- `--resume`: rank 0 reads the checkpoint and sends it to the other ranks
+  (`load_for_resume`), so only rank 0's machine needs the file.
+
+Why an explicit all-reduce and not `DistributedDataParallel`'s hooks: the rollout calls
+the policy once per step (T forward calls before one backward), which DDP's reducer does
+not allow without `static_graph`; and with the batched stem the CNN stem's gradients
+only appear in `replay_stem`, after `loss.backward()` has returned, where DDP's hooks
+would already have reduced the buckets without them (or waited forever for them). One
+flat all-reduce after `replay_stem` covers every parameter, once per iteration.
+
+A rank that fails (divergence, a bad state, a full disk) exits with its status and
+torchrun stops the other ranks. Backend: gloo for CPU tensors (the trainer's), NCCL for
+CUDA ones.
+"""
+from __future__ import annotations
+
+import atexit
+import dataclasses
+import os
+from dataclasses import dataclass
+
+import torch
+import torch.distributed as dist
+
+from taichi_quad import QuadEnv
+
+RANK_SEED_MULTIPLIER = 1_000_033
+"""Rank r > 0 seeds its environments and depth noise from (env seed, r) through it."""
+
+
+def backend_for(device: torch.device) -> str:
+    """The collective backend for gradients on `device`: nccl for CUDA, gloo otherwise."""
+    return "nccl" if device.type == "cuda" else "gloo"
+
+
+@dataclass
+class Share:
+    """This process's part of a data-parallel run: rank `rank` of `world_size`; `size`,
+    the number of environments it flies in the current iteration (set by `episodes`)."""
+    rank: int
+    world_size: int
+    size: int = 0
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    def bounds(self, batch_size: int, group_size: int = 1) -> tuple[int, int]:
+        """[lo, hi): this rank's environments among the iteration's `batch_size`, whole
+        groups of `group_size`."""
+        groups = batch_size // group_size
+        return (group_size * (self.rank * groups // self.world_size),
+                group_size * ((self.rank + 1) * groups // self.world_size))
+
+    def weight(self, batch_size: int) -> float:
+        """n_r / B: this rank's share of the current iteration's environments."""
+        return self.size / batch_size
+
+    def episodes(self, cfg, iteration: int, env_type=QuadEnv):
+        """This rank's share of `iteration`'s episodes (see the module docstring); the
+        same draws, in the same order, as `trainer.episode_env`."""
+        from taichi_quad.swarm import draw_swarm
+
+        from ..rollout import yaw_drift_angles
+        from .trainer import Episodes, draw_episodes, iteration_generator
+
+        B = cfg.batch_size
+        generator = iteration_generator(cfg.seed, iteration)
+        swarm = draw_swarm(cfg.group_sizes, cfg.drone_radius_range, cfg.drone_height_ratio, generator)
+        G = 1 if swarm is None else swarm.group_size
+        lo, hi = self.bounds(B, G)
+        if hi == lo:
+            raise ValueError(f"iteration {iteration}: {B // G} groups of {G} drones leave rank {self.rank} of "
+                             f"{self.world_size} without one (raise batch_size or use fewer ranks)")
+        self.size = hi - lo
+        scene, start, goal, max_speed, margin = draw_episodes(cfg, generator, swarm)
+        env_seed = int(torch.randint(0, 2**62, (1,), generator=generator))
+        drift = (yaw_drift_angles(B, cfg.yaw_drift_deg_per_s, cfg.sim.dt, generator)
+                 if cfg.yaw_drift else None)
+        if not self.is_main:
+            generator = torch.Generator().manual_seed((env_seed * RANK_SEED_MULTIPLIER + self.rank) % 2**63)
+            env_seed = int(torch.randint(0, 2**62, (1,), generator=generator))
+        env = env_type(cfg.sim.replace(batch_size=hi - lo), seed=env_seed)
+        rows = (lo, hi) if scene.batch_size == B else (lo // G, hi // G)
+        env.reset(start=start[lo:hi].contiguous(), goal=goal[lo:hi].contiguous(), scene=_scene_rows(scene, *rows),
+                  swarm=swarm)
+        return Episodes(env, max_speed[lo:hi], margin[lo:hi], None if drift is None else drift[lo:hi], generator)
+
+    def all_reduce_gradients(self, policy, batch_size: int) -> None:
+        """Replace every parameter's gradient by sum_r (n_r / B) g_r over the ranks (one
+        flat all-reduce; a parameter without a gradient counts as zero)."""
+        params = [p for p in policy.parameters() if p.requires_grad]
+        flat = torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1) for p in params])
+        flat.mul_(self.weight(batch_size))
+        dist.all_reduce(flat, op=dist.ReduceOp.SUM)
+        offset = 0
+        for p in params:
+            p.grad = flat[offset:offset + p.numel()].view_as(p)
+            offset += p.numel()
+
+    def mean_metrics(self, metrics: dict, batch_size: int) -> dict:
+        """The ranks' metrics as one run's: means over all B environments (each rank's
+        weighted by its share), `max_speed` the maximum; `grad_norm` is already global."""
+        keys = sorted(k for k in metrics if k not in ("max_speed", "grad_norm"))
+        values = torch.tensor([metrics[k] for k in keys], dtype=torch.float64) * self.weight(batch_size)
+        dist.all_reduce(values, op=dist.ReduceOp.SUM)
+        out = dict(metrics)
+        out.update(zip(keys, values.tolist(), strict=True))
+        if "max_speed" in metrics:
+            top = torch.tensor([metrics["max_speed"]], dtype=torch.float64)
+            dist.all_reduce(top, op=dist.ReduceOp.MAX)
+            out["max_speed"] = top.item()
+        return out
+
+    def agreed_signal(self, signals) -> int | None:
+        """The stop signal any rank has received (the same answer on every rank; it is
+        also recorded in `signals`), or None."""
+        signum = torch.tensor([signals.signum or 0], dtype=torch.int64)
+        dist.all_reduce(signum, op=dist.ReduceOp.MAX)
+        if signum.item() == 0:
+            return None
+        signals.signum = signals.signum or int(signum.item())
+        return int(signum.item())
+
+
+def _scene_rows(scene, lo: int, hi: int):
+    """Scenes lo .. hi - 1 of a scene batch (a batch of one is shared and kept whole)."""
+    if scene.batch_size == 1:
+        return scene
+    rows = lambda x: None if x is None else x[lo:hi].contiguous()
+    return dataclasses.replace(scene, **{f.name: rows(getattr(scene, f.name))
+                                         for f in dataclasses.fields(scene) if f.name != "name"})
+
+
+def setup(cfg) -> Share | None:
+    """This process's Share when it runs as one of several ranks (torchrun's WORLD_SIZE > 1,
+    or a process group initialised by the caller), else None. Initialises the default
+    process group from torchrun's variables (env://) when none is; ValueError if the
+    iteration's environments cannot give every rank at least one."""
+    if dist.is_available() and dist.is_initialized():
+        rank, world = dist.get_rank(), dist.get_world_size()
+    elif int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        if not dist.is_available():
+            raise RuntimeError("WORLD_SIZE > 1 but this torch build has no torch.distributed")
+        dist.init_process_group(backend_for(torch.device("cpu")), init_method="env://")
+        atexit.register(dist.destroy_process_group)
+        rank, world = dist.get_rank(), dist.get_world_size()
+    else:
+        return None
+    if world == 1:
+        return None
+    groups = cfg.batch_size // max(cfg.group_sizes)
+    if groups < world:
+        raise ValueError(f"batch_size {cfg.batch_size} in groups of up to {max(cfg.group_sizes)} gives some of the "
+                         f"{world} ranks no environment (it needs at least one group per rank)")
+    return Share(rank, world)
+
+
+def load_for_resume(path: str, share: Share | None) -> dict:
+    """`load_checkpoint(path, for_resume=True)`; with several ranks, rank 0 reads it and
+    sends it (or its error) to the others."""
+    from ..checkpoint import load_checkpoint
+
+    if share is None:
+        return load_checkpoint(path, for_resume=True)
+    box = [None]
+    if share.is_main:
+        try:
+            box[0] = load_checkpoint(path, for_resume=True)
+        except ValueError as exc:
+            box[0] = str(exc)
+    dist.broadcast_object_list(box, src=0)
+    if isinstance(box[0], str):
+        raise ValueError(box[0])
+    return box[0]
+
+
+def follow(share: Share, cfg, payload: dict | None, resume: str | None, start_iter: int, end_iter: int) -> dict:
+    """A rank other than 0: the iterations start_iter .. end_iter - 1 of `train`, in step
+    with rank 0 (same policy, optimiser and schedule; no output). Returns the last
+    iteration's metrics (averaged over the ranks). Raises TrainingDiverged and
+    TrainingInterrupted as `train` does."""
+    from ..checkpoint import restore_training_state
+    from ..network import policy_for
+    from .trainer import (
+        TrainingDiverged,
+        TrainingInterrupted,
+        _StopSignals,
+        make_optimizer,
+        state_divergence,
+        train_iteration,
+        weights_divergence,
+    )
+
+    torch.manual_seed(cfg.seed)
+    policy = policy_for(cfg)
+    optimizer, scheduler = make_optimizer(cfg, policy)
+    if payload is not None:
+        restore_training_state(payload, resume, policy, optimizer, scheduler)
+    metrics = {}
+    with _StopSignals() as signals:
+        for it in range(start_iter, end_iter):
+            signum = share.agreed_signal(signals)
+            if signum is not None:
+                raise TrainingInterrupted(f"rank {share.rank} stopped with the run before iteration {it}; "
+                                          f"rank 0 writes the checkpoint", signum)
+            metrics, traj = train_iteration(cfg, policy, optimizer, it, share)
+            why = state_divergence(traj) or weights_divergence(policy)
+            if why:
+                raise TrainingDiverged(f"rank {share.rank}, iteration {it}: {why}")
+            scheduler.step()
+            metrics = {"iter": it, **metrics, "lr": scheduler.get_last_lr()[0]}
+    return metrics
