@@ -25,6 +25,7 @@ the impulse response lambda e^{-lambda (t - tau)}):
     u_delayed_{k+1} = u_k
 """
 
+import numpy as np
 import taichi as ti
 import torch
 
@@ -64,6 +65,8 @@ under a microsecond of work per environment does not pay for the thread pool's d
 def serial_loop(batch_size: int) -> bool:
     """Whether a step of `batch_size` environments runs its loop on the calling thread."""
     return batch_size < SERIAL_BELOW and _ti.arch() == "cpu"
+
+NUMPY_DTYPES = {torch.float32: np.float32, torch.float64: np.float64}
 
 NORM_EPS = 1e-12
 """Regulariser inside every normalisation: n(w) = w / sqrt(w.w + NORM_EPS)."""
@@ -210,10 +213,12 @@ def step_vjp(inputs: torch.Tensor, grad_out: torch.Tensor, decay_alpha: float, d
 
     `kernel.grad` reads the output's gradient from `out.grad` (and zeroes it) and
     accumulates the inputs' gradient into `inputs.grad`, both torch tensors bound
-    zero-copy: so both are fresh tensors here, the seed a copy of `grad_out`."""
+    zero-copy: so both are fresh tensors here, the seed a copy of `grad_out`. The zeros
+    come from NumPy: one thread, where torch fills a large tensor on its thread pool,
+    whose sleeping workers can take milliseconds to wake on a busy machine."""
     B = inputs.shape[0]
     primal_in = inputs.detach().requires_grad_(True)
-    primal_in.grad = torch.zeros_like(inputs)
+    primal_in.grad = torch.from_numpy(np.zeros(inputs.shape, dtype=NUMPY_DTYPES[inputs.dtype]))
     primal_out = torch.empty(B, STATE_DIM, dtype=inputs.dtype, device=inputs.device).requires_grad_(True)
     primal_out.grad = grad_out.detach().clone(memory_format=torch.contiguous_format)
     step_kernel.grad(primal_in, primal_out, serial_loop(B))
