@@ -28,7 +28,7 @@ OLD_FLAGS = {
         --split-obstacle-loss --stop-at --substeps --thrust-error-std --use-velocity --weight-decay
         --wind-std --yaw-rate""".split(),
     "eval": """--drone-radius --episodes --goal-radius --help --json --plots --scene-file --scenes --seed
-        --speeds --time-limit""".split(),
+        --speeds --task --time-limit""".split(),
     "demo": "--episodes --eval-scenes --eval-speeds --help --iters --out".split(),
     "bench": "--help --json --only".split(),
 }

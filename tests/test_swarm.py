@@ -212,3 +212,77 @@ def test_swarm_config_is_validated():
     assert (p.batch_size, p.horizon, p.group_sizes, p.gate_probability) == (256, 180, (4, 8), 1.0)
     assert (p.obstacle_loss, p.loss_clearance, p.loss_collision) == ("code", 2.0, 5.0)
     assert p.sim.camera_fov_x_half_tan == 0.82
+
+
+# -- the swap task's classification on scripted trajectories ---------------------------------
+def scripted_swap(steps_per_leg=20, through_wall=None, meet=False, stop_short=False):
+    """Positions [T, 6, 3] of one swap run, one drone moving at a time: drones 0-2 pass
+    the gate to a point 1 m above their goals (the start of the drone facing them), then
+    3-5 pass it to their goals, then 0-2 descend. `through_wall`: that drone flies
+    straight to its goal through the wall; `meet`: drone 4's goal is drone 3's;
+    `stop_short`: every drone's goal moved 1.5 m back towards its start."""
+    from policies.evaluation.swarm import swap_task
+
+    scene, start, goal = swap_task(1, torch.Generator().manual_seed(0), dtype=F64)
+    below = scene.boxes[0, 2]   # the box below the opening
+    gate = torch.stack([below[0], below[1], below[2] + below[5] + 0.5])
+    target = goal.clone()
+    if stop_short:
+        target = goal - 1.5 * torch.nn.functional.normalize(goal - start, dim=1)
+    if meet:
+        target[4] = target[3]
+    up = torch.tensor([0.0, 0.0, 1.0], dtype=F64)
+    ahead = torch.tensor([1.0, 0.0, 0.0], dtype=F64)
+
+    def through(j, end):
+        if j == through_wall:
+            return [start[j], end]
+        side = 1.0 if start[j, 0] < 0 else -1.0
+        return [start[j], gate - side * ahead, gate + side * ahead, end]
+
+    schedule = ([(j, through(j, target[j] + up)) for j in range(3)] + [(i, through(i, target[i])) for i in range(3, 6)]
+                + [(j, [target[j] + up, target[j]]) for j in range(3)])
+    p, frames = start.clone(), []
+    for j, waypoints in schedule:
+        for a, b in zip(waypoints[:-1], waypoints[1:], strict=True):
+            for s in torch.arange(1, steps_per_leg + 1, dtype=F64) / steps_per_leg:
+                p = p.clone()
+                p[j] = a + s * (b - a)
+                frames.append(p)
+    return scene, torch.stack(frames), start, goal
+
+
+def test_swap_classification_on_scripted_trajectories():
+    from policies.evaluation.swarm import classify_swarm, summarize_swarm
+
+    scene, p, start, goal = scripted_swap()
+    dt = torch.full(p.shape[:2], 1.0 / 15, dtype=F64)
+    ok = classify_swarm(p, start, goal, dt, scene, 6, drone_radius=0.15)
+    assert ok.success.tolist() == [True] and not bool(ok.collision.any())
+    # It ends at the first step with all six within 1.2 m of their goals.
+    arrived = [k for k in range(p.shape[0]) if all((p[k, j] - goal[j]).norm() < 1.2 for j in range(6))]
+    assert int(ok.end_step[0]) == arrived[0]
+    torch.testing.assert_close(ok.completion_time[0], (ok.end_step[0] + 1).double() / 15)
+    assert 0.3 < float(ok.min_inter_drone[0]) < 1.5
+    row = summarize_swarm(ok)
+    assert row["success_rate"] == 1.0 and row["scene_collisions_per_drone"] == [0] * 6
+
+    # Drone 5 flies straight through the wall: a scene collision of drone 5 alone.
+    scene, p, start, goal = scripted_swap(through_wall=5)
+    bad = classify_swarm(p, start, goal, dt, scene, 6, drone_radius=0.15)
+    assert bad.success.tolist() == [False] and bad.collision.tolist() == [True]
+    assert bad.scene_collision[0].tolist() == [False] * 5 + [True]
+    assert not bool(bad.drone_collision.any())
+
+    # Drones 3 and 4 end on one point: a collision between them, counted for both.
+    scene, p, start, goal = scripted_swap(meet=True)
+    hit = classify_swarm(p, start, goal, dt, scene, 6, drone_radius=0.15)
+    assert hit.success.tolist() == [False]
+    assert hit.drone_collision[0].tolist() == [False, False, False, True, True, False]
+    assert float(hit.min_inter_drone[0]) < 0.3 and not bool(hit.scene_collision.any())
+
+    # Stopping 1.5 m short: no collision, not arrived: a timeout.
+    scene, p, start, goal = scripted_swap(stop_short=True)
+    late = classify_swarm(p, start, goal, dt, scene, 6, drone_radius=0.15)
+    assert late.timeout.tolist() == [True] and not bool(late.collision.any())
+    assert summarize_swarm(late)["completion_time"] is None

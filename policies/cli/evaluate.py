@@ -8,6 +8,7 @@ import sys
 from taichi_quad import scene_family_names
 
 from ..bptt.config import MAX_SEED
+from ..evaluation.swarm import TASKS as SWARM_TASKS
 from .checks import float_in_range, float_list, int_in_range, name_list, writable_dir_path, writable_file_path
 from .options import add_command, add_quiet
 from .pretrained import checkpoint_argument
@@ -59,11 +60,17 @@ def add_parser(sub) -> None:
                         "(default: all, unless --scene-file is given)")
     p.add_argument("--scene-file", action="append", metavar="F", type=scene_file,
                    help="a JSON scene file with start and goal (repeatable)")
-    p.add_argument("--speeds", type=speeds, default=[4.0, 7.0, 10.0, 13.0], metavar="V1,V2",
-                   help=f"comma-separated target speeds in m/s, each in (0, {MAX_SPEED:g}]")
+    p.add_argument("--speeds", type=speeds, metavar="V1,V2",
+                   help=f"comma-separated target speeds in m/s, each in (0, {MAX_SPEED:g}] "
+                        "(default: 4,7,10,13), for --task swap or swarm-forest 2")
     p.add_argument("--episodes", type=episodes, default=64, metavar="N",
                    help=f"episodes per scene and speed, in [1, {MAX_EPISODES}]")
     add_episode_options(p)
+    p.add_argument("--task", choices=("single",) + SWARM_TASKS, default="single",
+                   help="single: one drone per scene (--scenes, --scene-file); swap: two sides of three swap "
+                        "through one narrow gate; swarm-forest: six drones cross a forest abreast (README, "
+                        "'Swarms'; goal radius 1.2 m unless --goal-radius)")
+    p.set_defaults(goal_radius=None)
     p.add_argument("--json", metavar="OUT", type=writable_file_path, help="write the results as JSON")
     p.add_argument("--plots", metavar="DIR", type=writable_dir_path, help="write figures into DIR")
     add_quiet(p)
@@ -105,19 +112,52 @@ def run_evaluation(checkpoint, scenes, scene_files, speeds, episodes, seed, plot
 
 
 def run(args) -> int:
-    from ..evaluation.evaluate import DEFAULT_SCENES, format_table, write_json
+    from ..evaluation.evaluate import DEFAULT_SCENES, DEFAULT_SPEEDS, format_table, write_json
 
+    if args.task != "single":
+        return run_swarm(args)
     scenes = list(args.scenes or [])
     if args.scenes is None and not args.scene_file:
         scenes = list(DEFAULT_SCENES)
+    radius = {} if args.goal_radius is None else {"goal_radius": args.goal_radius}
     try:
-        report = run_evaluation(args.checkpoint, scenes, args.scene_file or [], args.speeds, args.episodes,
-                                args.seed, args.plots, args.quiet, drone_radius=args.drone_radius,
-                                goal_radius=args.goal_radius, time_limit=args.time_limit)
+        report = run_evaluation(args.checkpoint, scenes, args.scene_file or [], args.speeds or list(DEFAULT_SPEEDS),
+                                args.episodes, args.seed, args.plots, args.quiet, drone_radius=args.drone_radius,
+                                time_limit=args.time_limit, **radius)
     except ValueError as exc:
         print(f"taichi-quad eval: error: {exc}", file=sys.stderr)
         return 2
     print(format_table(report))
+    if args.json:
+        write_json(report, args.json)
+        print(f"wrote {args.json}")
+    if args.plots:
+        print(f"plots in {args.plots}")
+    return 0
+
+
+def run_swarm(args) -> int:
+    """`eval --task swap | swarm-forest`: `policies.evaluation.swarm.evaluate_swarm`."""
+    from ..evaluation.evaluate import write_json
+    from ..evaluation.swarm import DEFAULT_SWARM_SPEEDS, evaluate_swarm, format_swarm_table
+
+    if args.scenes is not None or args.scene_file:
+        print(f"taichi-quad eval: error: --task {args.task} brings its own scenes; drop --scenes/--scene-file",
+              file=sys.stderr)
+        return 2
+    speeds = args.speeds or list(DEFAULT_SWARM_SPEEDS)
+    radius = {} if args.goal_radius is None else {"goal_radius": args.goal_radius}
+    bar = RowBar(len(speeds), args.episodes, bool(args.plots), args.quiet, desc=f"eval {args.task}")
+    try:
+        report = evaluate_swarm(args.checkpoint, args.task, speeds=speeds, episodes=args.episodes, seed=args.seed,
+                                drone_radius=args.drone_radius, time_limit=args.time_limit, plots_dir=args.plots,
+                                progress=bar, **radius)
+    except ValueError as exc:
+        print(f"taichi-quad eval: error: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        bar.close()
+    print(format_swarm_table(report))
     if args.json:
         write_json(report, args.json)
         print(f"wrote {args.json}")

@@ -70,14 +70,16 @@ def episode_steps(start, goal, speed: float, dt: float, time_limit: float | None
 
 def evaluate_batch(policy, cfg: TrainConfig, scene, start, goal, speed: float, seed: int,
                    drone_radius: float, goal_radius: float, time_limit: float | None = None,
-                   margin: float | None = None, record_depth: bool = False, env_type=QuadEnv):
+                   margin: float | None = None, record_depth: bool = False, env_type=QuadEnv, swarm=None):
     """Fly one batch of episodes until each has collided or reached the goal, or the time
     limit; returns (Trajectory, EpisodeOutcome, env). `env_type`: a QuadEnv subclass
-    (the video recorder's, which keeps what the camera saw at each step)."""
+    (the video recorder's, which keeps what the camera saw at each step). `swarm`: the
+    environments fly in groups that see each other (`policies.evaluation.swarm`)."""
     B = start.shape[0]
     sim = cfg.sim.replace(batch_size=B)
     generator = torch.Generator().manual_seed(seed)
-    env = env_type(sim, seed=seed).reset(start=start.float().contiguous(), goal=goal.float().contiguous(), scene=scene)
+    env = env_type(sim, seed=seed).reset(start=start.float().contiguous(), goal=goal.float().contiguous(), scene=scene,
+                                         swarm=swarm)
     margin_value = 0.5 * (cfg.margin_min + cfg.margin_max) if margin is None else margin
     T = episode_steps(start, goal, speed, sim.dt, time_limit)
     goal_f = goal.to(env.dtype)

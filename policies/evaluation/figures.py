@@ -88,6 +88,54 @@ def trajectories_figure(traj, scene=None, collision_radius: float = 0.15, max_en
     return fig
 
 
+SWARM_COLOURS = ["#e41a1c", "#377eb8", "#4daf4a", "#984ea3", "#ff7f00", "#a65628", "#f781bf", "#17becf"]
+"""One colour per drone of a group (the video's colours)."""
+
+
+def swarm_trajectories_figure(traj, scene, group_size: int, run: int = 0, end_step: int | None = None,
+                              drone_radius: float = 0.15, ax=None):
+    """Top-down paths of the `group_size` drones of run `run` (environments
+    run G .. run G + G - 1, scene `run`), one colour per drone, pale at the start and
+    full at the end (time), a dot every second; starts o, goals *. Only boxes that
+    reach the drones' mean start height are drawn, so a wall's gate shows as a gap."""
+    from matplotlib.colors import LinearSegmentedColormap, to_rgb
+
+    own = ax is None
+    if own:
+        fig, ax = plt.subplots(figsize=(8, 6))
+    else:
+        fig = ax.figure
+    G = int(group_size)
+    rows = slice(run * G, run * G + G)
+    p = _np(traj.p)[:, rows]
+    end = p.shape[0] if end_step is None else int(end_step) + 1
+    p = p[:end]
+    height = float(_np(traj.start)[rows, 2].mean())
+    b = run if scene.batch_size > 1 else 0
+    for cx, cy, cz, hx, hy, hz in scene.boxes[b].tolist():
+        if min(hx, hy, hz) > 0 and cz - hz <= height <= cz + hz:
+            ax.add_patch(Rectangle((cx - hx, cy - hy), 2 * hx, 2 * hy, color="0.35", lw=0))
+    for x, y, r in scene.cylinders[b].tolist():
+        if r > 0:
+            ax.add_patch(Circle((x, y), r, color="tab:brown", alpha=0.7, lw=0))
+    t = np.cumsum(_np(traj.dt)[:end, run * G])
+    start, goal = _np(traj.start)[rows], _np(traj.goal)[rows]
+    for j in range(G):
+        colour = to_rgb(SWARM_COLOURS[j % len(SWARM_COLOURS)])
+        cmap = LinearSegmentedColormap.from_list(f"drone{j}", [tuple(0.85 + 0.15 * c for c in colour), colour])
+        ax.plot(np.r_[start[j, 0], p[:, j, 0]], np.r_[start[j, 1], p[:, j, 1]], color=colour, lw=0.6, alpha=0.5)
+        ax.scatter(p[:, j, 0], p[:, j, 1], c=t, cmap=cmap, s=10, vmin=0, vmax=max(float(t[-1]), 1e-3), lw=0)
+        second = np.searchsorted(t, np.arange(1, int(t[-1]) + 1))
+        ax.plot(p[second, j, 0], p[second, j, 1], ".", color=colour, ms=4, mec="k", mew=0.3)
+        ax.plot(start[j, 0], start[j, 1], "o", color=colour, ms=7, mec="k")
+        ax.plot(goal[j, 0], goal[j, 1], "*", color=colour, ms=12, mec="k")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.text(0.01, 0.01, f"pale -> full: t = 0 -> {t[-1]:.1f} s; dots every 1 s", transform=ax.transAxes, fontsize=8)
+    return fig
+
+
 def trajectory_figures(traj, scene=None) -> dict:
     return {"trajectories": trajectories_figure(traj, scene), "time_series": time_series_figure(traj)}
 

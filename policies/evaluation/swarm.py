@@ -1,0 +1,303 @@
+"""Swarm evaluation tasks (`taichi-quad eval CKPT --task swap | swarm-forest`).
+
+A run is one group of SWARM_DRONES drones flown together in one scene (a `Swarm` of
+that group size: each sees the others in its depth image and receives nothing else).
+- `swap`: two sides of three start on opposite sides of a wall across the corridor
+  (x = 0) with one narrow square gate (side SWAP_GATE_SIDE), each drone's goal the
+  start of the drone facing it on the other side: all six must pass the gate.
+- `swarm-forest`: six drones abreast cross a `forest` evaluation scene in the same
+  direction, each to the goal straight ahead of it.
+
+Protocol: the run ends at the first step at which every drone is within `goal_radius`
+(SWARM_GOAL_RADIUS, 1.2 m) of its goal, or at the time limit. It succeeds when it ends
+before the time limit and no drone collided up to its end: a drone collides with the
+scene when its centre comes closer than `drone_radius` to a scene surface, and with
+another drone when their centres come closer than 2 x `drone_radius`; both are checked
+at SUBSTEPS points along each step's flown segment (every drone at the same fractions
+of the step). Per task and target speed: success rate, completion time (mean over
+successful runs of the time at which the run ended), minimum inter-drone distance, and
+per drone of the group (index 0..5) the number of runs in which it collided with the
+scene and with another drone.
+"""
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+
+import torch
+
+from taichi_quad import Scene, obstacle_distance, scene_family
+from taichi_quad.swarm import Swarm, pairwise_distances
+from taichi_quad.training_scenes import GROUND_Z, gate_wall_boxes
+
+from ..checkpoint import load_policy
+from .evaluate import evaluate_batch
+
+TASKS = ("swap", "swarm-forest")
+SWARM_DRONES = 6
+"""Drones per run (one group)."""
+SWARM_GOAL_RADIUS = 1.2
+"""A drone has arrived within this distance (m) of its goal (paper: every drone within 1.2 m)."""
+DEFAULT_SWARM_SPEEDS = (2.0,)
+"""Target speeds (m/s) of the swarm tasks: inside the training range U(0.75, 3.25)."""
+SUBSTEPS = 10
+"""Collision checks per step along the flown segment."""
+SWAP_SIDE_X = 4.0
+"""The two sides start at x = -+4 m, the wall at x = 0."""
+SWAP_LATERAL = (-1.5, 0.0, 1.5)
+"""y (m) of a side's three drones."""
+SWAP_HEIGHT = 0.0
+"""z (m) of starts and goals (ground at -1)."""
+SWAP_GATE_SIDE = 1.0
+"""Side (m) of the gate's square opening: the narrowest gate of the training scenes."""
+SWAP_GATE_JITTER = (0.5, 0.2)
+"""The gate's centre is drawn in y ~ U(-0.5, 0.5), z ~ U(-0.2, 0.2) per run."""
+SWAP_WALL_TOP = 6.0
+"""The wall rises from the ground to this height (m)."""
+SWAP_WALL_HALF_WIDTH = 60.0
+"""Beyond the gate wall's 9 m either side, two boxes carry the wall on to y = -+60 m:
+the gate is the only way across."""
+START_JITTER = 0.1
+"""Std (m) of the Gaussian jitter of each start coordinate."""
+FOREST_LATERAL = (-2.5, -1.5, -0.5, 0.5, 1.5, 2.5)
+"""y offsets (m) of the six forest drones from the family's start and goal line."""
+
+
+def swap_task(runs: int, generator: torch.Generator, dtype=torch.float32):
+    """`runs` swap scenes and their 6 x runs starts and goals: (scene [runs], start
+    [6 runs, 3], goal [6 runs, 3]); drones 0-2 of a run start at x = -4, 3-5 at x = +4."""
+    hole_y = SWAP_GATE_JITTER[0] * (2 * torch.rand(runs, generator=generator, dtype=torch.float64) - 1)
+    hole_z = SWAP_GATE_JITTER[1] * (2 * torch.rand(runs, generator=generator, dtype=torch.float64) - 1)
+    side = torch.full((runs,), SWAP_GATE_SIDE, dtype=torch.float64)
+    wall = gate_wall_boxes(0.0, hole_y, hole_z, side, GROUND_Z, SWAP_WALL_TOP)
+    inner = float(wall[0, :, 1:2].abs().add(wall[0, :, 4:5]).max())   # |y| where the gate wall ends
+    half_z, centre_z = 0.5 * (SWAP_WALL_TOP - GROUND_Z), 0.5 * (SWAP_WALL_TOP + GROUND_Z)
+    half_y = 0.5 * (SWAP_WALL_HALF_WIDTH - inner)
+    extension = torch.tensor([[0.0, sign * (inner + half_y), centre_z, float(wall[0, 0, 3]), half_y, half_z]
+                              for sign in (-1.0, 1.0)], dtype=torch.float64)
+    wall = torch.cat([wall, extension.expand(runs, 2, 6)], dim=1)
+    scene = Scene.create(boxes=wall, ground_z=GROUND_Z, name="swap", batch_size=runs, dtype=dtype)
+    left = [(-SWAP_SIDE_X, y, SWAP_HEIGHT) for y in SWAP_LATERAL]
+    right = [(SWAP_SIDE_X, y, SWAP_HEIGHT) for y in SWAP_LATERAL]
+    start = torch.tensor(left + right, dtype=torch.float64).repeat(runs, 1)
+    goal = torch.tensor(right + left, dtype=torch.float64).repeat(runs, 1)
+    start = start + START_JITTER * torch.randn(start.shape, generator=generator, dtype=torch.float64)
+    return scene, start.to(dtype), goal.to(dtype)
+
+
+def swarm_forest_task(runs: int, generator: torch.Generator, speed: float, dtype=torch.float32):
+    """`runs` forest scenes (the `forest` family) with six drones abreast each."""
+    scene, start, goal, _ = scene_family("forest", runs, generator, max_speed=speed, dtype=torch.float64)
+    offset = torch.zeros(SWARM_DRONES, 3, dtype=torch.float64)
+    offset[:, 1] = torch.tensor(FOREST_LATERAL, dtype=torch.float64)
+    start = (start.repeat_interleave(SWARM_DRONES, 0) + offset.repeat(runs, 1))
+    goal = (goal.repeat_interleave(SWARM_DRONES, 0) + offset.repeat(runs, 1))
+    start = start + START_JITTER * torch.randn(start.shape, generator=generator, dtype=torch.float64)
+    return scene.to(dtype), start.to(dtype), goal.to(dtype)
+
+
+@dataclass
+class SwarmOutcome:
+    """Per run (R runs of G drones) and per drone ([R, G])."""
+    success: torch.Tensor            # [R] bool
+    collision: torch.Tensor          # [R] bool: some drone collided up to the run's end
+    timeout: torch.Tensor            # [R] bool
+    end_step: torch.Tensor           # [R] first step with every drone arrived, else T - 1
+    completion_time: torch.Tensor    # [R] s: time at the end of step end_step
+    min_inter_drone: torch.Tensor    # [R] m: smallest centre distance up to the end
+    scene_collision: torch.Tensor    # [R, G] bool
+    drone_collision: torch.Tensor    # [R, G] bool
+
+
+def classify_swarm(p: torch.Tensor, start: torch.Tensor, goal: torch.Tensor, dt: torch.Tensor, scene: Scene,
+                   group_size: int, drone_radius: float, goal_radius: float = SWARM_GOAL_RADIUS,
+                   substeps: int = SUBSTEPS) -> SwarmOutcome:
+    """The outcome of R = B / G runs from positions p [T, B, 3] after each step (start
+    [B, 3] before the first), goals [B, 3], step durations dt [T, B], the runs' scenes
+    (batch 1 or R); see the module docstring."""
+    T, B, _ = p.shape
+    G, R = int(group_size), B // int(group_size)
+    p, start, goal = p.double(), start.double(), goal.double()
+    before = torch.cat([start[None], p[:-1]])
+    frac = torch.arange(1, substeps + 1, dtype=torch.float64) / substeps
+    samples = before[:, None] + (p - before)[:, None] * frac[None, :, None, None]       # [T, S, B, 3]
+    # Scene distance: the points of a run's drones against the run's scene.
+    per_run = samples.permute(2, 0, 1, 3).reshape(R, G * T * substeps, 3).contiguous()
+    scene_d = obstacle_distance(scene.to(torch.float64), per_run).reshape(B, T, substeps).amin(-1).T   # [T, B]
+    pair = pairwise_distances(samples, G).amin(-1).amin(1)                                           # [T, B]
+    scene_hit = scene_d < drone_radius
+    drone_hit = pair < 2 * drone_radius
+    arrived = ((p - goal[None]).norm(dim=-1) < goal_radius).reshape(T, R, G).all(-1)                  # [T, R]
+    never = torch.full((R,), T, dtype=torch.long)
+    first_all = torch.where(arrived.any(0), arrived.float().argmax(0), never)
+    end = first_all.clamp(max=T - 1)
+    until = (torch.arange(T)[:, None] <= end[None]).repeat_interleave(G, dim=1)                       # [T, B]
+    scene_collision = (scene_hit & until).any(0).reshape(R, G)
+    drone_collision = (drone_hit & until).any(0).reshape(R, G)
+    collision = (scene_collision | drone_collision).any(1)
+    success = (first_all < T) & ~collision
+    timeout = ~success & ~collision
+    clock = torch.cumsum(dt.double(), 0)[:, ::G]                                                       # [T, R]
+    completion = clock.gather(0, end[None])[0]
+    min_pair = torch.where(until, pair, torch.full_like(pair, math.inf)).amin(0).reshape(R, G).amin(1)
+    return SwarmOutcome(success, collision, timeout, end, completion, min_pair, scene_collision, drone_collision)
+
+
+def summarize_swarm(outcome: SwarmOutcome) -> dict:
+    ok = outcome.success
+    return {"episodes": int(ok.numel()),
+            "success_rate": float(ok.double().mean()),
+            "collision_rate": float(outcome.collision.double().mean()),
+            "timeout_rate": float(outcome.timeout.double().mean()),
+            "completion_time": float(outcome.completion_time[ok].mean()) if ok.any() else None,
+            "min_inter_drone_distance": float(outcome.min_inter_drone.min()),
+            "mean_min_inter_drone_distance": float(outcome.min_inter_drone.mean()),
+            "scene_collisions_per_drone": outcome.scene_collision.sum(0).tolist(),
+            "drone_collisions_per_drone": outcome.drone_collision.sum(0).tolist()}
+
+
+def task_batch(task: str, runs: int, speed: float, seed: int):
+    """(scene [runs], start [6 runs, 3], goal [6 runs, 3]) of a task, deterministic in (seed, speed)."""
+    if task not in TASKS:
+        raise ValueError(f"unknown swarm task {task!r}; known: {', '.join(TASKS)}")
+    g = torch.Generator().manual_seed(seed * 7919 + TASKS.index(task) * 104729 + int(round(speed * 1000)))
+    if task == "swap":
+        return swap_task(runs, g)
+    return swarm_forest_task(runs, g, speed)
+
+
+def task_swarm(cfg) -> Swarm:
+    """The evaluation swarm: groups of SWARM_DRONES, the largest drone radius of training."""
+    return Swarm(group_size=SWARM_DRONES, radius=float(cfg.drone_radius_range[1]),
+                 height_ratio=float(cfg.drone_height_ratio))
+
+
+def fly_task(policy, cfg, task: str, runs: int, speed: float, seed: int, drone_radius: float,
+             goal_radius: float, time_limit: float | None = None, env_type=None):
+    """Fly `runs` runs of a task; returns (scene, Trajectory, SwarmOutcome, env)."""
+    scene, start, goal = task_batch(task, runs, speed, seed)
+    kwargs = {} if env_type is None else {"env_type": env_type}
+    traj, _, env = evaluate_batch(policy, cfg, scene, start, goal, speed, seed, drone_radius, goal_radius,
+                                  time_limit=time_limit, record_depth=env_type is not None,
+                                  swarm=task_swarm(cfg), **kwargs)
+    outcome = classify_swarm(traj.p.detach(), traj.start, traj.goal, traj.dt, scene, SWARM_DRONES, drone_radius,
+                             goal_radius)
+    return scene, traj, outcome, env
+
+
+def _mean_where(x: torch.Tensor, ok: torch.Tensor) -> float | None:
+    """Mean of x over the drones of successful runs (None: no success)."""
+    return float(x[ok].mean()) if bool(ok.any()) else None
+
+
+def evaluate_swarm(checkpoint: str, task: str, speeds=DEFAULT_SWARM_SPEEDS, episodes: int = 50, seed: int = 0,
+                   drone_radius: float = 0.15, goal_radius: float = SWARM_GOAL_RADIUS,
+                   time_limit: float | None = None, plots_dir: str | None = None, progress=print) -> dict:
+    """The task's rows (one per target speed, `episodes` runs each) in the layout of
+    `evaluate.evaluate`'s report, plus the swarm columns."""
+    policy, cfg = load_policy(checkpoint)
+    results, examples = [], {}
+    for speed in speeds:
+        scene, traj, outcome, _ = fly_task(policy, cfg, task, episodes, speed, seed, drone_radius, goal_radius,
+                                           time_limit)
+        speed_b = traj.v.detach().norm(dim=-1)
+        ok = outcome.success.repeat_interleave(SWARM_DRONES)
+        row = {"scene": task, "target_speed": float(speed), **summarize_swarm(outcome),
+               "avg_speed": _mean_where(speed_b.mean(0), ok), "peak_speed": _mean_where(speed_b.amax(0), ok)}
+        results.append(row)
+        examples[float(speed)] = (scene, traj, outcome)
+        if progress:
+            progress(format_swarm_row(row))
+    report = {"results": results, "checkpoint": checkpoint, "seed": seed, "task": task,
+              "drones_per_run": SWARM_DRONES, "drone_radius": drone_radius, "goal_radius": goal_radius}
+    if plots_dir:
+        report["plots"] = write_swarm_plots(plots_dir, task, examples, policy, cfg, seed, drone_radius, goal_radius,
+                                            time_limit)
+    return report
+
+
+def write_swarm_plots(plots_dir: str, task: str, examples: dict, policy, cfg, seed: int, drone_radius: float,
+                      goal_radius: float, time_limit: float | None) -> list[str]:
+    """Per speed: the top-down trajectories of run 0 coloured by drone and time; for the
+    lowest speed an animation (GIF) of one run."""
+    from . import figures, video
+
+    os.makedirs(plots_dir, exist_ok=True)
+    written = []
+    for speed, (scene, traj, outcome) in examples.items():
+        fig = figures.swarm_trajectories_figure(traj, scene, SWARM_DRONES, run=0,
+                                                end_step=int(outcome.end_step[0]), drone_radius=drone_radius)
+        verdict = "success" if bool(outcome.success[0]) else ("collision" if bool(outcome.collision[0]) else "timeout")
+        fig.axes[0].set_title(f"{task}, target {speed:g} m/s, run 0: {verdict}")
+        path = os.path.join(plots_dir, f"{task}_{speed:g}ms.png")
+        fig.savefig(path, dpi=110, bbox_inches="tight")
+        figures.plt.close(fig)
+        written.append(path)
+    speed = min(examples)
+    flight = swarm_flight(policy, cfg, task, speed, seed, drone_radius, goal_radius, time_limit)
+    gif = os.path.join(plots_dir, f"{task}_{speed:g}ms.gif")
+    written.append(video.write_video(gif, flight, cfg.sim.dt))
+    return written
+
+
+ANIMATION_FPV = (160, 120)
+"""(width, height) of the animation's first-person view."""
+
+
+def swarm_flight(policy, cfg, task: str, speed: float, seed: int, drone_radius: float, goal_radius: float,
+                 time_limit: float | None = None, view: int = 0):
+    """One run of a task recorded for `video.write_video` (every drone on the map, drone
+    `view`'s first-person view with the other drones in it)."""
+    from . import video
+
+    width, height = ANIMATION_FPV
+
+    class SwarmRecordingEnv(video.recording_env_type(width, height, view)):
+        def _keep(self) -> None:
+            super()._keep()
+            with torch.no_grad():
+                self.record["fpv"][-1] = render_with_swarm(self, width, height)[view]
+
+    scene, traj, outcome, env = fly_task(policy, cfg, task, 1, speed, seed, drone_radius, goal_radius,
+                                         time_limit, env_type=SwarmRecordingEnv)
+    rec = env.record
+    K = traj.p.shape[0]
+    stack = lambda xs: torch.stack(xs[:K]).double().numpy()  # noqa: E731
+    dt = traj.dt.double().numpy()
+    import numpy as np
+    clock = np.concatenate([np.zeros((1, dt.shape[1])), np.cumsum(dt, axis=0)[:-1]], axis=0)
+    end = int(outcome.end_step[0])
+    return video.Flight(scene=scene, p=stack(rec["p"]), v=stack(rec["v"]), clearance=stack(rec["clearance"]),
+                        time=clock, fpv=stack(rec["fpv"]),
+                        policy_input=torch.stack([d[view] for d in traj.depth[:K]]).double().numpy(),
+                        goal=traj.goal.double().numpy(), start=traj.start.double().numpy(),
+                        end_step=np.full(SWARM_DRONES, end),
+                        success=np.full(SWARM_DRONES, bool(outcome.success[0])),
+                        collision=(outcome.scene_collision[0] | outcome.drone_collision[0]).numpy(),
+                        target_speed=float(speed), view=view)
+
+
+def render_with_swarm(env, width: int, height: int) -> torch.Tensor:
+    """Depth [B, height, width] every drone of `env` sees now, the others of its group in it."""
+    from taichi_quad import render_depth
+
+    from .video import camera_fov
+    return render_depth(env.scene, env.p.detach().contiguous(), env.camera_rotation().contiguous(), width=width,
+                        height=height, fov_x_half_tan=camera_fov(env), swarm=env.swarm)
+
+
+HEADER = (f"{'task':>12s} {'speed':>6s} {'runs':>5s} {'success':>8s} {'collision':>9s} {'timeout':>8s} "
+          f"{'time_s':>7s} {'min_gap':>8s}  collisions per drone (scene/drone)")
+
+
+def format_swarm_row(r: dict) -> str:
+    t = f"{r['completion_time']:7.2f}" if r["completion_time"] is not None else f"{'-':>7s}"
+    per = " ".join(f"{a}/{b}" for a, b in zip(r["scene_collisions_per_drone"], r["drone_collisions_per_drone"],
+                                               strict=True))
+    return (f"{r['scene']:>12s} {r['target_speed']:6.1f} {r['episodes']:5d} {r['success_rate']:8.2f} "
+            f"{r['collision_rate']:9.2f} {r['timeout_rate']:8.2f} {t} {r['min_inter_drone_distance']:8.2f}  {per}")
+
+
+def format_swarm_table(report: dict) -> str:
+    return "\n".join([HEADER] + [format_swarm_row(r) for r in report["results"]])
