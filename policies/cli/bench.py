@@ -145,7 +145,8 @@ def bench_render(batch_size: int = 64, width: int = 64, height: int = 48) -> dic
     """Depth rendering of the paper's training scenes (30 spheres, 30 boxes, 30 vertical
     and 2 horizontal cylinders, ground, roof in half) at B = 64, 64 x 48: the culled
     Taichi kernel on cameras on the start-goal line, facing the goal, pitched up 10
-    degrees; and nearest points, 10 per env."""
+    degrees; and nearest points, 10 per env; the swarm rows: the same for B = 64 drones in
+    groups of 8 sharing a scene (`group_scenes`), each seeing and counting the other 7."""
     from taichi_quad import camera_rotation, nearest_point, random_scenes, render_depth
 
     g = torch.Generator().manual_seed(0)
@@ -160,10 +161,25 @@ def bench_render(batch_size: int = 64, width: int = 64, height: int = 48) -> dic
     taichi_s = _timeit(lambda: render_depth(scene, pos, R, width, height), 50)
     points = (pos[:, None] + torch.randn(batch_size, 10, 3, generator=g)).contiguous()
     nearest_s = _timeit(lambda: nearest_point(scene, points), 200)
+    from taichi_quad.swarm import Swarm, group_scenes
+
+    swarm = Swarm(group_size=8)
+    s_scene, s_start, s_goal, _ = group_scenes(batch_size // 8, 8, g)
+    s_pos = (s_start + frac * (s_goal - s_start)).contiguous()
+    s_forward = torch.nn.functional.normalize((s_goal - s_start) * torch.tensor([1.0, 1.0, 0.0]), dim=1)
+    s_left = torch.cross(torch.tensor([[0.0, 0.0, 1.0]]).expand_as(s_forward), s_forward, dim=1)
+    s_R = camera_rotation(torch.stack([s_forward, s_left, torch.cross(s_forward, s_left, dim=1)], dim=2), 10.0)
+    s_points = (s_pos[:, None] + torch.randn(batch_size, 10, 3, generator=g)).contiguous().to(pos.device)
+    s_pos, s_R = s_pos.to(pos.device), s_R.contiguous().to(pos.device)
+    s_render = _timeit(lambda: render_depth(s_scene, s_pos, s_R, width, height, swarm=swarm), 50)
+    s_nearest = _timeit(lambda: nearest_point(s_scene, s_points, swarm=swarm), 200)
     return {
         "render_mrays_per_s": rays / taichi_s / 1e6,
         "render_ms": 1e3 * taichi_s,
         "nearest_point_ms": 1e3 * nearest_s,
+        "render_swarm_mrays_per_s": rays / s_render / 1e6,
+        "render_swarm_ms": 1e3 * s_render,
+        "nearest_point_swarm_ms": 1e3 * s_nearest,
     }
 
 
