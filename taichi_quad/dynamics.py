@@ -214,11 +214,13 @@ def step_vjp(inputs: torch.Tensor, grad_out: torch.Tensor, decay_alpha: float, d
     `kernel.grad` reads the output's gradient from `out.grad` (and zeroes it) and
     accumulates the inputs' gradient into `inputs.grad`, both torch tensors bound
     zero-copy: so both are fresh tensors here, the seed a copy of `grad_out`. The zeros
-    come from NumPy: one thread, where torch fills a large tensor on its thread pool,
-    whose sleeping workers can take milliseconds to wake on a busy machine."""
+    come from NumPy on the CPU: one thread, where torch fills a large tensor on its thread
+    pool, whose sleeping workers can take milliseconds to wake on a busy machine (on CUDA:
+    torch.zeros_like on the device)."""
     B = inputs.shape[0]
     primal_in = inputs.detach().requires_grad_(True)
-    primal_in.grad = torch.from_numpy(np.zeros(inputs.shape, dtype=NUMPY_DTYPES[inputs.dtype]))
+    primal_in.grad = (torch.from_numpy(np.zeros(inputs.shape, dtype=NUMPY_DTYPES[inputs.dtype]))
+                      if inputs.device.type == "cpu" else torch.zeros_like(inputs))
     primal_out = torch.empty(B, STATE_DIM, dtype=inputs.dtype, device=inputs.device).requires_grad_(True)
     primal_out.grad = grad_out.detach().clone(memory_format=torch.contiguous_format)
     step_kernel.grad(primal_in, primal_out, serial_loop(B))
