@@ -5,9 +5,11 @@ more than the work): one iteration's all-reduced gradient and step, and `train` 
 straight and stopped-and-resumed. A torchrun subprocess runs the CLI entry point."""
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
+import time
 
 import pytest
 import torch
@@ -138,15 +140,40 @@ def test_uneven_shares_cover_the_batch_once_in_whole_groups():
     assert [D.Share(r, 2).bounds(12, 4) for r in range(2)] == [(0, 4), (4, 12)]
 
 
+def _torchrun_train(out, *options):
+    """argv and environment of `taichi-quad train --preset tiny` on 2 ranks under torchrun."""
+    argv = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={WORLD}",
+            "-m", "policies.cli.main", "train", "--preset", "tiny", "--out", str(out), "--no-progress", *options]
+    return argv, dict(os.environ, TAICHI_QUAD_THREADS="1", OMP_NUM_THREADS="1")
+
+
 def test_torchrun_trains_through_the_cli(tmp_path):
     out = tmp_path / "run"
-    env = dict(os.environ, TAICHI_QUAD_THREADS="1", OMP_NUM_THREADS="1")
-    proc = subprocess.run(
-        [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={WORLD}",
-         "-m", "policies.cli.main", "train", "--preset", "tiny", "--iters", "2", "--out", str(out),
-         "--no-progress"],
-        capture_output=True, text=True, env=env, timeout=240)
+    argv, env = _torchrun_train(out, "--iters", "2")
+    proc = subprocess.run(argv, capture_output=True, text=True, env=env, timeout=240)
     assert proc.returncode == 0, proc.stderr[-3000:]
     rows = [json.loads(line) for line in open(out / "metrics.jsonl")]
     assert [r["iter"] for r in rows] == [0, 1]
     assert C.load_checkpoint(str(out / "checkpoint.pt"))["iteration"] == 2
+
+
+def test_sigint_to_torchrun_stops_every_rank_after_one_iteration_with_a_final_checkpoint(tmp_path):
+    """torchrun passes the signal to each rank once; the ranks agree to stop after the
+    same iteration and rank 0 writes the checkpoint of the iterations done."""
+    out = tmp_path / "run"
+    argv, env = _torchrun_train(out, "--iters", "100000")
+    proc = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 200
+        while not (out / "metrics.jsonl").exists() or not (out / "metrics.jsonl").read_text().strip():
+            assert proc.poll() is None and time.time() < deadline, "no iteration finished"
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode != 0
+    assert "stopped by SIGINT" in err, err[-3000:]
+    payload = C.load_checkpoint(str(out / "checkpoint.pt"), for_resume=True)
+    rows = [json.loads(line) for line in open(out / "metrics.jsonl")]
+    assert payload["extra"]["interrupted"] and payload["iteration"] == len(rows) >= 1
