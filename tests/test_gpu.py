@@ -92,6 +92,17 @@ def test_inputs_on_another_device_are_rejected_naming_it():
         env.step(env.u_hat.detach().clone(), heading=torch.zeros(2, 3, **other))
 
 
+def test_bench_on_cuda_refuses_the_cpu_only_benchmarks_and_a_missing_gpu(capsys):
+    from policies.cli.main import main
+
+    assert main(["bench", "--device", "cuda", "--only", "step,train", "--quiet"]) == 2
+    assert "train run on the CPU only" in capsys.readouterr().err
+    if not torch.cuda.is_available():
+        assert main(["bench", "--device", "cuda", "--only", "step", "--quiet"]) == 2
+        assert "needs a CUDA device" in capsys.readouterr().err
+        assert _ti.arch() == "cpu"
+
+
 @needs_cuda
 def test_cuda_runs_the_same_kernels_on_cuda_tensors(tmp_path):
     cuda = _run_on_cuda(tmp_path)

@@ -12,31 +12,44 @@ import time
 import torch
 
 
+def _sync() -> None:
+    """Wait for the GPU's queued work (Taichi's and torch's) when running on CUDA, so a
+    timing covers it."""
+    from taichi_quad import _ti
+
+    if _ti.arch() == "cuda":
+        import taichi as ti
+        ti.sync()
+        torch.cuda.synchronize()
+
+
 def _timeit(fn, repeats: int, warmup: int = 3) -> float:
     """Median wall time of `fn()` in seconds."""
     for _ in range(warmup):
         fn()
+    _sync()
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         fn()
+        _sync()
         times.append(time.perf_counter() - t0)
     times.sort()
     return times[len(times) // 2]
 
 
 def bench_step(batch_size: int = 64) -> dict:
-    """Forward + backward of one dynamics step at B = 64, float32."""
+    """Forward + backward of one dynamics step at B = 64, float32 (on the running device)."""
     from taichi_quad import QuadEnv, SimConfig
     from taichi_quad import dynamics as dyn
 
     env = QuadEnv(SimConfig(batch_size=batch_size), seed=0).reset(scene=None)
     state = env.state.clone().requires_grad_(True)
-    action = torch.zeros(batch_size, 3)
+    action = torch.zeros(batch_size, 3, device=env.device)
     action[:, 2] = 9.81
     action.requires_grad_(True)
     env.step(action.detach())
-    params = torch.zeros(batch_size, dyn.PARAM_DIM)
+    params = torch.zeros(batch_size, dyn.PARAM_DIM, device=env.device)
     params[:, dyn.PARAM_DT] = 1 / 15
     params[:, dyn.PARAM_LAMBDA] = 12.0
     params[:, dyn.PARAM_THRUST_SCALE] = 1.0
@@ -45,7 +58,7 @@ def bench_step(batch_size: int = 64) -> dict:
     params[:, dyn.PARAM_HEADING] = 1.0
     params[:, dyn.PARAM_YAW_RATE] = 6.0
     params[:, dyn.PARAM_GRAVITY + 2] = -9.80665
-    grad = torch.ones(batch_size, dyn.STATE_DIM)
+    grad = torch.ones(batch_size, dyn.STATE_DIM, device=env.device)
 
     def fwd_bwd():
         out = dyn.dynamics_step(state, action, params, 0.92, "state")
@@ -77,33 +90,83 @@ def bench_step(batch_size: int = 64) -> dict:
     }
 
 
-def _rendering_of_one_iteration(cfg, policy, iteration: int) -> float:
-    """Seconds spent rendering depth and making the policy input (`QuadEnv.depth_input`)
-    inside one iteration's rollout: the part of `train_iter_s` no network organisation
-    can remove."""
-    from taichi_quad import QuadEnv
+BREAKDOWN = ("episodes", "sim", "render", "distance", "network_fwd", "rollout_other", "loss", "backward",
+             "sim_backward", "stem_replay", "optimizer")
+"""The parts of one training iteration that `_iteration_breakdown` times, in order;
+`sim_backward` and `stem_replay` are parts of `backward`."""
 
+
+def _iteration_breakdown(cfg, policy, optimizer, iteration: int) -> dict:
+    """Seconds of each part of one `train_iteration`, made of the same calls, timed:
+    episodes (scenes and resets), sim (`QuadEnv.step` forward), render (depth image and
+    policy input), distance (obstacle distances), network_fwd (the policy's calls in the
+    rollout), rollout_other (the rest of the rollout: observations, records), loss,
+    backward (`loss.backward()` and the stem replay; of it, sim_backward: the dynamics
+    gradient kernels, stem_replay: the replay), optimizer (clipping and the AdamW step)."""
+    from taichi_quad import QuadEnv
+    from taichi_quad import dynamics as dyn
+
+    from ..bptt.losses import loss_terms
     from ..bptt.trainer import episode_env, fly
+    from ..rollout import replay_stem
+
+    seconds = dict.fromkeys(BREAKDOWN, 0.0)
+
+    def timed(key, fn):
+        def call(*args, **kwargs):
+            t0 = time.perf_counter()
+            out = fn(*args, **kwargs)
+            _sync()
+            seconds[key] += time.perf_counter() - t0
+            return out
+        return call
 
     class TimedEnv(QuadEnv):
-        seconds = 0.0
+        step = timed("sim", QuadEnv.step)
+        depth_input = timed("render", QuadEnv.depth_input)
+        obstacle_distance = timed("distance", QuadEnv.obstacle_distance)
 
-        def depth_input(self, generator=None):
-            t0 = time.perf_counter()
-            out = super().depth_input(generator)
-            TimedEnv.seconds += time.perf_counter() - t0
-            return out
+    step_vjp = dyn.step_vjp
+    t0 = time.perf_counter()
+    episodes = timed("episodes", episode_env)(cfg, iteration, env_type=TimedEnv)
+    policy.encode_depth = timed("network_fwd", policy.encode_depth)
+    policy.recurrent_step = timed("network_fwd", policy.recurrent_step)
+    try:
+        t_rollout = time.perf_counter()
+        traj = fly(cfg, policy, episodes, cfg.batched_stem)
+        seconds["rollout_other"] = time.perf_counter() - t_rollout - sum(
+            seconds[k] for k in ("sim", "render", "distance", "network_fwd"))
+    finally:
+        del policy.encode_depth, policy.recurrent_step
+    terms = timed("loss", loss_terms)(cfg, traj)
+    optimizer.zero_grad(set_to_none=True)
+    dyn.step_vjp = timed("sim_backward", step_vjp)
+    try:
+        t_backward = time.perf_counter()
+        terms["loss"].backward()
+        timed("stem_replay", replay_stem)(policy, traj)
+        seconds["backward"] = time.perf_counter() - t_backward
+    finally:
+        dyn.step_vjp = step_vjp
 
-    with torch.no_grad():
-        fly(cfg, policy, episode_env(cfg, iteration, env_type=TimedEnv))
-    return TimedEnv.seconds
+    def step():
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip if cfg.grad_clip > 0 else float("inf"))
+        optimizer.step()
+
+    timed("optimizer", step)()
+    seconds["total"] = time.perf_counter() - t0
+    return seconds
 
 
 def bench_train() -> dict:
     """One `paper` iteration (B = 64, T = 150, simulation, rendering, loss, backward,
-    AdamW step), with the stem replayed in batches and with per-step autograd; the
-    rendering inside one such rollout; and the bare network over the same rollout
-    written the naive way (one forward call per step, one backward), for comparison."""
+    AdamW step), with the stem replayed in batches and with per-step autograd; where
+    its time goes (`_iteration_breakdown`, medians of 3 iterations: `train_iter_<part>_s`);
+    and the bare network over the same rollout written the naive way (one forward call
+    per step, one backward), for comparison. `train_iter_per_network_naive`: the median
+    over those 3 iterations of the iteration's time over that of a naive network loop
+    timed right after it (pairs, so that a change of the machine's load between the rows
+    does not enter the ratio)."""
     from ..bptt.config import preset
     from ..bptt.trainer import make_optimizer, train_iteration
     from ..network import CRNNPolicy, policy_for
@@ -117,7 +180,6 @@ def bench_train() -> dict:
     cfg_naive = preset("paper")
     cfg_naive.batched_stem = False
     naive_stem_s = _timeit(lambda: train_iteration(cfg_naive, policy, optimizer, next(iteration)), 3, warmup=1)
-    render_s = _timeit(lambda: _rendering_of_one_iteration(cfg, policy, next(iteration)), 3, warmup=0)
 
     B, T = cfg.batch_size, cfg.horizon
     depth = torch.randn(T, B, *depth_input_hw(cfg.sim))
@@ -132,9 +194,15 @@ def bench_train() -> dict:
             loss = loss + (cmd ** 2).sum() + (v_est ** 2).sum()
         loss.backward()
 
+    parts, ratios = [], []
+    for _ in range(3):
+        parts.append(_iteration_breakdown(cfg, policy, optimizer, next(iteration)))
+        ratios.append(parts[-1]["total"] / _timeit(network_naive, 1, warmup=0))
+    breakdown = {f"train_iter_{key}_s": sorted(p[key] for p in parts)[1] for key in (*BREAKDOWN, "total")}
     rows = {"train_iter_s": train_s, "train_iter_unbatched_stem_s": naive_stem_s,
-            "train_iter_render_s": render_s,
-            "network_naive_s": _timeit(network_naive, 3, warmup=1)}
+            **breakdown,
+            "network_naive_s": _timeit(network_naive, 3, warmup=1),
+            "train_iter_per_network_naive": sorted(ratios)[1]}
     # The paper's stride-1 stem (8x the multiply-adds of stride 2): the same naive loop.
     policy = CRNNPolicy(first_stride=1, input_hw=depth_input_hw(cfg.sim))
     rows["network_naive_stride1_s"] = _timeit(network_naive, 2, warmup=1)
@@ -146,8 +214,8 @@ def bench_render(batch_size: int = 64, width: int = 64, height: int = 48) -> dic
     and 2 horizontal cylinders, ground, roof in half) at B = 64, 64 x 48: the culled
     Taichi kernel on cameras on the start-goal line, facing the goal, pitched up 10
     degrees; and nearest points, 10 per env; the swarm rows: the same for B = 64 drones in
-    groups of 8 sharing a scene (`group_scenes`), each seeing and counting the other 7."""
-    from taichi_quad import camera_rotation, nearest_point, random_scenes, render_depth
+    groups of 8 sharing a scene (`group_scenes`), each seeing and counting the other 7 (on the running device)."""
+    from taichi_quad import camera_rotation, device, nearest_point, random_scenes, render_depth
 
     g = torch.Generator().manual_seed(0)
     scene, start, goal, _ = random_scenes(batch_size, g)
@@ -158,8 +226,9 @@ def bench_render(batch_size: int = 64, width: int = 64, height: int = 48) -> dic
                                                      forward, dim=1), dim=1)
     R = camera_rotation(torch.stack([forward, left, torch.cross(forward, left, dim=1)], dim=2), 10.0).contiguous()
     rays = batch_size * width * height
+    points = (pos[:, None] + torch.randn(batch_size, 10, 3, generator=g)).contiguous().to(device())
+    pos, R = pos.to(device()), R.to(device())
     taichi_s = _timeit(lambda: render_depth(scene, pos, R, width, height), 50)
-    points = (pos[:, None] + torch.randn(batch_size, 10, 3, generator=g)).contiguous()
     nearest_s = _timeit(lambda: nearest_point(scene, points), 200)
     from taichi_quad.swarm import Swarm, group_scenes
 
@@ -224,12 +293,48 @@ def bench_policy() -> dict:
     return rows
 
 
+SCALING_BATCHES = (64, 256, 1024, 4096)
+SCALING_HORIZON = 30
+
+
+def bench_scaling() -> dict:
+    """Cost against the batch size B on the running device (the CPU, or CUDA with
+    `--device cuda`), float32, per B in SCALING_BATCHES: `QuadEnv.step` forward +
+    backward per step of a 30-step rollout (`scaling_step_ms_b<B>`), and one depth frame
+    with its policy input, `QuadEnv.depth_input`, in the paper's training scenes
+    (`scaling_render_ms_b<B>`). Run once per device: the B where the GPU's row drops
+    below the CPU's is where it overtakes."""
+    from taichi_quad import QuadEnv, SimConfig
+
+    rows = {}
+    for B in SCALING_BATCHES:
+        env = QuadEnv(SimConfig(batch_size=B), seed=0).reset()
+        start = env.state.clone()
+        hover = torch.zeros(B, 3, device=env.device)
+        hover[:, 2] = env.config.gravity
+
+        def rollout(env=env, start=start, hover=hover):
+            env.state = start
+            action = hover.clone().requires_grad_(True)
+            for _ in range(SCALING_HORIZON):
+                env.step(action)
+            env.p.sum().backward()
+
+        rows[f"scaling_step_ms_b{B}"] = 1e3 * _timeit(rollout, 5, warmup=1) / SCALING_HORIZON
+        rows[f"scaling_render_ms_b{B}"] = 1e3 * _timeit(env.depth_input, 10, warmup=2)
+    return rows
+
+
 BENCHMARKS = {
     "step": bench_step,
     "train": bench_train,
     "render": bench_render,
     "policy": bench_policy,
+    "scaling": bench_scaling,
 }
+CUDA_BENCHMARKS = ("step", "render", "scaling")
+"""The benchmarks that run on CUDA (`--device cuda`); the others time the trainer and the
+deployed policy, which run on the CPU."""
 
 
 def add_parser(sub) -> None:
@@ -240,27 +345,49 @@ def add_parser(sub) -> None:
     bench.add_argument("--json", metavar="OUT", type=writable_file_path, help="write all rows as one flat JSON object")
     bench.add_argument("--only", metavar="NAMES", type=name_list(BENCHMARKS),
                        help=f"comma-separated subset of: {', '.join(BENCHMARKS)} (default: all)")
+    bench.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
+                       help="where the simulator's kernels run: cuda runs the step, render and scaling "
+                            f"benchmarks on the GPU (default with it: {', '.join(CUDA_BENCHMARKS)})")
     add_quiet(bench)
     bench.set_defaults(func=run)
 
 
 def run(args) -> int:
-    run_bench(json_out=args.json, only=args.only, quiet=args.quiet)
+    import sys
+
+    try:
+        run_bench(json_out=args.json, only=args.only, quiet=args.quiet, device=args.device)
+    except (RuntimeError, ValueError) as exc:
+        print(f"taichi-quad bench: {exc}", file=sys.stderr)
+        return 2
     return 0
 
 
-def run_bench(json_out: str | None = None, only=None, quiet: bool = True) -> dict:
+def run_bench(json_out: str | None = None, only=None, quiet: bool = True, device: str = "cpu") -> dict:
     """Run the benchmarks named in `only` (a list or a comma-separated string; default
-    all), one printed line per number; a tqdm bar over the benchmarks unless quiet."""
+    all, or with `device="cuda"` those of CUDA_BENCHMARKS), one printed line per number;
+    a tqdm bar over the benchmarks unless quiet. `device="cuda"` re-initialises
+    taichi_quad on the GPU (RuntimeError without one; ValueError for a benchmark that
+    runs on the CPU only)."""
     from tqdm import tqdm
+
+    import taichi_quad
 
     if isinstance(only, str):
         only = [n.strip() for n in only.split(",") if n.strip()]
-    names = list(BENCHMARKS) if not only else list(only)
+    names = list(BENCHMARKS if device == "cpu" else CUDA_BENCHMARKS) if not only else list(only)
     unknown = [n for n in names if n not in BENCHMARKS]
     if unknown:
         raise SystemExit(f"unknown benchmark(s) {unknown}; known: {sorted(BENCHMARKS)}")
-    rows: dict = {"torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count()}
+    if device == "cuda":
+        cpu_only = [n for n in names if n not in CUDA_BENCHMARKS]
+        if cpu_only:
+            raise ValueError(f"--device cuda runs {', '.join(CUDA_BENCHMARKS)}; {', '.join(cpu_only)} "
+                             f"run on the CPU only")
+    taichi_quad.init(arch=device)
+    rows: dict = {"torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count(), "device": device}
+    if device == "cuda":
+        rows["cuda_device"] = torch.cuda.get_device_name()
     bar = tqdm(names, unit="benchmark", desc="bench", disable=quiet, dynamic_ncols=True)
     for name in bar:
         bar.set_postfix_str(name)
