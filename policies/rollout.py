@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 
 import torch
 
@@ -81,7 +82,7 @@ def drifting_target(target: torch.Tensor, drift_angle: torch.Tensor) -> torch.Te
 def rollout(policy: CRNNPolicy, env, horizon: int, max_speed: torch.Tensor, margin: torch.Tensor,
             generator: torch.Generator, substeps: int = 10, distance_sampling: str = "chord",
             depth_timing: str = "same", damped_command: bool = True, yaw_drift: torch.Tensor | None = None,
-            batched_stem: bool = False, record_depth: bool = False, done_fn=None) -> Trajectory:
+            batched_stem: bool = False, record_depth: bool = False, done_fn=None, odometry=None) -> Trajectory:
     """Fly `policy` for `horizon` steps in `env` (already reset); see the module docstring.
 
     `yaw_drift [B]` (rad per step): the target vector is frozen at goal - p_0 and turned
@@ -90,6 +91,10 @@ def rollout(policy: CRNNPolicy, env, horizon: int, max_speed: torch.Tensor, marg
 
     With `done_fn(p [B, 3], distance [B]) -> [B] bool` (evaluation), stop early once
     every environment has been done at some step.
+
+    With `odometry(p [B, 3], v [B, 3], k) -> (p_fed, v_fed)` (evaluation), the policy is
+    fed that position (in its target v_set = goal - p_fed, clipped) and velocity instead
+    of the true state x_k (`policies.evaluation.odometry`); None: the true state.
 
     With `batched_stem` (training), the CNN stem runs without gradient at each step and
     its features become leaves; after `loss.backward()`, `replay_stem` runs the stem
@@ -132,15 +137,19 @@ def rollout(policy: CRNNPolicy, env, horizon: int, max_speed: torch.Tensor, marg
             traj_extra["stem_features"].append(feature)
         else:
             feature = policy.encode_depth(depth_input)
+        observed, p_observed = env, env.p
+        if odometry is not None:
+            p_observed, v_fed = odometry(env.p.detach(), env.v.detach(), k)
+            observed = SimpleNamespace(R=env.R, v=v_fed)
         if target is not None:
             target = drifting_target(target, yaw_drift)
             v_set = clip_speed(target, max_speed.to(dtype))
             heading = _horizontal_unit(target)
         else:
-            v_set = target_velocity(env.p, env.goal, max_speed.to(dtype))
-            heading = None
+            v_set = target_velocity(p_observed, env.goal, max_speed.to(dtype))
+            heading = None if odometry is None else _horizontal_unit(env.goal - p_observed)
         frame = yaw_frame(env.R)
-        state = policy_state(env, frame, v_set, margin, policy.use_velocity)
+        state = policy_state(observed, frame, v_set, margin, policy.use_velocity)
         # 2. The action.
         action, v_estimate, hidden = policy_action(policy, feature, state, hidden, frame,
                                                    env.config.gravity, damped_command)

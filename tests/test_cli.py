@@ -27,8 +27,8 @@ OLD_FLAGS = {
         --obstacle-split-weights --out --preset --randomize --resume --seed --speed-multiplier
         --split-obstacle-loss --stop-at --substeps --thrust-error-std --use-velocity --weight-decay
         --wind-std --yaw-rate""".split(),
-    "eval": """--drone-radius --episodes --goal-radius --help --json --plots --scene-file --scenes --seed
-        --speeds --task --time-limit""".split(),
+    "eval": """--drift-bias-walk --drift-scale-std --drone-radius --episodes --goal-radius --help --json --plots
+        --scene-file --scenes --seed --speeds --task --time-limit --velocity-input""".split(),
     "demo": "--episodes --eval-scenes --eval-speeds --help --iters --out".split(),
     "bench": "--help --json --only".split(),
 }
@@ -168,6 +168,8 @@ def test_config_file_errors_name_the_option(tmp_path, capsys):
     (["eval", "single_agent", "--time-limit", "nan"], "--time-limit", "finite"),
     (["eval", "single_agent", "--seed", "-1"], "--seed", "[0, 1099511627776]"),
     (["eval", "single_agent", "--scenes", "forest,moon"], "--scenes", "moon"),
+    (["eval", "single_agent", "--velocity-input", "vio"], "--velocity-input", "'true', 'drift', 'none'"),
+    (["eval", "single_agent", "--drift-bias-walk", "-1"], "--drift-bias-walk", "[0, 10]"),
     (["eval", "no_such_policy"], "CKPT", "list-pretrained"),
     (["demo", "--iters", "0"], "--iters", "[1, 100000000]"),
     (["demo", "--episodes", "-3"], "--episodes", "[1, 65536]"),

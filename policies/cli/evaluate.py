@@ -8,6 +8,7 @@ import sys
 from taichi_quad import scene_family_names
 
 from ..bptt.config import MAX_SEED
+from ..evaluation.odometry import BIAS_WALK_STD, SCALE_STD, VELOCITY_INPUTS
 from ..evaluation.swarm import TASKS as SWARM_TASKS
 from .checks import float_in_range, float_list, int_in_range, name_list, writable_dir_path, writable_file_path
 from .options import add_command, add_quiet
@@ -27,6 +28,25 @@ drone_radius = float_in_range(0.0, 5.0, low_open=True)
 goal_radius = float_in_range(0.0, 1000.0, low_open=True)
 time_limit = float_in_range(0.0, 3600.0, low_open=True)
 scene_names = name_list(scene_family_names)
+drift_std = float_in_range(0.0, 10.0)
+
+
+def add_drift_options(p: argparse.ArgumentParser) -> None:
+    """--drift-bias-walk, --drift-scale-std: the drifting velocity estimate's parameters
+    (policies.evaluation.odometry.DriftModel; None here means its default)."""
+    p.add_argument("--drift-bias-walk", type=drift_std, metavar="SIGMA_B",
+                   help=f"drift: random-walk intensity of the velocity bias in m/s/sqrt(s), in [0, 10] "
+                        f"(default {BIAS_WALK_STD:g})")
+    p.add_argument("--drift-scale-std", type=drift_std, metavar="SIGMA_S",
+                   help=f"drift: std of the per-episode velocity scale error, in [0, 10] (default {SCALE_STD:g})")
+
+
+def drift_model(args):
+    """The DriftModel of --drift-bias-walk / --drift-scale-std (defaults where not given)."""
+    from ..evaluation.odometry import DriftModel
+
+    given = {"bias_walk_std": args.drift_bias_walk, "scale_std": args.drift_scale_std}
+    return DriftModel(**{k: v for k, v in given.items() if v is not None})
 
 
 def scene_file(text: str) -> str:
@@ -71,6 +91,12 @@ def add_parser(sub) -> None:
                         "through one narrow gate; swarm-forest: six drones cross a forest abreast (README, "
                         "'Swarms'; goal radius 1.2 m unless --goal-radius)")
     p.set_defaults(goal_radius=None)
+    p.add_argument("--velocity-input", choices=VELOCITY_INPUTS, metavar="{" + ",".join(VELOCITY_INPUTS) + "}",
+                   help="the state the policy is fed: true (position and velocity), drift (a drifting VIO-like "
+                        "estimate of both), none (odometry-free: no velocity, the target frozen at goal - start); "
+                        "default true for a policy trained with velocity input, none without (README, "
+                        "'Odometry-free flight')")
+    add_drift_options(p)
     p.add_argument("--json", metavar="OUT", type=writable_file_path, help="write the results as JSON")
     p.add_argument("--plots", metavar="DIR", type=writable_dir_path, help="write figures into DIR")
     add_quiet(p)
@@ -115,7 +141,15 @@ def run(args) -> int:
     from ..evaluation.evaluate import DEFAULT_SCENES, DEFAULT_SPEEDS, format_table, write_json
 
     if args.task != "single":
+        if args.velocity_input is not None:
+            print(f"taichi-quad eval: error: --velocity-input applies to --task single, not {args.task}",
+                  file=sys.stderr)
+            return 2
         return run_swarm(args)
+    if args.velocity_input != "drift" and (args.drift_bias_walk is not None or args.drift_scale_std is not None):
+        print("taichi-quad eval: error: --drift-bias-walk and --drift-scale-std apply to --velocity-input drift",
+              file=sys.stderr)
+        return 2
     scenes = list(args.scenes or [])
     if args.scenes is None and not args.scene_file:
         scenes = list(DEFAULT_SCENES)
@@ -123,11 +157,13 @@ def run(args) -> int:
     try:
         report = run_evaluation(args.checkpoint, scenes, args.scene_file or [], args.speeds or list(DEFAULT_SPEEDS),
                                 args.episodes, args.seed, args.plots, args.quiet, drone_radius=args.drone_radius,
-                                time_limit=args.time_limit, **radius)
+                                time_limit=args.time_limit, velocity_input=args.velocity_input,
+                                drift=drift_model(args), **radius)
     except ValueError as exc:
         print(f"taichi-quad eval: error: {exc}", file=sys.stderr)
         return 2
     print(format_table(report))
+    print(f"velocity input: {report['velocity_input']}")
     if args.json:
         write_json(report, args.json)
         print(f"wrote {args.json}")

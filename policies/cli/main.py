@@ -14,10 +14,10 @@ import sys
 
 from taichi_quad import __version__
 
-from . import bench, calibrate, compare, demo, evaluate, export, pretrained, render, train
+from . import bench, calibrate, compare, demo, evaluate, export, odometry, pretrained, render, train
 from .options import CLIParser, HelpFormatter
 
-COMMANDS = (train, evaluate, demo, render, pretrained, bench, export, calibrate, compare)
+COMMANDS = (train, evaluate, demo, render, pretrained, bench, export, calibrate, compare, odometry)
 
 
 def build_parser() -> CLIParser:

@@ -9,6 +9,7 @@ episode's mean speed until it reached the goal, `peak_speed` the mean of their p
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -22,6 +23,7 @@ from ..bptt.config import TrainConfig
 from ..checkpoint import load_policy
 from ..rollout import Trajectory, rollout
 from . import figures
+from .odometry import DriftModel, observer_for, resolve_velocity_input
 
 DEFAULT_SCENES = scene_family_names()
 """Every evaluation family of the registry."""
@@ -70,11 +72,14 @@ def episode_steps(start, goal, speed: float, dt: float, time_limit: float | None
 
 def evaluate_batch(policy, cfg: TrainConfig, scene, start, goal, speed: float, seed: int,
                    drone_radius: float, goal_radius: float, time_limit: float | None = None,
-                   margin: float | None = None, record_depth: bool = False, env_type=QuadEnv, swarm=None):
+                   margin: float | None = None, record_depth: bool = False, env_type=QuadEnv, swarm=None,
+                   velocity_input: str | None = None, drift: DriftModel | None = None, odometry=None):
     """Fly one batch of episodes until each has collided or reached the goal, or the time
     limit; returns (Trajectory, EpisodeOutcome, env). `env_type`: a QuadEnv subclass
     (the video recorder's, which keeps what the camera saw at each step). `swarm`: the
-    environments fly in groups that see each other (`policies.evaluation.swarm`)."""
+    environments fly in groups that see each other (`policies.evaluation.swarm`).
+    `velocity_input` (`policies.evaluation.odometry`; default the policy's own): the state
+    the policy is fed; with "drift", `odometry` (a `DriftingOdometry`) or one of `drift`."""
     B = start.shape[0]
     sim = cfg.sim.replace(batch_size=B)
     generator = torch.Generator().manual_seed(seed)
@@ -83,6 +88,12 @@ def evaluate_batch(policy, cfg: TrainConfig, scene, start, goal, speed: float, s
     margin_value = 0.5 * (cfg.margin_min + cfg.margin_max) if margin is None else margin
     T = episode_steps(start, goal, speed, sim.dt, time_limit)
     goal_f = goal.to(env.dtype)
+    velocity_input = resolve_velocity_input(policy.use_velocity, velocity_input)
+    if odometry is not None and velocity_input != "drift":
+        raise ValueError(f"an odometry observer needs velocity input drift, got {velocity_input}")
+    own_odometry, frozen_target = observer_for(velocity_input, B, sim.dt, seed, drift)
+    odometry = own_odometry if odometry is None else odometry
+    yaw_drift = torch.zeros(B, dtype=env.dtype) if frozen_target else None  # target frozen at goal - p_0
 
     def done(p, distance):
         return ((p - goal_f).norm(dim=1) < goal_radius) | (distance < drone_radius)
@@ -90,7 +101,8 @@ def evaluate_batch(policy, cfg: TrainConfig, scene, start, goal, speed: float, s
     with torch.no_grad():
         traj = rollout(policy, env, T, torch.full((B,), float(speed)), torch.full((B,), margin_value),
                        generator, substeps=cfg.substeps, distance_sampling="chord", depth_timing=cfg.depth_timing,
-                       damped_command=cfg.damped_command, record_depth=record_depth, done_fn=done)
+                       damped_command=cfg.damped_command, record_depth=record_depth, done_fn=done,
+                       yaw_drift=yaw_drift, odometry=odometry)
     return traj, classify(traj, drone_radius, goal_radius), env
 
 
@@ -126,22 +138,27 @@ def _scene_batches(scenes, scene_files, episodes: int, speed: float, seed: int):
 
 def evaluate(checkpoint: str, scenes=DEFAULT_SCENES, scene_files=(), speeds=DEFAULT_SPEEDS,
              episodes: int = 64, seed: int = 0, drone_radius: float = 0.15, goal_radius: float = 5.0,
-             time_limit: float | None = None, plots_dir: str | None = None, progress=print) -> dict:
+             time_limit: float | None = None, plots_dir: str | None = None, progress=print,
+             velocity_input: str | None = None, drift: DriftModel | None = None) -> dict:
     policy, cfg = load_policy(checkpoint)
+    feed = {"velocity_input": resolve_velocity_input(policy.use_velocity, velocity_input), "drift": drift}
     results, examples = [], {}
     for speed in speeds:
         for name, scene, start, goal in _scene_batches(scenes, scene_files, episodes, speed, seed):
             traj, outcome, _ = evaluate_batch(policy, cfg, scene, start, goal, speed, seed,
-                                              drone_radius, goal_radius, time_limit)
+                                              drone_radius, goal_radius, time_limit, **feed)
             row = {"scene": name, "target_speed": float(speed), **summarize(outcome)}
             results.append(row)
             examples[(name, float(speed))] = (scene, traj, outcome)
             if progress:
                 progress(format_row(row))
     report = {"results": results, "checkpoint": checkpoint, "seed": seed,
-              "drone_radius": drone_radius, "goal_radius": goal_radius}
+              "drone_radius": drone_radius, "goal_radius": goal_radius, "velocity_input": feed["velocity_input"]}
+    if feed["velocity_input"] == "drift":
+        report["drift"] = dataclasses.asdict(drift or DriftModel())
     if plots_dir:
-        report["plots"] = write_plots(plots_dir, report, examples, policy, cfg, seed, drone_radius, goal_radius)
+        report["plots"] = write_plots(plots_dir, report, examples, policy, cfg, seed, drone_radius, goal_radius,
+                                      **feed)
     return report
 
 
@@ -150,8 +167,9 @@ MAP_EPISODES = 12
 
 
 def write_plots(plots_dir: str, report: dict, examples: dict, policy, cfg, seed: int,
-                drone_radius: float, goal_radius: float) -> list[str]:
-    """Fly the episodes the figures show and write them into `plots_dir`; returns the paths."""
+                drone_radius: float, goal_radius: float, **feed) -> list[str]:
+    """Fly the episodes the figures show (with `feed`: evaluate_batch's velocity_input and
+    drift) and write them into `plots_dir`; returns the paths."""
     os.makedirs(plots_dir, exist_ok=True)
     written = []
 
@@ -170,7 +188,7 @@ def write_plots(plots_dir: str, report: dict, examples: dict, policy, cfg, seed:
         start = traj.start[:1] + torch.randn(MAP_EPISODES, 3, generator=g) * torch.tensor([0.0, 0.5, 0.2])
         goal = traj.goal[:1].expand(MAP_EPISODES, 3).contiguous()
         map_traj, outcome, _ = evaluate_batch(policy, cfg, one, start, goal, speed, seed,
-                                              drone_radius, goal_radius)
+                                              drone_radius, goal_radius, **feed)
         fig = figures.trajectories_figure(map_traj, one, drone_radius, max_envs=MAP_EPISODES,
                                           end_steps=outcome.end_step)
         fig.axes[0].set_title(f"{name}, target {speed:g} m/s: {int(outcome.success.sum())}/{MAP_EPISODES} "
@@ -180,7 +198,7 @@ def write_plots(plots_dir: str, report: dict, examples: dict, policy, cfg, seed:
     (name, speed), (scene, first, _) = next(iter(examples.items()))
     one = scene.index(0)
     traj, _, _ = evaluate_batch(policy, cfg, one, first.start[:1], first.goal[:1], speed, seed, drone_radius,
-                                goal_radius, record_depth=True)
+                                goal_radius, record_depth=True, **feed)
     gif = os.path.join(plots_dir, f"first_person_{name}_{speed:g}ms.gif")
     written.append(figures.first_person_gif(gif, traj, one))
     save(figures.time_series_figure(traj), f"time_series_{name}_{speed:g}ms.png")

@@ -1,0 +1,307 @@
+"""What state the policy is fed in evaluation, and the odometry comparison (paper,
+Results C and Fig. 5: odometry with true state, odometry with drift, odometry-free).
+
+Velocity inputs (`VELOCITY_INPUTS`, `taichi-quad eval --velocity-input`):
+- `true`: the true position (in the target v_set = goal - p, clipped) and velocity
+  (a motion-capture system; the default of a policy trained with velocity input);
+- `drift`: a drifting estimate of both, the VIO-like model below (same policies);
+- `none`: odometry-free, for a policy trained without velocity input (its default): no
+  velocity, and the target vector frozen at goal - p_0, its value at the start, so no
+  position either; the yaw follows the frozen target. Training turns the frozen target
+  by a per-episode drift rate (`TrainConfig.yaw_drift_deg_per_s`) as a regulariser;
+  the evaluation does not: its attitude estimate is exact.
+
+The drift model (`DriftModel`), per episode b and control step k of period dt:
+  scale error      s_b ~ N(0, sigma_s^2)                        (one per episode, all axes)
+  bias random walk beta_0 = 0, beta_{k+1} = beta_k + sigma_b sqrt(dt) xi_k, xi_k ~ N(0, I_3)
+                   so Var(beta_k) = sigma_b^2 k dt per axis (linear in time)
+  fed velocity     v^_k = (1 + s_b) v_k + beta_k
+  fed position     p^_k = p_k + e_k, e_0 = 0, e_{k+1} = e_k + (v^_k - v_k) dt
+                   (the position estimate integrates the velocity estimate)
+The draws come from a generator seeded by the evaluation seed + DRIFT_SEED_OFFSET, so
+an episode's drift is the same at every speed and run, and independent of its depth noise.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import asdict, dataclass
+
+import torch
+
+VELOCITY_INPUTS = ("true", "drift", "none")
+BIAS_WALK_STD = 0.1
+"""sigma_b (m/s/sqrt(s)): the velocity bias' random-walk intensity."""
+SCALE_STD = 0.05
+"""sigma_s: std of the per-episode velocity scale error."""
+DRIFT_SEED_OFFSET = 2**41
+"""The drift generator's seed is the evaluation seed + this (above every training and
+evaluation seed, so never one of theirs)."""
+
+
+@dataclass(frozen=True)
+class DriftModel:
+    """The VIO-like velocity estimate's parameters (module docstring)."""
+    bias_walk_std: float = BIAS_WALK_STD
+    scale_std: float = SCALE_STD
+
+    def __post_init__(self) -> None:
+        for name in ("bias_walk_std", "scale_std"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"DriftModel.{name} must be a finite number >= 0, got {value!r}")
+
+
+def drift_generator(seed: int) -> torch.Generator:
+    return torch.Generator().manual_seed(int(seed) + DRIFT_SEED_OFFSET)
+
+
+def draw_scale_error(model: DriftModel, batch_size: int, generator: torch.Generator) -> torch.Tensor:
+    """s [B] ~ N(0, sigma_s^2)."""
+    return model.scale_std * torch.randn(batch_size, generator=generator, dtype=torch.float64)
+
+
+def bias_step(bias: torch.Tensor, model: DriftModel, dt: float, generator: torch.Generator) -> torch.Tensor:
+    """beta_{k+1} = beta_k + sigma_b sqrt(dt) xi_k, xi_k ~ N(0, I_3); bias [B, 3] float64."""
+    xi = torch.randn(bias.shape, generator=generator, dtype=torch.float64)
+    return bias + model.bias_walk_std * math.sqrt(dt) * xi
+
+
+class DriftingOdometry:
+    """The rollout's `odometry(p, v, k) -> (p^, v^)` hook of the drift model for one batch
+    of episodes; keeps v^_k - v_k of every step in `velocity_error` ([B, 3] each)."""
+
+    def __init__(self, model: DriftModel, batch_size: int, dt: float, generator: torch.Generator):
+        self.model, self.dt, self.generator = model, float(dt), generator
+        self.scale_error = draw_scale_error(model, batch_size, generator)
+        self.bias = torch.zeros(batch_size, 3, dtype=torch.float64)
+        self.position_error = torch.zeros(batch_size, 3, dtype=torch.float64)
+        self.velocity_error: list[torch.Tensor] = []
+        self.steps = 0
+
+    def __call__(self, p: torch.Tensor, v: torch.Tensor, k: int):
+        if k != self.steps:
+            raise ValueError(f"DriftingOdometry is called once per step in order: expected step {self.steps}, got {k}")
+        v64 = v.detach().to(torch.float64)
+        error = self.scale_error[:, None] * v64 + self.bias                  # v^_k - v_k
+        p_fed = p.detach() + self.position_error.to(p.dtype)
+        self.velocity_error.append(error.to(v.dtype))
+        self.position_error = self.position_error + error * self.dt           # e_{k+1}
+        self.bias = bias_step(self.bias, self.model, self.dt, self.generator)  # beta_{k+1}
+        self.steps += 1
+        return p_fed, (v64 + error).to(v.dtype)
+
+    def errors(self) -> torch.Tensor:
+        """v^ - v of every step so far, [T, B, 3]."""
+        return torch.stack(self.velocity_error)
+
+
+def resolve_velocity_input(use_velocity: bool, velocity_input: str | None) -> str:
+    """The velocity input to fly a policy with: `velocity_input`, or its default (true for
+    a policy trained with velocity input, none without); ValueError (one line) when the
+    policy cannot fly with it."""
+    if velocity_input is None:
+        return "true" if use_velocity else "none"
+    if velocity_input not in VELOCITY_INPUTS:
+        raise ValueError(f"velocity input must be one of {', '.join(VELOCITY_INPUTS)}, got {velocity_input!r}")
+    if use_velocity and velocity_input == "none":
+        raise ValueError("velocity input none needs a policy trained without velocity input (the odometry-free "
+                         "preset); this one was trained with it: use true or drift")
+    if not use_velocity and velocity_input != "none":
+        raise ValueError(f"velocity input {velocity_input} needs a policy trained with velocity input; this one is "
+                         "odometry-free (trained without it) and flies only with none")
+    return velocity_input
+
+
+def observer_for(velocity_input: str, batch_size: int, dt: float, seed: int, drift: DriftModel | None = None):
+    """(odometry hook or None, frozen_target) of `rollout` for a resolved velocity input."""
+    if velocity_input == "drift":
+        return DriftingOdometry(drift or DriftModel(), batch_size, dt, drift_generator(seed)), False
+    return None, velocity_input == "none"
+
+
+# -- the comparison (Fig. 5) -------------------------------------------------------------------
+MODES = (("true", "odometry"), ("drift", "odometry"), ("none", "no_odometry"))
+"""(velocity input, which checkpoint flies it) of the comparison's three modes."""
+MODE_LABELS = {"true": "odometry, true state", "drift": "odometry with drift", "none": "odometry-free"}
+DEFAULT_COMPARE_SPEEDS = (4.0, 7.0, 10.0)
+"""The paper's three target speeds (m/s)."""
+DEFAULT_COMPARE_SCENES = ("forest",)
+
+
+def _rms(x: torch.Tensor, until: torch.Tensor) -> float:
+    """sqrt of the mean over the steps `until [T, B]` of |x|^2, x [T, B, 3]."""
+    return float(((x.double() ** 2).sum(-1) * until).sum().div(until.sum().clamp(min=1)).sqrt())
+
+
+def _mean_error_curve(x: torch.Tensor, until: torch.Tensor) -> list:
+    """Per step, the mean of |x| [T, B, 3] over the episodes still flying (`until`); None where none is."""
+    norm = x.double().norm(dim=-1)
+    count = until.sum(1)
+    mean = (norm * until).sum(1) / count.clamp(min=1)
+    return [float(m) if c > 0 else None for m, c in zip(mean, count, strict=True)]
+
+
+def load_compared(odometry_checkpoint: str | None, no_odometry_checkpoint: str | None) -> dict:
+    """{"odometry" | "no_odometry": (policy, cfg)} of the checkpoints given; ValueError
+    (one line) when none is, or one was trained with the other kind of input."""
+    from ..checkpoint import load_policy
+
+    if odometry_checkpoint is None and no_odometry_checkpoint is None:
+        raise ValueError("give at least one checkpoint: --odometry or --no-odometry")
+    policies = {}
+    for role, path in (("odometry", odometry_checkpoint), ("no_odometry", no_odometry_checkpoint)):
+        if path is None:
+            continue
+        policy, cfg = load_policy(path)
+        if policy.use_velocity != (role == "odometry"):
+            kind = "with" if role == "odometry" else "without"
+            raise ValueError(f"--{role.replace('_', '-')} {path}: needs a policy trained {kind} velocity input")
+        policies[role] = (policy, cfg)
+    return policies
+
+
+def compare_odometry(odometry_checkpoint: str | None, no_odometry_checkpoint: str | None, out_dir: str,
+                     speeds=DEFAULT_COMPARE_SPEEDS, episodes: int = 32, scenes=DEFAULT_COMPARE_SCENES,
+                     seed: int = 0, drone_radius: float = 0.15, goal_radius: float = 5.0,
+                     time_limit: float | None = None, drift: DriftModel | None = None, progress=print) -> dict:
+    """Fly the odometry policy with true and drifting state and the odometry-free policy
+    on the same episodes (the evaluator's scene batches) at each target speed; write
+    `out_dir/odometry.json` and the figures; return the report. Per row: success,
+    collision and timeout rates; `max_speed` the mean over all episodes of each one's
+    peak speed until it ended (`max_speed_std` its std, `max_speed_successful` over the
+    successful ones); `velocity_estimate_rmse` the head's v_pred against the true
+    velocity and `fed_velocity_rmse` the fed velocity's (0 true, null odometry-free)."""
+    from . import figures
+    from .evaluate import _scene_batches, evaluate_batch, summarize
+
+    drift = drift or DriftModel()
+    checkpoints = {"odometry": odometry_checkpoint, "no_odometry": no_odometry_checkpoint}
+    policies = load_compared(odometry_checkpoint, no_odometry_checkpoint)
+    os.makedirs(out_dir, exist_ok=True)
+    results, flights = [], {}
+    for velocity_input, role in MODES:
+        if role not in policies:
+            continue
+        policy, cfg = policies[role]
+        for speed in speeds:
+            for name, scene, start, goal in _scene_batches(scenes, (), episodes, speed, seed):
+                odometry, _ = observer_for(velocity_input, episodes, cfg.sim.dt, seed, drift)
+                traj, outcome, _ = evaluate_batch(policy, cfg, scene, start, goal, speed, seed, drone_radius,
+                                                  goal_radius, time_limit, velocity_input=velocity_input,
+                                                  odometry=odometry)
+                until = (torch.arange(traj.p.shape[0])[:, None] <= outcome.end_step[None]).double()
+                head_error = traj.v_estimate - traj.v_observed
+                fed = odometry.errors() if odometry is not None else torch.zeros_like(head_error)
+                peaks, ok = outcome.peak_speed.double(), outcome.success
+                row = {"mode": velocity_input, "label": MODE_LABELS[velocity_input], "checkpoint": checkpoints[role],
+                       "scene": name, "target_speed": float(speed), **summarize(outcome),
+                       "max_speed": float(peaks.mean()),
+                       "max_speed_std": float(peaks.std()) if peaks.numel() > 1 else 0.0,
+                       "max_speed_successful": float(peaks[ok].mean()) if ok.any() else None,
+                       "velocity_estimate_rmse": _rms(head_error, until),
+                       "fed_velocity_rmse": None if velocity_input == "none" else _rms(fed, until),
+                       "velocity_estimate_error": _mean_error_curve(head_error, until),
+                       "fed_velocity_error": None if velocity_input == "none" else _mean_error_curve(fed, until)}
+                row.pop("peak_speed")
+                results.append(row)
+                flights.setdefault((velocity_input, float(speed)), []).append(peaks)
+                if progress:
+                    progress(format_compare_row(row))
+    dt = next(iter(policies.values()))[1].sim.dt
+    report = {"results": results, "checkpoints": checkpoints, "scenes": list(scenes), "seed": seed,
+              "drone_radius": drone_radius, "goal_radius": goal_radius, "control_period_s": dt,
+              "drift": asdict(drift)}
+    written = []
+    for fig, file_name in ((compare_figure(report, flights), "odometry_success_speed.png"),
+                           (velocity_error_figure(report), "velocity_error.png")):
+        path = os.path.join(out_dir, file_name)
+        fig.savefig(path, dpi=110, bbox_inches="tight")
+        figures.plt.close(fig)
+        written.append(path)
+    report["figures"] = written
+    with open(os.path.join(out_dir, "odometry.json"), "w") as f:
+        json.dump(report, f, indent=2)
+    return report
+
+
+def compare_figure(report: dict, flights: dict):
+    """Fig. 5 B-C: success rate per target speed and mode (bars labelled with the number
+    of successful episodes), and the distribution of each episode's maximum speed."""
+    from .figures import plt
+
+    modes = [m for m, _ in MODES if any(r["mode"] == m for r in report["results"])]
+    speeds = sorted({r["target_speed"] for r in report["results"]})
+    fig, (ax_s, ax_v) = plt.subplots(1, 2, figsize=(11, 4))
+    width = 0.8 / max(len(modes), 1)
+    for i, mode in enumerate(modes):
+        xs, rates, counts = [], [], []
+        for j, speed in enumerate(speeds):
+            rows = [r for r in report["results"] if r["mode"] == mode and r["target_speed"] == speed]
+            n = sum(r["episodes"] for r in rows)
+            ok = sum(round(r["success_rate"] * r["episodes"]) for r in rows)
+            xs.append(j + (i - (len(modes) - 1) / 2) * width)
+            rates.append(100 * ok / max(n, 1))
+            counts.append(f"{ok}/{n}")
+        bars = ax_s.bar(xs, rates, width, label=MODE_LABELS[mode])
+        ax_s.bar_label(bars, counts, fontsize=7)
+        peaks = [torch.cat(flights[(mode, speed)]).numpy() for speed in speeds]
+        box = ax_v.boxplot(peaks, positions=xs, widths=0.9 * width, patch_artist=True, manage_ticks=False,
+                         medianprops={"color": "k"})
+        for patch in box["boxes"]:
+            patch.set_facecolor(bars.patches[0].get_facecolor())
+    for ax in (ax_s, ax_v):
+        ax.set_xticks(range(len(speeds)), [f"{s:g}" for s in speeds])
+        ax.set_xlabel("target speed [m/s]")
+        ax.grid(alpha=0.3, axis="y")
+    ax_s.set_ylabel("success rate [%]")
+    ax_s.set_ylim(0, 125)
+    ax_s.set_yticks(range(0, 101, 20))
+    ax_s.legend(fontsize=8, loc="upper center", ncol=len(modes))
+    ax_v.set_ylabel("maximum speed per episode [m/s]")
+    fig.tight_layout()
+    return fig
+
+
+def velocity_error_figure(report: dict):
+    """Per target speed, the mean over the episodes still flying of |v_pred - v| (the
+    head's velocity estimate, solid) and |v^ - v| (the fed estimate, dashed) against time."""
+    from .figures import plt
+
+    speeds = sorted({r["target_speed"] for r in report["results"]})
+    fig, axes = plt.subplots(1, len(speeds), figsize=(4.2 * len(speeds), 3.6), sharey=True, squeeze=False)
+    colours = {"true": "tab:blue", "drift": "tab:orange", "none": "tab:green"}
+    dt = report["control_period_s"]
+    several_scenes = len(report["scenes"]) > 1
+    for ax, speed in zip(axes[0], speeds, strict=True):
+        for r in report["results"]:
+            if r["target_speed"] != speed:
+                continue
+            t = [k * dt for k in range(len(r["velocity_estimate_error"]))]
+            ax.plot(t, [math.nan if e is None else e for e in r["velocity_estimate_error"]], color=colours[r["mode"]],
+                    label=f"{r['label']}{', ' + r['scene'] if several_scenes else ''}: head v_pred")
+            if r["mode"] == "drift":
+                ax.plot(t, [math.nan if e is None else e for e in r["fed_velocity_error"]], "--",
+                        color=colours[r["mode"]], label="drifting estimate fed")
+        ax.set_title(f"target {speed:g} m/s")
+        ax.set_xlabel("time [s]")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("velocity error |estimate - v| [m/s]")
+    axes[0][-1].legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+HEADER = (f"{'mode':>6s} {'scene':>8s} {'speed':>6s} {'episodes':>8s} {'success':>8s} {'max_v':>6s} "
+          f"{'v_pred_rmse':>11s} {'fed_rmse':>8s}")
+
+
+def format_compare_row(r: dict) -> str:
+    fed = f"{r['fed_velocity_rmse']:8.2f}" if r["fed_velocity_rmse"] is not None else f"{'-':>8s}"
+    return (f"{r['mode']:>6s} {r['scene']:>8s} {r['target_speed']:6.1f} {r['episodes']:8d} {r['success_rate']:8.2f} "
+            f"{r['max_speed']:6.2f} {r['velocity_estimate_rmse']:11.2f} {fed}")
+
+
+def format_compare_table(report: dict) -> str:
+    return "\n".join([HEADER] + [format_compare_row(r) for r in report["results"]])

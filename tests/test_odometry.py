@@ -1,0 +1,207 @@
+"""What the policy is fed (policies/evaluation/odometry.py): the drifting estimate's
+statistics, odometry-free flight seeing neither position nor velocity, the mode checks,
+and the Fig. 5 comparison's outputs (`taichi-quad odometry-compare`)."""
+import json
+import math
+
+import pytest
+import torch
+
+from policies.bptt.config import preset
+from policies.checkpoint import load_policy, save_checkpoint
+from policies.cli.main import main
+from policies.evaluation.evaluate import evaluate_batch
+from policies.evaluation.odometry import (
+    DriftingOdometry,
+    DriftModel,
+    compare_odometry,
+    drift_generator,
+    resolve_velocity_input,
+)
+from policies.network import policy_for
+from taichi_quad import QuadEnv
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory):
+    """Untrained tiny policies: with velocity input, and odometry-free (the preset's settings)."""
+    folder = tmp_path_factory.mktemp("odometry")
+    paths = {}
+    for name, use_velocity in (("odometry", True), ("no_odometry", False)):
+        torch.manual_seed(1)
+        cfg = preset("tiny").replace(use_velocity=use_velocity, yaw_drift=not use_velocity)
+        paths[name] = str(folder / f"{name}.pt")
+        save_checkpoint(paths[name], cfg, policy_for(cfg))
+    return paths
+
+
+def fly_observer(model, batch, steps, dt, seed, v):
+    odometry = DriftingOdometry(model, batch, dt, drift_generator(seed))
+    p = torch.zeros(batch, 3)
+    fed = [odometry(p, v, k) for k in range(steps)]
+    return odometry, fed
+
+
+# -- the drift model ----------------------------------------------------------------------------
+def test_bias_random_walk_variance_grows_linearly_in_time():
+    sigma_b, dt, B, T = 0.3, 0.1, 4000, 40
+    odometry, fed = fly_observer(DriftModel(bias_walk_std=sigma_b, scale_std=0.0), B, T, dt, 0, torch.zeros(B, 3))
+    bias = odometry.errors().double()                                  # v = 0: the error is the bias
+    assert torch.equal(bias[0], torch.zeros(B, 3))                      # beta_0 = 0
+    for k in (5, 10, 20, 39):
+        expected = sigma_b ** 2 * k * dt                                # Var(beta_k) = sigma_b^2 k dt
+        assert bias[k].var().item() == pytest.approx(expected, rel=0.06), k
+        assert abs(bias[k].mean().item()) < 4 * math.sqrt(expected / (3 * B))
+    increments = bias[1:] - bias[:-1]                                   # independent increments
+    corr = torch.corrcoef(torch.stack([increments[3].flatten(), increments[4].flatten()]))[0, 1]
+    assert abs(corr.item()) < 0.05
+    # The fed position integrates the velocity error: e_k = sum_{j<k} (v^_j - v_j) dt.
+    position_error = torch.stack([p for p, _ in fed]).double()
+    assert torch.allclose(position_error[1:], torch.cumsum(bias[:-1], dim=0) * dt, atol=1e-5)
+
+
+def test_scale_error_is_one_normal_draw_per_episode():
+    sigma_s, B = 0.2, 20000
+    v = torch.tensor([1.0, -2.0, 3.0]).expand(B, 3)
+    odometry, fed = fly_observer(DriftModel(bias_walk_std=0.0, scale_std=sigma_s), B, 3, 0.1, 5, v)
+    scale = (fed[2][1] / v - 1).double()                               # v^ = (1 + s) v
+    assert torch.allclose(scale, scale[:, :1].expand(B, 3), atol=1e-5)  # one s for all axes and steps
+    assert torch.allclose(fed[0][1], fed[2][1])
+    s = scale[:, 0]
+    assert s.std().item() == pytest.approx(sigma_s, rel=0.03)
+    assert abs(s.mean().item()) < 4 * sigma_s / math.sqrt(B)
+    within_one_sigma = (s.abs() < sigma_s).double().mean().item()
+    assert within_one_sigma == pytest.approx(math.erf(1 / math.sqrt(2)), abs=0.015)  # normal: 68.3%
+
+
+def test_drift_is_deterministic_per_seed():
+    model, B, v = DriftModel(), 16, torch.randn(16, 3, generator=torch.Generator().manual_seed(0))
+    a = fly_observer(model, B, 20, 1 / 15, 7, v)[0].errors()
+    b = fly_observer(model, B, 20, 1 / 15, 7, v)[0].errors()
+    c = fly_observer(model, B, 20, 1 / 15, 8, v)[0].errors()
+    assert torch.equal(a, b)
+    assert not torch.allclose(a, c)
+
+
+def test_drift_model_rejects_negative_parameters():
+    with pytest.raises(ValueError, match="bias_walk_std"):
+        DriftModel(bias_walk_std=-0.1)
+    with pytest.raises(ValueError, match="scale_std"):
+        DriftModel(scale_std=float("nan"))
+
+
+# -- flying with each input ---------------------------------------------------------------------
+def test_drift_without_noise_flies_exactly_the_true_state(checkpoints):
+    from taichi_quad import scene_family
+
+    policy, cfg = load_policy(checkpoints["odometry"])
+    scene, start, goal, _ = scene_family("forest", 3, torch.Generator().manual_seed(2), max_speed=7.0)
+    args = (policy, cfg, scene, start, goal, 7.0, 3, 0.15, 5.0, 1.0)
+    true_traj, _, _ = evaluate_batch(*args, velocity_input="true")
+    still, _, _ = evaluate_batch(*args, velocity_input="drift", drift=DriftModel(0.0, 0.0))
+    drifting, _, _ = evaluate_batch(*args, velocity_input="drift")
+    assert torch.equal(true_traj.action, still.action)
+    assert not torch.allclose(true_traj.action, drifting.action)
+
+
+class PushedStart(QuadEnv):
+    """Starts with the velocity `PUSH` (instead of the drawn one)."""
+    PUSH = torch.zeros(1, 3)
+
+    def reset(self, *args, **kwargs):
+        return super().reset(*args, velocity=self.PUSH.expand(self.batch_size, 3).contiguous(), **kwargs)
+
+
+def fly_in_empty_space(checkpoint, offset, push, velocity_input=None):
+    policy, cfg = load_policy(checkpoint)
+    start = torch.tensor([[0.0, 0.0, 1.5]]) + torch.tensor(offset)
+    goal = start + torch.tensor([100.0, 20.0, 0.0])
+    env_type = type("Pushed", (PushedStart,), {"PUSH": torch.tensor([push])})
+    traj, _, _ = evaluate_batch(policy, cfg, None, start, goal, 7.0, 4, 0.15, 5.0, 2.0, env_type=env_type,
+                                velocity_input=velocity_input)
+    return traj
+
+
+def test_odometry_free_feeds_no_position_and_no_velocity(checkpoints):
+    # Two episodes in empty space, the second shifted by the same offset (start and goal)
+    # and started at another velocity: the same inputs, so the same actions at every step.
+    a = fly_in_empty_space(checkpoints["no_odometry"], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+    b = fly_in_empty_space(checkpoints["no_odometry"], [37.0, -12.0, 4.0], [3.0, -2.0, 1.0])
+    assert not torch.allclose(a.p - a.start, b.p - b.start, atol=0.1)  # they flew differently
+    assert torch.equal(a.action, b.action)
+    assert torch.equal(a.v_set, a.v_set[:1].expand_as(a.v_set))     # the target stays frozen at goal - p_0
+    # A policy fed its velocity acts differently on the same two episodes.
+    c = fly_in_empty_space(checkpoints["odometry"], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+    d = fly_in_empty_space(checkpoints["odometry"], [37.0, -12.0, 4.0], [3.0, -2.0, 1.0])
+    assert not torch.allclose(c.action, d.action)
+
+
+def test_mode_checks_refuse_mismatched_policies():
+    assert resolve_velocity_input(True, None) == "true"
+    assert resolve_velocity_input(False, None) == "none"
+    for use_velocity, mode, words in ((True, "none", "trained with it"), (False, "true", "odometry-free"),
+                                      (False, "drift", "odometry-free")):
+        with pytest.raises(ValueError, match=words) as exc:
+            resolve_velocity_input(use_velocity, mode)
+        assert "\n" not in str(exc.value)
+
+
+def cli_error(argv, capsys) -> str:
+    capsys.readouterr()
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    return err
+
+
+def test_cli_refuses_mismatched_policies_with_one_line(checkpoints, capsys, tmp_path):
+    fast = ["--scenes", "random", "--speeds", "4", "--episodes", "1", "--time-limit", "0.2", "--quiet"]
+    err = cli_error(["eval", checkpoints["odometry"], "--velocity-input", "none", *fast], capsys)
+    assert err.startswith("taichi-quad eval: error:") and "without velocity input" in err
+    err = cli_error(["eval", checkpoints["no_odometry"], "--velocity-input", "drift", *fast], capsys)
+    assert "odometry-free" in err
+    err = cli_error(["eval", checkpoints["odometry"], "--drift-scale-std", "0.1", *fast], capsys)
+    assert "--velocity-input drift" in err
+    out = str(tmp_path / "compare")
+    err = cli_error(["odometry-compare", "--odometry", checkpoints["no_odometry"], "--out", out], capsys)
+    assert err.startswith("taichi-quad odometry-compare: error: --odometry") and "with velocity input" in err
+    err = cli_error(["odometry-compare", "--out", out], capsys)
+    assert "--no-odometry" in err
+
+
+def test_eval_with_drift_reports_its_input_and_parameters(checkpoints, tmp_path, capsys):
+    path = tmp_path / "eval.json"
+    assert main(["eval", checkpoints["odometry"], "--scenes", "random", "--speeds", "4", "--episodes", "2",
+                 "--time-limit", "0.5", "--velocity-input", "drift", "--drift-bias-walk", "0.3",
+                 "--json", str(path), "--quiet"]) == 0
+    report = json.loads(path.read_text())
+    assert report["velocity_input"] == "drift"
+    assert report["drift"] == {"bias_walk_std": 0.3, "scale_std": DriftModel().scale_std}
+    assert "velocity input: drift" in capsys.readouterr().out
+
+
+# -- the comparison -----------------------------------------------------------------------------
+def test_comparison_writes_its_json_and_figures(checkpoints, tmp_path, capsys):
+    out = tmp_path / "compare"
+    assert main(["odometry-compare", "--odometry", checkpoints["odometry"], "--no-odometry",
+                 checkpoints["no_odometry"], "--speeds", "4,10", "--episodes", "3", "--time-limit", "1",
+                 "--out", str(out), "--quiet"]) == 0
+    report = json.loads((out / "odometry.json").read_text())
+    rows = report["results"]
+    assert [(r["mode"], r["target_speed"]) for r in rows] == [(m, s) for m in ("true", "drift", "none")
+                                                              for s in (4.0, 10.0)]
+    for r in rows:
+        assert r["episodes"] == 3 and 0 <= r["success_rate"] <= 1 and r["max_speed"] > 0
+        assert r["velocity_estimate_rmse"] > 0 and len(r["velocity_estimate_error"]) >= 1
+    fed = {r["mode"]: r["fed_velocity_rmse"] for r in rows}
+    assert fed["true"] == 0 and fed["drift"] > 0 and fed["none"] is None
+    for name in ("odometry_success_speed.png", "velocity_error.png"):
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "odometry.json" in capsys.readouterr().out
+
+
+def test_comparison_of_one_policy_alone(checkpoints, tmp_path):
+    report = compare_odometry(None, checkpoints["no_odometry"], str(tmp_path), speeds=(4.0,), episodes=2,
+                              time_limit=0.5, progress=None)
+    assert [r["mode"] for r in report["results"]] == ["none"]
+    assert report["checkpoints"]["odometry"] is None
