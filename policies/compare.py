@@ -177,7 +177,7 @@ def figure(result: dict, path: str, speed: float) -> None:
             ax.axvline(reach, color="C0", ls=":", lw=0.8)
     ax.set(xlabel="simulated environment steps", ylabel=f"success rate (random scenes, {speed:g} m/s)",
            ylim=(-0.03, 1.05))
-    ax.legend(fontsize=8, loc="lower right")
+    ax.legend(fontsize=8, loc="upper left")
     ax.set_title("numbers: average speed (m/s) of the successful episodes", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
