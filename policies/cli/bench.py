@@ -49,15 +49,11 @@ def bench_step(batch_size: int = 64) -> dict:
     action[:, 2] = 9.81
     action.requires_grad_(True)
     env.step(action.detach())
-    params = torch.zeros(batch_size, dyn.PARAM_DIM, device=env.device)
-    params[:, dyn.PARAM_DT] = 1 / 15
-    params[:, dyn.PARAM_LAMBDA] = 12.0
-    params[:, dyn.PARAM_THRUST_SCALE] = 1.0
-    params[:, dyn.PARAM_DRAG_LIN] = 0.375
-    params[:, dyn.PARAM_DRAG_LIN_UP] = 0.375
-    params[:, dyn.PARAM_HEADING] = 1.0
-    params[:, dyn.PARAM_YAW_RATE] = 6.0
-    params[:, dyn.PARAM_GRAVITY + 2] = -9.80665
+    params = dyn.pack_params(dt=1 / 15, latency_lambda=12.0, thrust_scale=1.0, drag_quadratic=0.0,
+                             drag_linear=0.375, drag_linear_up=0.375, wind=(0.0, 0.0, 0.0),
+                             disturbance=(0.0, 0.0, 0.0), heading=(1.0, 0.0, 0.0), yaw_rate=6.0,
+                             gravity=(0.0, 0.0, -9.80665), batch_size=batch_size,
+                             dtype=torch.float32).to(env.device)
     grad = torch.ones(batch_size, dyn.STATE_DIM, device=env.device)
 
     def fwd_bwd():
