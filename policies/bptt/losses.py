@@ -108,13 +108,9 @@ CODE_APPROACH_SPEED_MIN = 1.0
 """The "code" avoidance form clamps each sample's v_c below at 1 m/s."""
 
 
-def loss_terms(cfg: TrainConfig, traj: Trajectory) -> dict[str, torch.Tensor]:
-    """Every term of the objective (mean over environments) and under "loss" their sum
-    weighted by `cfg.loss_weights()`:
-        L = lambda_v L_v + lambda_c L_c + lambda_a L_a + lambda_j L_j + lambda_vest L_vest
-    ("paper"/"chord" avoidance), or with w_cl clearance + w_co collision in place of
-    lambda_c L_c ("code" avoidance)."""
-    dt = cfg.sim.dt
+def _term_inputs(cfg: TrainConfig, traj: Trajectory):
+    """(clearance c = d - r_q, approach speed v_c, the sequence the smoothness terms act
+    on) of a trajectory for the config's avoidance form and smoothness target."""
     margin = traj.margin.to(traj.sample_distance.dtype)
     if cfg.obstacle_loss == "chord":
         clearance = traj.distance - margin[None, :]
@@ -124,6 +120,17 @@ def loss_terms(cfg: TrainConfig, traj: Trajectory) -> dict[str, torch.Tensor]:
         v_c = sample_approach_speed(traj.sample_distance, traj.sample_dt)
         v_c = v_c.clamp(min=CODE_APPROACH_SPEED_MIN if cfg.obstacle_loss == "code" else cfg.approach_speed_min)
     smooth = traj.command if cfg.smoothness_on == "command" else traj.a
+    return clearance, v_c, smooth
+
+
+def loss_terms(cfg: TrainConfig, traj: Trajectory) -> dict[str, torch.Tensor]:
+    """Every term of the objective (mean over environments) and under "loss" their sum
+    weighted by `cfg.loss_weights()`:
+        L = lambda_v L_v + lambda_c L_c + lambda_a L_a + lambda_j L_j + lambda_vest L_vest
+    ("paper"/"chord" avoidance), or with w_cl clearance + w_co collision in place of
+    lambda_c L_c ("code" avoidance)."""
+    dt = cfg.sim.dt
+    clearance, v_c, smooth = _term_inputs(cfg, traj)
     terms = {
         "loss_velocity": velocity_loss(traj.v, traj.v_set, dt, cfg.velocity_window).mean(),
         "loss_obstacle": obstacle_loss(clearance, v_c).mean(),
@@ -155,15 +162,7 @@ def step_loss_terms(cfg: TrainConfig, traj: Trajectory, horizon: int | None = No
     if cfg.velocity_window != "trailing":
         raise ValueError(f"per-step losses need velocity_window='trailing' (causal), got {cfg.velocity_window!r}")
     dt = cfg.sim.dt
-    margin = traj.margin.to(traj.sample_distance.dtype)
-    if cfg.obstacle_loss == "chord":
-        clearance = traj.distance - margin[None, :]
-        v_c = traj.approach_speed.clamp(min=cfg.approach_speed_min)
-    else:
-        clearance = traj.sample_distance[..., 1:] - margin[None, :, None]
-        v_c = sample_approach_speed(traj.sample_distance, traj.sample_dt)
-        v_c = v_c.clamp(min=CODE_APPROACH_SPEED_MIN if cfg.obstacle_loss == "code" else cfg.approach_speed_min)
-    smooth = traj.command if cfg.smoothness_on == "command" else traj.a
+    clearance, v_c, smooth = _term_inputs(cfg, traj)
     v_bar = moving_average(traj.v, average_window(dt, horizon or traj.v.shape[0]))
     pairs = torch.stack([smooth[:-1], smooth[1:]])                       # [2, T-1, B, 3]
     return {
