@@ -119,7 +119,9 @@ class SimConfig:
     """"environment": one fov factor per environment; "batch": one for the whole batch
     at each reset, as the published code draws it (once per iteration)."""
     depth_width: int = 64
+    """Width (pixels) of the depth image; the policy sees it max-pooled 4x4 (64 -> 16)."""
     depth_height: int = 48
+    """Height (pixels) of the depth image; the policy sees it max-pooled 4x4 (48 -> 12)."""
     depth_noise_std: float = 0.02
     """Gaussian noise added to the normalised depth input (paper code: 0.02)."""
     initial_velocity_std: float = 0.2

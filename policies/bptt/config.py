@@ -32,25 +32,30 @@ RETIRED_FIELDS = ("split_obstacle_loss", "obstacle_split_weights")
 class TrainConfig:
     """Training hyperparameters (paper Table S1 for the `paper` preset)."""
     iters: int = 50_000
+    """Training iterations (AdamW steps); the learning rate decays over them."""
     batch_size: int = 64
     """B, environments per iteration (the simulator's batch size follows it)."""
     horizon: int = 150
     """N, time steps per rollout."""
     lr: float = 1e-3
+    """AdamW learning rate (Table S1: 1e-3)."""
     lr_final_fraction: float = 0.01
     """Cosine decay of the learning rate to this fraction of `lr` (published code: 1%)."""
     weight_decay: float = 0.01
+    """AdamW weight decay (Table S1: 0.01)."""
     grad_clip: float = 0.0
     """Clip the gradient norm to this value; 0 = off (paper)."""
     seed: int = 0
+    """Seed of everything a run draws (scenes, dynamics, noise, initial weights)."""
     speed_multiplier: float = 1.0
     """The episode's maximum speed is drawn in [0.75, 3.25] x this (m/s)."""
     gate_probability: float = 0.0
     """Probability that an iteration's scenes each get a gate wall (`random_scenes(gates=True)`:
     a wall across the corridor with a square opening); 0 = the published default."""
     margin_min: float = 0.1
+    """Lower end of r_q, the drone's radius/margin in the avoidance loss, drawn from U(min, max) (m)."""
     margin_max: float = 0.3
-    """r_q, the drone's radius/margin in the avoidance loss, drawn from U(min, max)."""
+    """Upper end of r_q, the drone's radius/margin in the avoidance loss (m)."""
     collision_radius: float = 0.15
     """An environment counts as collided when its centre comes closer than this."""
     substeps: int = 10
@@ -125,6 +130,7 @@ class TrainConfig:
     """Replay the CNN stem on the T*B stored inputs, in chunks, in the backward pass
     (same gradients as per-step autograd, less memory)."""
     checkpoint_every_s: float = 120.0
+    """Write the checkpoint at least every this many seconds of wall time."""
     figure_every: int = 0
     """Write TensorBoard figures every this many iterations (0 = only at the end)."""
     sim: SimConfig = field(default_factory=SimConfig)

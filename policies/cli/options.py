@@ -96,22 +96,6 @@ def field_docs(cls) -> dict[str, str]:
     return docs
 
 
-FALLBACK_HELP = {
-    # Fields whose declaration has no docstring of its own (kept short; the field's
-    # docstring wins as soon as it has one).
-    "iters": "Training iterations (AdamW steps); the learning rate decays over them.",
-    "lr": "AdamW learning rate.",
-    "weight_decay": "AdamW weight decay.",
-    "seed": "Seed of everything a run draws (scenes, dynamics, noise, initial weights).",
-    "margin_min": "Lower end of the margin r_q drawn in the avoidance loss (m).",
-    "margin_max": "Upper end of the margin r_q drawn in the avoidance loss (m).",
-    "obstacle_split_weights": "Weights of the quadratic and softplus parts of the split avoidance term.",
-    "checkpoint_every_s": "Write the checkpoint at least every this many seconds of wall time.",
-    "depth_width": "Width (pixels) of the depth image; the policy sees it max-pooled 4x4 (64 -> 16).",
-    "depth_height": "Height (pixels) of the depth image; the policy sees it max-pooled 4x4 (48 -> 12).",
-}
-
-
 def _config_fields():
     """(name, owner class, default) of every option-generated field, TrainConfig first;
     a name in both (batch_size) belongs to TrainConfig."""
@@ -171,7 +155,7 @@ def _preset_differences(name: str, cls) -> list[str]:
 
 
 def field_help(name: str, cls, default) -> str:
-    doc = field_docs(cls).get(name) or FALLBACK_HELP.get(name, "")
+    doc = field_docs(cls).get(name, "")
     changed = _preset_differences(name, cls)
     if changed:
         others = [p for p in PRESETS if not any(c.split(" ")[0] == p for c in changed)]
