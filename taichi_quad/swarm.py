@@ -1,5 +1,5 @@
 """Swarms without communication: environments in groups that share one scene and see
-each other (REFERENCE.md "Scenes", swarm bullet; paper, Results B).
+each other (paper, Results B; the published code draws 4 or 8 drones per group).
 
 B environments form B / G groups of G consecutive environments: drones b and i are in
 one group when b // G == i // G. Every drone of a group flies in the group's one scene
