@@ -9,6 +9,14 @@ from taichi_quad import dynamics as dyn
 
 from conftest import random_state_and_params
 from reference.dynamics import reference_step
+from tolerances import (
+    DECAY_LAW,
+    FLOAT64_ROLLOUT_GRADIENT,
+    FLOAT64_SAME_MATH,
+    GRADCHECK_ATOL,
+    GRADCHECK_EPS,
+    GRADCHECK_RTOL,
+)
 
 
 def test_forward_matches_twin_over_150_random_steps():
@@ -41,8 +49,8 @@ def test_backward_matches_twin_autograd_over_rollout(decay_alpha, decay_mode):
             loss = loss + (x[:, :3] ** 2).sum() + (x[:, 3:6] * x[:, 15:18]).sum() + x[:, 6:9].sum()
         loss.backward()
         grads.append((s0.grad, acts.grad))
-    torch.testing.assert_close(grads[0][0], grads[1][0], rtol=1e-9, atol=1e-9)
-    torch.testing.assert_close(grads[0][1], grads[1][1], rtol=1e-9, atol=1e-9)
+    for got, want in zip(grads[0], grads[1], strict=True):
+        torch.testing.assert_close(got, want, rtol=FLOAT64_ROLLOUT_GRADIENT, atol=FLOAT64_ROLLOUT_GRADIENT)
 
 
 @pytest.mark.parametrize("batch", [64, dyn.SERIAL_BELOW])  # the serial and the parallel loop
@@ -60,7 +68,7 @@ def test_step_gradient_equals_twin_autograd_to_1e_12(batch, decay_alpha, decay_m
         grads.append(torch.autograd.grad(step(s, a, params, decay_alpha, decay_mode), (s, a), grad_out))
     for got, want in zip(*grads, strict=True):
         assert torch.isfinite(got).all()
-        torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(got, want, rtol=FLOAT64_SAME_MATH, atol=FLOAT64_SAME_MATH)
 
 
 def test_step_backward_leaves_the_incoming_gradient_unchanged():
@@ -85,7 +93,8 @@ def test_gradcheck_float64_several_steps_decay_off():
             s = dyn.dynamics_step(s, acts[k], params)
         return s
 
-    assert torch.autograd.gradcheck(rollout, (state, actions), eps=1e-6, atol=1e-6, rtol=1e-5)
+    assert torch.autograd.gradcheck(rollout, (state, actions), eps=GRADCHECK_EPS, atol=GRADCHECK_ATOL,
+                                     rtol=GRADCHECK_RTOL)
 
 
 def test_env_rollout_gradcheck_with_randomisation():
@@ -101,7 +110,8 @@ def test_env_rollout_gradcheck_with_randomisation():
         return torch.cat([env.p, env.v, env.a, env.R.reshape(3, 9)], dim=1)
 
     actions = torch.randn(5, 3, 3, dtype=torch.float64) + torch.tensor([1.0, 0.5, 9.8], dtype=torch.float64)
-    assert torch.autograd.gradcheck(rollout, (actions.requires_grad_(True),), eps=1e-6, atol=1e-6)
+    assert torch.autograd.gradcheck(rollout, (actions.requires_grad_(True),), eps=GRADCHECK_EPS,
+                                     atol=GRADCHECK_ATOL)
 
 
 def _final_position_grads(decay_alpha, decay_mode, steps=30):
@@ -130,7 +140,7 @@ def test_decayed_gradient_scales_by_exp_alpha_dt_per_transition():
         checked += 1
         ratio = decayed[i][mask] / plain[i][mask]
         torch.testing.assert_close(ratio, torch.full_like(ratio, math.exp(-alpha * dt * m)),
-                                   rtol=1e-9, atol=0)
+                                   rtol=DECAY_LAW, atol=0)
     assert checked >= steps - 3
 
 
