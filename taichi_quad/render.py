@@ -328,8 +328,11 @@ def check_camera(scene: Scene, pos: torch.Tensor, R: torch.Tensor, swarm: Swarm 
     err = (R.transpose(1, 2) @ R - eye).abs().amax().item() if B else 0.0
     if err > ORTHONORMAL_TOL:
         raise ValueError(f"R is not orthonormal: max |R^T R - I| = {err:.3g} > {ORTHONORMAL_TOL}")
-    if B and bool((torch.linalg.det(R.double()) < 0).any()):
-        b = int((torch.linalg.det(R.double()) < 0).nonzero()[0, 0])
+    # det R = forward . (left x up), the triple product of the columns (torch.linalg.det
+    # of a batch of 3 x 3 matrices is an LU per matrix, slower than the render it guards).
+    det = (R[:, :, 0].double() * torch.linalg.cross(R[:, :, 1].double(), R[:, :, 2].double(), dim=1)).sum(dim=1)
+    if B and bool((det < 0).any()):
+        b = int((det < 0).nonzero()[0, 0])
         raise ValueError(f"R[{b}] has det -1: a reflection, not a rotation (columns forward, left, up "
                          f"must be right-handed)")
     return B

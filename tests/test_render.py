@@ -58,6 +58,26 @@ def test_culling_never_changes_a_pixel(tile, width, height):
     assert torch.equal(culled, full)
 
 
+def frontal_cameras(start, goal):
+    """Level cameras at the starts looking down the corridor (along x, towards the goal's
+    side): every obstacle of a training scene is ahead of them."""
+    forward = torch.zeros_like(start)
+    forward[:, 0] = torch.sign(goal[:, 0] - start[:, 0])
+    up = torch.tensor([[0.0, 0.0, 1.0]], dtype=start.dtype).expand_as(forward)
+    return start.clone(), torch.stack([forward, torch.cross(up, forward, dim=1), up], dim=2).contiguous()
+
+
+@pytest.mark.parametrize("tile, width, height", [(8, 64, 48), (3, 37, 23)])
+def test_culling_never_changes_a_pixel_of_a_frontal_view_down_the_corridor(tile, width, height):
+    scene, start, goal, _ = random_scenes(8, torch.Generator().manual_seed(30), dtype=torch.float64)
+    pos, R = frontal_cameras(start, goal)
+    ahead = (scene.spheres[..., 0] - pos[:, None, 0]) * R[:, None, 0, 0]
+    assert (ahead > 0).all(), "every sphere is in front of the camera"
+    culled = render_depth(scene, pos, R, width=width, height=height, tile=tile)
+    assert torch.equal(culled, render_depth(scene, pos, R, width=width, height=height, cull=False))
+    assert (culled < NO_HIT_DEPTH).float().mean() > 0.5
+
+
 def test_scene_batch_of_one_is_shared_by_all_cameras():
     scene, _, _, _ = random_scenes(1, torch.Generator().manual_seed(7), dtype=torch.float64)
     pos, R = random_poses(scene, 5, seed=8)

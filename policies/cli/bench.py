@@ -209,7 +209,9 @@ def bench_render(batch_size: int = 64, width: int = 64, height: int = 48) -> dic
     """Depth rendering of the paper's training scenes (30 spheres, 30 boxes, 30 vertical
     and 2 horizontal cylinders, ground, roof in half) at B = 64, 64 x 48: the culled
     Taichi kernel on cameras on the start-goal line, facing the goal, pitched up 10
-    degrees; and nearest points, 10 per env; the swarm rows: the same for B = 64 drones in
+    degrees; the frontal row: cameras at the start of the same scenes looking level down
+    the corridor (along x, towards the goal's side), every obstacle ahead of them; and
+    nearest points, 10 per env; the swarm rows: the same for B = 64 drones in
     groups of 8 sharing a scene (`group_scenes`), each seeing and counting the other 7 (on the running device)."""
     from taichi_quad import camera_rotation, device, nearest_point, random_scenes, render_depth
 
@@ -225,6 +227,12 @@ def bench_render(batch_size: int = 64, width: int = 64, height: int = 48) -> dic
     points = (pos[:, None] + torch.randn(batch_size, 10, 3, generator=g)).contiguous().to(device())
     pos, R = pos.to(device()), R.to(device())
     taichi_s = _timeit(lambda: render_depth(scene, pos, R, width, height), 50)
+    down_x = torch.zeros(batch_size, 3)
+    down_x[:, 0] = torch.sign(goal[:, 0] - start[:, 0])
+    frontal_R = torch.stack([down_x, torch.cross(torch.tensor([[0.0, 0.0, 1.0]]).expand_as(down_x), down_x, dim=1),
+                             torch.tensor([[0.0, 0.0, 1.0]]).expand_as(down_x)], dim=2).contiguous().to(device())
+    frontal_pos = start.contiguous().to(device())
+    frontal_s = _timeit(lambda: render_depth(scene, frontal_pos, frontal_R, width, height), 50)
     nearest_s = _timeit(lambda: nearest_point(scene, points), 200)
     from taichi_quad.swarm import Swarm, group_scenes
 
@@ -241,6 +249,8 @@ def bench_render(batch_size: int = 64, width: int = 64, height: int = 48) -> dic
     return {
         "render_mrays_per_s": rays / taichi_s / 1e6,
         "render_ms": 1e3 * taichi_s,
+        "render_frontal_mrays_per_s": rays / frontal_s / 1e6,
+        "render_frontal_ms": 1e3 * frontal_s,
         "nearest_point_ms": 1e3 * nearest_s,
         "render_swarm_mrays_per_s": rays / s_render / 1e6,
         "render_swarm_ms": 1e3 * s_render,
