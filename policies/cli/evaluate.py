@@ -138,7 +138,7 @@ def run_evaluation(checkpoint, scenes, scene_files, speeds, episodes, seed, plot
 
 
 def run(args) -> int:
-    from ..evaluation.evaluate import DEFAULT_SCENES, DEFAULT_SPEEDS, format_table, write_json
+    from ..evaluation.evaluate import DEFAULT_SCENES, DEFAULT_SPEEDS, format_table
 
     if args.task != "single":
         if args.velocity_input is not None:
@@ -164,6 +164,13 @@ def run(args) -> int:
         return 2
     print(format_table(report))
     print(f"velocity input: {report['velocity_input']}")
+    return _write_outputs(report, args)
+
+
+def _write_outputs(report: dict, args) -> int:
+    """Write `--json` and name the `--plots` folder; the exit status."""
+    from ..evaluation.evaluate import write_json
+
     if args.json:
         write_json(report, args.json)
         print(f"wrote {args.json}")
@@ -174,7 +181,6 @@ def run(args) -> int:
 
 def run_swarm(args) -> int:
     """`eval --task swap | swarm-forest`: `policies.evaluation.swarm.evaluate_swarm`."""
-    from ..evaluation.evaluate import write_json
     from ..evaluation.swarm import DEFAULT_SWARM_SPEEDS, evaluate_swarm, format_swarm_table
 
     if args.scenes is not None or args.scene_file:
@@ -194,9 +200,4 @@ def run_swarm(args) -> int:
     finally:
         bar.close()
     print(format_swarm_table(report))
-    if args.json:
-        write_json(report, args.json)
-        print(f"wrote {args.json}")
-    if args.plots:
-        print(f"plots in {args.plots}")
-    return 0
+    return _write_outputs(report, args)
