@@ -16,7 +16,9 @@ from taichi_quad import _ti
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
-needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(),
+                                reason="runs the kernels on a CUDA device; this machine has none "
+                                       "(the CPU is the tested default)")
 
 
 def scenario() -> dict:
@@ -66,7 +68,8 @@ def test_an_unknown_arch_is_refused_in_one_line():
         tq.init(arch="metal")
 
 
-@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
+@pytest.mark.skipif(torch.cuda.is_available(),
+                    reason="checks the refusal on a machine without CUDA; here CUDA is present and the CUDA tests run")
 def test_cuda_without_a_device_fails_clearly():
     with pytest.raises(RuntimeError, match="needs a CUDA device"):
         tq.init(arch="cuda")

@@ -68,7 +68,8 @@ def test_each_drone_has_its_colour_on_the_map(flown):
 def test_video_file_has_the_expected_frames_and_size(flown, tmp_path, suffix):
     cfg, scene, start, goal, flight = flown
     if suffix == ".mp4" and not video.mp4_available():
-        pytest.skip("imageio-ffmpeg not installed")
+        pytest.skip("MP4 needs the optional [video] extra (imageio-ffmpeg), not installed here; "
+                    "`make install` installs it, so CI runs this case")
     path = video.write_video(str(tmp_path / f"flight{suffix}"), flight, cfg.sim.dt)
     frames = video.read_video(path)
     height, width = video.layout(320, 240).size
