@@ -244,22 +244,26 @@ class QuadEnv:
         from .render import camera_rotation
         return camera_rotation(self.R.detach(), self.camera_pitch_deg)
 
-    def render_depth(self) -> torch.Tensor:
+    def render_depth(self, max_depth: float | None = None) -> torch.Tensor:
         """The depth image `[B, H, W]` (planar depth, m) the camera sees now, with this
-        episode's pitch and `camera_fov_x_half_tan [B]`; no gradient."""
+        episode's pitch and `camera_fov_x_half_tan [B]`; no gradient. `max_depth`:
+        clamp it there (and cull what lies beyond; default NO_HIT_DEPTH)."""
         from .render import NO_HIT_DEPTH, render_depth
         c = self.config
+        max_depth = NO_HIT_DEPTH if max_depth is None else min(max_depth, NO_HIT_DEPTH)
         if self.scene is None:
-            return torch.full((self.batch_size, c.depth_height, c.depth_width), NO_HIT_DEPTH, dtype=self.dtype,
+            return torch.full((self.batch_size, c.depth_height, c.depth_width), max_depth, dtype=self.dtype,
                               device=self.device)
         return render_depth(self.scene, self.p.detach().contiguous(), self.camera_rotation().contiguous(),
                             width=c.depth_width, height=c.depth_height,
-                            fov_x_half_tan=self.camera_fov_x_half_tan, swarm=self.swarm)
+                            fov_x_half_tan=self.camera_fov_x_half_tan, swarm=self.swarm,
+                            max_depth=max_depth)
 
     def depth_input(self, generator: torch.Generator | None = None) -> torch.Tensor:
-        """The policy's depth input `[B, 12, 16]`: normalised, noised, max-pooled."""
-        from .render import depth_to_policy_input
-        return depth_to_policy_input(self.render_depth(), self.config.depth_noise_std,
+        """The policy's depth input `[B, 12, 16]`: normalised, noised, max-pooled. The
+        input clamps depth at 24 m, so the image is rendered only that far (exact)."""
+        from .render import DEPTH_CLAMP, depth_to_policy_input
+        return depth_to_policy_input(self.render_depth(max_depth=DEPTH_CLAMP[1]), self.config.depth_noise_std,
                                      generator if generator is not None else self.generator)
 
     def obstacle_distance(self, points: torch.Tensor) -> torch.Tensor:

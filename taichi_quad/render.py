@@ -16,18 +16,20 @@ obstacle it starts in (or a nearer surface of another one); below the ground loo
 up, the ground plane. It does not report 0.
 
 Culling (exact: never changes a pixel), all in one kernel launch: a first pass keeps,
-per environment, the primitives that can meet a ray of the whole image; a second, per
-environment and image tile of TILE x TILE pixels, keeps of those the primitives that
-can meet a ray of the tile: the tile's rays lie in a cone (axis through the tile's centre, half-angle
-theta to its farthest corner ray); a sphere or box is kept if its bounding sphere
-(c, rho) meets the cone, i.e. with V = c - pos, along = V.a, lateral = |V x a|,
+per camera, the rows that can meet a ray of the whole image (the image's cone, axis f,
+half-angle theta to the corner rays: a sphere or box is kept if its bounding sphere
+(c, rho) meets the cone, i.e. with V = c - pos, along = V.f, lateral = |V x f|,
     lateral cos(theta) - along sin(theta) <= rho  and  along >= -rho,
-and its planar depth V.f - rho <= NO_HIT_DEPTH; an infinite cylinder (axis e) is kept
-if its circle meets, in the plane normal to e, the wedge the cone projects to, of
-half-angle psi with sin(psi) = sin(theta) / |a - (a.e) e| (all directions when that
-exceeds 1). The kept list is sorted by a lower bound on the depth of any hit of the
-tile's rays; each ray then walks it nearest first and stops once the next candidate
-cannot be nearer than the hit found (ground and ceiling are tested first).
+an infinite cylinder (axis e) if its circle meets the wedge the cone projects to in the
+plane normal to e), with a lower bound on the depth of any hit (balls: V.f - rho;
+cylinders: (|V_2d| - r) / |d|_max), drops those whose bound exceeds `max_depth`, sorts
+the rest by it and gives each a screen bound: the slopes of the rays that can meet it
+(see BOUND_*). A second pass, per camera and image tile of TILE x TILE pixels, keeps of
+the sorted list the rows whose screen bound meets the tile's slopes; each ray then walks
+the tile's list nearest first and stops once the next candidate cannot be nearer than
+the hit found (ground and ceiling are tested first). `max_depth` (default NO_HIT_DEPTH)
+clamps the image: the policy input clamps depth at 24 m, so it is rendered to 24 m
+(`QuadEnv.depth_input`), which culls everything farther.
 
 Swarms (`swarm=`, taichi_quad/swarm.py): camera b also sees the other cameras of its
 group (b // G == i // G, i != b) as spheroids of radius r and vertical semi-axis h r
@@ -113,7 +115,7 @@ def wedge_keeps_disk(v2, axis2, sin_t, radius):
 
 
 @ti.func
-def cull_test(prims: ti.template(), sb, row, o, forward, axis, cos_t, sin_t, d_max):
+def cull_test(prims: ti.template(), sb, row, o, forward, axis, cos_t, sin_t, d_max, max_depth):
     """(keep, t_near) of packed row `row` for the cone (axis, theta) of rays from o:
     keep = the primitive may meet a ray of the cone; t_near = a lower bound on the
     depth of any hit of a ray with |d| <= d_max (balls: V.f - rho; cylinders: a hit at
@@ -126,33 +128,33 @@ def cull_test(prims: ti.template(), sb, row, o, forward, axis, cos_t, sin_t, d_m
     if kind == PRIM_SPHERE or kind == PRIM_BOX:
         v = vec3(prims[sb, row, 1], prims[sb, row, 2], prims[sb, row, 3]) - o
         t_near = v.dot(forward) - radius
-        keep = keep and t_near <= NO_HIT_DEPTH and cone_keeps_ball(v, axis, cos_t, sin_t, radius)
+        keep = keep and t_near <= max_depth and cone_keeps_ball(v, axis, cos_t, sin_t, radius)
     elif kind == PRIM_CYLINDER:
         v2 = vec2(prims[sb, row, 1] - o[0], prims[sb, row, 2] - o[1])
         t_near = (v2.norm() - radius) / d_max
-        keep = keep and wedge_keeps_disk(v2, vec2(axis[0], axis[1]), sin_t, radius)
+        keep = keep and t_near <= max_depth and wedge_keeps_disk(v2, vec2(axis[0], axis[1]), sin_t, radius)
     elif kind == PRIM_CYLINDER_H:
         v2 = vec2(prims[sb, row, 1] - o[0], prims[sb, row, 2] - o[2])
         t_near = (v2.norm() - radius) / d_max
-        keep = keep and wedge_keeps_disk(v2, vec2(axis[0], axis[2]), sin_t, radius)
+        keep = keep and t_near <= max_depth and wedge_keeps_disk(v2, vec2(axis[0], axis[2]), sin_t, radius)
     return keep, t_near
 
 
 @ti.func
 def cull_row(prims: ti.template(), cams: ti.template(), sb, row, o, forward, axis, cos_t, sin_t, d_max,
-             drone_radius):
+             drone_radius, max_depth):
     """`cull_test` of a scene row, or of drone i = row - n_rows (a swarm's other drone,
     culled by its bounding sphere: centre cams[i, 0:3], radius r)."""
     n_rows = prims.shape[1]
     keep = False
     t_near = -INF
     if row < n_rows:
-        keep, t_near = cull_test(prims, sb, row, o, forward, axis, cos_t, sin_t, d_max)
+        keep, t_near = cull_test(prims, sb, row, o, forward, axis, cos_t, sin_t, d_max, max_depth)
     else:
         i = row - n_rows
         v = vec3(cams[i, 0], cams[i, 1], cams[i, 2]) - o
         t_near = v.dot(forward) - drone_radius
-        keep = t_near <= NO_HIT_DEPTH and cone_keeps_ball(v, axis, cos_t, sin_t, drone_radius)
+        keep = t_near <= max_depth and cone_keeps_ball(v, axis, cos_t, sin_t, drone_radius)
     return keep, t_near
 
 
@@ -183,15 +185,126 @@ def load_camera(cams: ti.template(), b):
     return o, forward, left, up, cams[b, CAM_TAN_X]
 
 
+# Screen bounds. A ray d = f + s_u u + s_v l is known by its slopes (s_u, s_v); a row's
+# screen bound is a set of slopes that holds every ray that can meet it (BOUND_ALL: no
+# bound). BOUND_RECT, a ball (c, rho) wholly in front of the camera, V = c - o with
+# a = V.f > rho: for b = V.l, the rays' s_v lie between the slopes of the tangents from
+# the apex to the disk the ball projects to in the (f, l) plane, the roots of
+#     s^2 (a^2 - rho^2) - 2 a b s + b^2 - rho^2 = 0,
+# and likewise s_u with b = V.u. BOUND_WEDGE, an infinite cylinder seen from outside:
+# the rays' projections d2 on the plane normal to its axis point into the wedge of the
+# tangents to its circle (centre V2 from the apex, radius r), i.e.
+#     g1 x d2 >= 0 and g2 x d2 >= 0,  g1 = q V2 - r V2_perp,  g2 = -(q V2 + r V2_perp),
+# q = sqrt(|V2|^2 - r^2), V2_perp = V2 turned by +90 deg; with d2 = f2 + s_u u2 + s_v l2,
+# each is a half-plane c0 + c_u s_u + c_v s_v >= 0. A tile (slopes in a rectangle) keeps
+# a row if its bound meets the rectangle (a wedge: if both half-planes do).
+BOUND_ALL, BOUND_RECT, BOUND_WEDGE = 0, 1, 2
+BOUND_MIN_GAP = 1e-4
+"""Bounds only where a^2 - rho^2 (|V2|^2 - r^2) exceeds this fraction of a^2 (|V2|^2), so
+their rounding stays far below CONE_MARGIN; nearer rows get BOUND_ALL."""
+
+# List columns. Slot T (the image's list, sorted by key): KEY (lower bound on the depth
+# of any hit), SRC (where its entry lies). Entry k of slot T (unsorted): ROW, KIND,
+# P0..P5 (the bound), NUMER (cylinders: |V2| - r, the tile's key is then NUMER / d_max
+# if larger than KEY; balls: -INF, their KEY holds for every tile).
+# A tile's slot: KEY, TILE_KEY, ROW in the image's order.
+KEY, SRC, ROW, KIND, P0, NUMER = 0, 1, 2, 3, 4, 10
+TILE_KEY = 1
+LIST_COLUMNS = 11
+
+
+@ti.func
+def slope_range(a, b, radius):
+    """(lo, hi): the slopes of the tangents from the apex to the disk of `radius` centred
+    (a, b) in a plane (a: along the axis), widened by CONE_MARGIN."""
+    gap = a * a - radius * radius
+    root = radius * ti.sqrt(a * a + b * b - radius * radius)
+    lo = (a * b - root) / gap
+    hi = (a * b + root) / gap
+    return lo - CONE_MARGIN * (1.0 + ti.abs(lo)), hi + CONE_MARGIN * (1.0 + ti.abs(hi))
+
+
+@ti.func
+def half_plane(g, f2, u2, l2):
+    """(c0, c_u, c_v) of g x d2 for d2 = f2 + s_u u2 + s_v l2."""
+    return (g[0] * f2[1] - g[1] * f2[0], g[0] * u2[1] - g[1] * u2[0], g[0] * l2[1] - g[1] * l2[0])
+
+
+@ti.func
+def screen_bound(prims: ti.template(), cams: ti.template(), lists: ti.template(), b, at, slot, sb, row, o,
+                 forward, left, up, drone_radius):
+    """Write row `row`'s screen bound (KIND, P0..P5) and NUMER into entry `slot` of
+    list `at` of camera b."""
+    n_rows = prims.shape[1]
+    kind = PRIM_SPHERE
+    centre = vec3(0.0, 0.0, 0.0)
+    radius = drone_radius
+    if row < n_rows:
+        kind = ti.cast(prims[sb, row, 0], ti.i32)
+        centre = vec3(prims[sb, row, 1], prims[sb, row, 2], prims[sb, row, 3])
+        radius = prims[sb, row, ROW_BOUND]
+    else:
+        i = row - n_rows
+        centre = vec3(cams[i, 0], cams[i, 1], cams[i, 2])
+    bound = BOUND_ALL
+    p = ti.Vector([0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    numer = -INF
+    if kind == PRIM_SPHERE or kind == PRIM_BOX:
+        v = centre - o
+        a = v.dot(forward)
+        if a > radius and a * a - radius * radius > BOUND_MIN_GAP * a * a:
+            bound = BOUND_RECT
+            p[0], p[1] = slope_range(a, v.dot(left), radius)
+            p[2], p[3] = slope_range(a, v.dot(up), radius)
+    else:
+        # Vertical cylinders in the (x, y) plane, horizontal ones (axis y) in (x, z).
+        j = 1 if kind == PRIM_CYLINDER else 2
+        v2 = vec2(centre[0] - o[0], centre[1] - o[j])
+        f2, u2, l2 = vec2(forward[0], forward[j]), vec2(up[0], up[j]), vec2(left[0], left[j])
+        dist2 = v2.dot(v2)
+        numer = ti.sqrt(dist2) - radius
+        if dist2 - radius * radius > BOUND_MIN_GAP * dist2:
+            bound = BOUND_WEDGE
+            q = ti.sqrt(dist2 - radius * radius)
+            perp = vec2(-v2[1], v2[0])
+            g1 = (q * v2 - radius * perp) / dist2
+            g2 = -(q * v2 + radius * perp) / dist2
+            p[0], p[1], p[2] = half_plane(g1, f2, u2, l2)
+            p[3], p[4], p[5] = half_plane(g2, f2, u2, l2)
+    lists[b, at, KIND, slot] = bound
+    for c in ti.static(range(6)):
+        lists[b, at, P0 + c, slot] = p[c]
+    lists[b, at, NUMER, slot] = numer
+
+
+@ti.func
+def bound_meets_tile(lists: ti.template(), b, at, k, su_lo, su_hi, sv_lo, sv_hi, slack):
+    """Does entry k's screen bound meet the tile's slope rectangle?"""
+    bound = ti.cast(lists[b, at, KIND, k], ti.i32)
+    keep = True
+    if bound == BOUND_RECT:
+        keep = (lists[b, at, P0 + 1, k] >= sv_lo and lists[b, at, P0, k] <= sv_hi
+                and lists[b, at, P0 + 3, k] >= su_lo and lists[b, at, P0 + 2, k] <= su_hi)
+    elif bound == BOUND_WEDGE:
+        for h in ti.static(range(2)):
+            c0 = lists[b, at, P0 + 3 * h, k]
+            cu = lists[b, at, P0 + 3 * h + 1, k]
+            cv = lists[b, at, P0 + 3 * h + 2, k]
+            if c0 + ti.max(cu * su_lo, cu * su_hi) + ti.max(cv * sv_lo, cv * sv_hi) < -slack:
+                keep = False
+    return keep
+
+
 @ti.kernel
 def render_kernel(prims: ti.types.ndarray(), cams: ti.types.ndarray(), lists: ti.types.ndarray(),
                   depth: ti.types.ndarray(), tile: ti.i32, cull: ti.i32, group: ti.i32,
-                  drone_radius: ti.f64, drone_height: ti.f64):
+                  drone_radius: ti.f64, drone_height: ti.f64, max_depth: ti.f64):
     """prims [Bs, 1 + N, 8] packed scene (Bs = 1, B / group or B); cams [B, 13]: pos, R
-    row-major, tan_x (see CAM_*); lists [B, T + 1, N + group - 1, 2] float64 scratch: per
-    tile the kept (t_near, row), sorted; slot T holds the whole image's kept rows (column
-    1; count at [b, T, 0, 0]); depth [B, H, W] out. group, drone_radius, drone_height:
-    the swarm's G, r, h (G = 1: no drones)."""
+    row-major, tan_x (see CAM_*); lists [B, T + 2, LIST_COLUMNS, N + group - 1] float64
+    scratch: per tile (slots 0..T-1) and for the image (slot T) the kept rows, columns
+    as KEY...; the image's count at [b, T + 1, 0, 0]; depth [B, H, W] out. group,
+    drone_radius, drone_height: the swarm's G, r, h (G = 1: no drones). Depths beyond
+    max_depth are reported as max_depth."""
     height = depth.shape[1]
     width = depth.shape[2]
     tiles_u = (height + tile - 1) // tile
@@ -201,8 +314,10 @@ def render_kernel(prims: ti.types.ndarray(), cams: ti.types.ndarray(), lists: ti
     n_rows = prims.shape[1]
     per_scene = depth.shape[0] // prims.shape[0]
 
-    # Pass 1, per environment: the primitives that can meet any ray of the image (the
-    # image's cone: axis f, half-angle to the corner rays, |d| <= the corner's).
+    # Pass 1, per camera: the rows that can meet a ray of the image (the image's cone:
+    # axis f, half-angle to the corner rays, |d| <= the corner's), their screen bounds,
+    # and their order by the lower bound on the depth of a hit (insertion sort of
+    # (KEY, SRC) pairs, once per image).
     for b in range(depth.shape[0]):
         sb = b // per_scene
         o, forward, left, up, tan_x = load_camera(cams, b)
@@ -210,25 +325,40 @@ def render_kernel(prims: ti.types.ndarray(), cams: ti.types.ndarray(), lists: ti
         corner = vec3(1.0, pixel_slope(0, width) * tan_x, pixel_slope(0, height) * tan_y)
         cos_t = 1.0 / corner.norm() - CONE_MARGIN
         sin_t = ti.sqrt(ti.max(1.0 - cos_t * cos_t, 0.0))
-        count = 0
-        for i in range(n_prims):
-            keep, t_near = cull_test(prims, sb, i + 1, o, forward, forward, cos_t, sin_t, corner.norm())
-            if keep or (cull == 0 and prims[sb, i + 1, 0] >= 0.0):
-                lists[b, n_tiles, count, 1] = i + 1
-                count += 1
         first = (b // group) * group
-        for j in range(group):
-            i = first + j
-            if i != b and i < depth.shape[0]:
-                keep, t_near = cull_row(prims, cams, sb, n_rows + i, o, forward, forward, cos_t, sin_t,
-                                        corner.norm(), drone_radius)
-                if keep or cull == 0:
-                    lists[b, n_tiles, count, 1] = n_rows + i
+        count = 0
+        for k in range(n_prims + group):
+            row = k + 1
+            if k >= n_prims:
+                row = n_rows + first + k - n_prims  # drone first + j of this group
+            drone = row - n_rows
+            if k < n_prims or (drone != b and drone < depth.shape[0]):
+                keep, t_near = cull_row(prims, cams, sb, row, o, forward, forward, cos_t, sin_t, corner.norm(),
+                                        drone_radius, max_depth)
+                if cull == 0:
+                    keep = True
+                    if row < n_rows:
+                        keep = prims[sb, row, 0] >= 0.0  # not a padding row
+                    t_near = -INF
+                if keep:
+                    lists[b, n_tiles, ROW, count] = row
+                    screen_bound(prims, cams, lists, b, n_tiles, count, sb, row, o, forward, left, up,
+                                 drone_radius)
+                    if cull == 0:  # the reference: every ray tests every row
+                        lists[b, n_tiles, KIND, count] = BOUND_ALL
+                        lists[b, n_tiles, NUMER, count] = -INF
+                    slot = count
+                    while slot > 0 and lists[b, n_tiles, KEY, slot - 1] > t_near:
+                        lists[b, n_tiles, KEY, slot] = lists[b, n_tiles, KEY, slot - 1]
+                        lists[b, n_tiles, SRC, slot] = lists[b, n_tiles, SRC, slot - 1]
+                        slot -= 1
+                    lists[b, n_tiles, KEY, slot] = t_near
+                    lists[b, n_tiles, SRC, slot] = count
                     count += 1
-        lists[b, n_tiles, 0, 0] = count
+        lists[b, n_tiles + 1, 0, 0] = count
 
-    # Pass 2, per environment and tile: cull the image's list with the tile's cone,
-    # sort by t_near, cast the tile's rays.
+    # Pass 2, per camera and tile: keep of the image's sorted list the rows whose screen
+    # bound meets the tile's slopes (order kept), then cast the tile's rays.
     for b, tile_id in ti.ndrange(depth.shape[0], n_tiles):
         sb = b // per_scene
         o, forward, left, up, tan_x = load_camera(cams, b)
@@ -239,53 +369,38 @@ def render_kernel(prims: ti.types.ndarray(), cams: ti.types.ndarray(), lists: ti
         v0 = (tile_id % tiles_v) * tile
         u1 = ti.min(u0 + tile, height) - 1
         v1 = ti.min(v0 + tile, width) - 1
-
-        # Tile cone in camera coordinates (forward, left, up), then in the world.
-        su0 = pixel_slope(u0, height) * tan_y
-        su1 = pixel_slope(u1, height) * tan_y
-        sv0 = pixel_slope(v0, width) * tan_x
-        sv1 = pixel_slope(v1, width) * tan_x
-        axis_cam = vec3(1.0, 0.5 * (sv0 + sv1), 0.5 * (su0 + su1)).normalized()
-        cos_t = ti.min(ti.min(axis_cam.dot(vec3(1.0, sv0, su0).normalized()),
-                              axis_cam.dot(vec3(1.0, sv0, su1).normalized())),
-                       ti.min(axis_cam.dot(vec3(1.0, sv1, su0).normalized()),
-                              axis_cam.dot(vec3(1.0, sv1, su1).normalized()))) - CONE_MARGIN
-        sin_t = ti.sqrt(ti.max(1.0 - cos_t * cos_t, 0.0))
-        axis = axis_cam[0] * forward + axis_cam[1] * left + axis_cam[2] * up
+        # The tile's slopes (pixel_slope falls along rows and columns).
+        su_hi, su_lo = pixel_slope(u0, height) * tan_y, pixel_slope(u1, height) * tan_y
+        sv_hi, sv_lo = pixel_slope(v0, width) * tan_x, pixel_slope(v1, width) * tan_x
+        slack = CONE_MARGIN * (1.0 + ti.max(-su_lo, su_hi) + ti.max(-sv_lo, sv_hi))
         # |d| <= d_max for every ray of the tile (the corners are the longest).
-        d_max = ti.sqrt(1.0 + ti.max(sv0 * sv0, sv1 * sv1) + ti.max(su0 * su0, su1 * su1))
+        d_max = ti.sqrt(1.0 + ti.max(sv_lo * sv_lo, sv_hi * sv_hi) + ti.max(su_lo * su_lo, su_hi * su_hi))
 
         count = 0
-        for k in range(ti.cast(lists[b, n_tiles, 0, 0], ti.i32)):
-            row = ti.cast(lists[b, n_tiles, k, 1], ti.i32)
-            keep, t_near = cull_row(prims, cams, sb, row, o, forward, axis, cos_t, sin_t, d_max, drone_radius)
-            if cull == 0:
-                keep = True
-                t_near = -INF
-            if keep:
-                # Insertion into the list sorted by t_near.
-                slot = count
-                while slot > 0 and lists[b, tile_id, slot - 1, 0] > t_near:
-                    lists[b, tile_id, slot, 0] = lists[b, tile_id, slot - 1, 0]
-                    lists[b, tile_id, slot, 1] = lists[b, tile_id, slot - 1, 1]
-                    slot -= 1
-                lists[b, tile_id, slot, 0] = t_near
-                lists[b, tile_id, slot, 1] = row
+        for k in range(ti.cast(lists[b, n_tiles + 1, 0, 0], ti.i32)):
+            src = ti.cast(lists[b, n_tiles, SRC, k], ti.i32)
+            if bound_meets_tile(lists, b, n_tiles, src, su_lo, su_hi, sv_lo, sv_hi, slack):
+                key = lists[b, n_tiles, KEY, k]
+                lists[b, tile_id, KEY, count] = key
+                lists[b, tile_id, TILE_KEY, count] = ti.max(key, lists[b, n_tiles, NUMER, src] / d_max)
+                lists[b, tile_id, ROW, count] = lists[b, n_tiles, ROW, src]
                 count += 1
 
-        # Cast the tile's rays, nearest candidates first, until the next can only be
-        # farther than the hit already found.
+        # Cast the tile's rays, nearest candidates first, until the next (whose key
+        # bounds all later ones) can only be farther than the hit already found; a
+        # candidate whose tile key already says so is skipped.
         for u in range(u0, u1 + 1):
             su = pixel_slope(u, height) * tan_y
             for v in range(v0, v1 + 1):
                 d = forward + su * up + pixel_slope(v, width) * tan_x * left
-                t_best = ti.min(ray_plane_z(o, d, ground), ray_plane_z(o, d, ceiling))
+                t_best = ti.min(ray_plane_z(o, d, ground), ray_plane_z(o, d, ceiling), max_depth)
                 for k in range(count):
-                    if lists[b, tile_id, k, 0] >= t_best:
+                    if lists[b, tile_id, KEY, k] >= t_best:
                         break
-                    row = ti.cast(lists[b, tile_id, k, 1], ti.i32)
-                    t_best = ti.min(t_best, ray_row(prims, cams, sb, row, o, d, drone_radius, drone_height))
-                depth[b, u, v] = ti.min(t_best, NO_HIT_DEPTH)
+                    if lists[b, tile_id, TILE_KEY, k] < t_best:
+                        row = ti.cast(lists[b, tile_id, ROW, k], ti.i32)
+                        t_best = ti.min(t_best, ray_row(prims, cams, sb, row, o, d, drone_radius, drone_height))
+                depth[b, u, v] = t_best
 
 
 _scratch: dict = {}
@@ -295,7 +410,7 @@ def _tile_lists(batch_size: int, num_tiles: int, num_rows: int) -> torch.Tensor:
     key = (batch_size, num_tiles, num_rows, _ti.device())
     if key not in _scratch:
         _scratch.clear()
-        _scratch[key] = torch.empty(batch_size, num_tiles, max(num_rows, 1), 2, dtype=torch.float64,
+        _scratch[key] = torch.empty(batch_size, num_tiles, LIST_COLUMNS, max(num_rows, 1), dtype=torch.float64,
                                     device=_ti.device())
     return _scratch[key]
 
@@ -363,14 +478,17 @@ def check_fov(fov_x_half_tan, batch_size: int, dtype: torch.dtype) -> torch.Tens
 
 def render_depth(scene: Scene, pos: torch.Tensor, R: torch.Tensor, width: int = DEFAULT_WIDTH,
                  height: int = DEFAULT_HEIGHT, fov_x_half_tan: float | torch.Tensor = DEFAULT_FOV_X_HALF_TAN,
-                 tile: int = TILE, cull: bool = True, swarm: Swarm | None = None) -> torch.Tensor:
+                 tile: int = TILE, cull: bool = True, swarm: Swarm | None = None,
+                 max_depth: float = NO_HIT_DEPTH) -> torch.Tensor:
     """Depth images [B, height, width] (dtype of pos) of cameras at pos [B, 3] with axes
     R [B, 3, 3] (columns forward, left, up); a scene batch of 1 is shared by all B.
     `fov_x_half_tan`, tan of half the horizontal field of view: one number for every
     camera or a tensor [B], one per camera (one kernel launch either way).
     `cull=False` casts every ray against every primitive (same image, slower).
     `swarm` (groups of G): each camera also sees the other drones of its group, at their
-    positions pos, as spheroids (see the module docstring); the scene batch may be B / G."""
+    positions pos, as spheroids (see the module docstring); the scene batch may be B / G.
+    `max_depth`: depths beyond it read max_depth (exactly `render_depth(...).clamp(max=
+    max_depth)`, faster: what lies beyond is culled)."""
     B = check_camera(scene, pos, R, swarm)
     if width < 1 or height < 1 or tile < 1:
         raise ValueError(f"width, height and tile must be >= 1, got {width}, {height}, {tile}")
@@ -382,8 +500,9 @@ def render_depth(scene: Scene, pos: torch.Tensor, R: torch.Tensor, width: int = 
     cams = torch.cat([pos.detach(), R.detach().reshape(B, 9), fov[:, None]], dim=1)
     num_tiles = ((height + tile - 1) // tile) * ((width + tile - 1) // tile)
     group, radius, height_ratio = (swarm or SINGLE).kernel_args()
-    lists = _tile_lists(B, num_tiles + 1, prims.shape[1] - 1 + group - 1)
-    render_kernel(prims, cams, lists, depth, int(tile), int(bool(cull)), group, radius, height_ratio)
+    lists = _tile_lists(B, num_tiles + 2, prims.shape[1] - 1 + group - 1)
+    render_kernel(prims, cams, lists, depth, int(tile), int(bool(cull)), group, radius, height_ratio,
+                  float(max_depth))
     return depth
 
 

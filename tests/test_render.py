@@ -58,6 +58,46 @@ def test_culling_never_changes_a_pixel(tile, width, height):
     assert torch.equal(culled, full)
 
 
+
+def test_culling_never_changes_a_pixel_for_cameras_at_the_edges_of_the_screen_bounds():
+    """Cameras just outside, on and inside spheres, boxes and cylinders, any attitude:
+    where the screen bounds are steepest (a sphere filling the view, a cylinder grazed)."""
+    g = torch.Generator().manual_seed(41)
+    spheres = [[4.0, 0.0, 1.0, 0.7], [2.0, 3.0, 0.5, 1.2]]
+    boxes = [[6.0, -2.0, 1.0, 0.5, 0.8, 0.6]]
+    cylinders = [[3.0, -1.5, 0.4], [8.0, 2.0, 1.0]]
+    cylinders_h = [[5.0, 2.5, 0.3]]
+    scene = Scene.create(spheres=spheres, boxes=boxes, cylinders=cylinders, cylinders_h=cylinders_h)
+    centres = ([s[:3] for s in spheres] + [b[:3] for b in boxes] + [[c[0], c[1], 1.0] for c in cylinders]
+               + [[c[0], 0.0, c[1]] for c in cylinders_h])
+    reach = [s[3] for s in spheres] + [0.6] + [c[2] for c in cylinders] + [cylinders_h[0][2]]
+    B = 96
+    which = torch.randint(0, len(centres), (B,), generator=g)
+    offset = torch.nn.functional.normalize(torch.randn(B, 3, generator=g, dtype=torch.float64), dim=1)
+    scale = torch.tensor(reach, dtype=torch.float64)[which] * (torch.rand(B, generator=g, dtype=torch.float64)
+                                                               * 0.2 + 0.9)
+    pos = torch.tensor(centres, dtype=torch.float64)[which] + offset * scale[:, None]
+    R = random_rotation(B, g, torch.float64)
+    for tile in (8, 3):
+        culled = render_depth(scene, pos, R, tile=tile)
+        assert torch.equal(culled, render_depth(scene, pos, R, cull=False))
+    assert (culled < 2.0).float().mean() > 0.2, "the cameras should be close to what they see"
+
+
+@pytest.mark.parametrize("tile", [8, 3])
+def test_max_depth_clamps_the_image_exactly(tile):
+    scene, start, goal, _ = random_scenes(8, torch.Generator().manual_seed(42), yaw_rotation=True, dtype=torch.float64)
+    pos, R = random_poses(scene, 8, seed=43)
+    pos[:4], R[:4] = frontal_cameras(start[:4], goal[:4])
+    full = render_depth(scene, pos, R, tile=tile)
+    for max_depth in (24.0, 3.0):
+        clamped = render_depth(scene, pos, R, tile=tile, max_depth=max_depth)
+        assert torch.equal(clamped, full.clamp(max=max_depth))
+        assert ((full > max_depth) & (full < NO_HIT_DEPTH)).any(), "some obstacles lie beyond max_depth"
+    # The policy input clamps at 24 m, so rendering to 24 m gives it exactly.
+    clamped = render_depth(scene, pos, R, tile=tile, max_depth=24.0)
+    assert torch.equal(depth_to_policy_input(clamped, noise_std=0.0), depth_to_policy_input(full, noise_std=0.0))
+
 def frontal_cameras(start, goal):
     """Level cameras at the starts looking down the corridor (along x, towards the goal's
     side): every obstacle of a training scene is ahead of them."""
