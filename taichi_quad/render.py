@@ -295,6 +295,108 @@ def bound_meets_tile(lists: ti.template(), b, at, k, su_lo, su_hi, sv_lo, sv_hi,
     return keep
 
 
+@ti.func
+def image_list(prims: ti.template(), cams: ti.template(), lists: ti.template(), b, n_tiles, height, width, group,
+               cull, drone_radius, max_depth):
+    """Pass 1 for camera b: the rows that can meet a ray of the image (the image's cone:
+    axis f, half-angle to the corner rays, |d| <= the corner's), their screen bounds,
+    and their order by the lower bound on the depth of a hit (insertion sort of (KEY,
+    SRC) pairs, once per image), into slot n_tiles; the count into [b, n_tiles + 1, 0, 0]."""
+    n_prims = prims.shape[1] - 1
+    n_rows = prims.shape[1]
+    sb = b // (cams.shape[0] // prims.shape[0])
+    o, forward, left, up, tan_x = load_camera(cams, b)
+    tan_y = tan_x * height / width
+    corner = vec3(1.0, pixel_slope(0, width) * tan_x, pixel_slope(0, height) * tan_y)
+    cos_t = 1.0 / corner.norm() - CONE_MARGIN
+    sin_t = ti.sqrt(ti.max(1.0 - cos_t * cos_t, 0.0))
+    first = (b // group) * group
+    count = 0
+    for k in range(n_prims + group):
+        row = k + 1
+        if k >= n_prims:
+            row = n_rows + first + k - n_prims  # drone first + j of this group
+        drone = row - n_rows
+        if k < n_prims or (drone != b and drone < cams.shape[0]):
+            keep, t_near = cull_row(prims, cams, sb, row, o, forward, forward, cos_t, sin_t, corner.norm(),
+                                    drone_radius, max_depth)
+            if cull == 0:
+                keep = True
+                if row < n_rows:
+                    keep = prims[sb, row, 0] >= 0.0  # not a padding row
+                t_near = -INF
+            if keep:
+                lists[b, n_tiles, ROW, count] = row
+                screen_bound(prims, cams, lists, b, n_tiles, count, sb, row, o, forward, left, up, drone_radius)
+                if cull == 0:  # the reference: every ray tests every row
+                    lists[b, n_tiles, KIND, count] = BOUND_ALL
+                    lists[b, n_tiles, NUMER, count] = -INF
+                slot = count
+                while slot > 0 and lists[b, n_tiles, KEY, slot - 1] > t_near:
+                    lists[b, n_tiles, KEY, slot] = lists[b, n_tiles, KEY, slot - 1]
+                    lists[b, n_tiles, SRC, slot] = lists[b, n_tiles, SRC, slot - 1]
+                    slot -= 1
+                lists[b, n_tiles, KEY, slot] = t_near
+                lists[b, n_tiles, SRC, slot] = count
+                count += 1
+    lists[b, n_tiles + 1, 0, 0] = count
+
+
+@ti.func
+def tile_pixels(tile_id, tile, height, width):
+    """(u0, u1, v0, v1): the first and last rows and columns of tile `tile_id`."""
+    tiles_v = (width + tile - 1) // tile
+    u0 = (tile_id // tiles_v) * tile
+    v0 = (tile_id % tiles_v) * tile
+    return u0, ti.min(u0 + tile, height) - 1, v0, ti.min(v0 + tile, width) - 1
+
+
+@ti.func
+def tile_list(cams: ti.template(), lists: ti.template(), b, tile_id, n_tiles, u0, u1, v0, v1, height, width):
+    """Pass 2's culling for camera b's tile: keep of the image's sorted list the rows whose
+    screen bound meets the tile's slopes (order kept) in slot tile_id; returns the count."""
+    tan_x = cams[b, CAM_TAN_X]
+    tan_y = tan_x * height / width
+    # The tile's slopes (pixel_slope falls along rows and columns).
+    su_hi, su_lo = pixel_slope(u0, height) * tan_y, pixel_slope(u1, height) * tan_y
+    sv_hi, sv_lo = pixel_slope(v0, width) * tan_x, pixel_slope(v1, width) * tan_x
+    slack = CONE_MARGIN * (1.0 + ti.max(-su_lo, su_hi) + ti.max(-sv_lo, sv_hi))
+    # |d| <= d_max for every ray of the tile (the corners are the longest).
+    d_max = ti.sqrt(1.0 + ti.max(sv_lo * sv_lo, sv_hi * sv_hi) + ti.max(su_lo * su_lo, su_hi * su_hi))
+    count = 0
+    for k in range(ti.cast(lists[b, n_tiles + 1, 0, 0], ti.i32)):
+        src = ti.cast(lists[b, n_tiles, SRC, k], ti.i32)
+        if bound_meets_tile(lists, b, n_tiles, src, su_lo, su_hi, sv_lo, sv_hi, slack):
+            key = lists[b, n_tiles, KEY, k]
+            lists[b, tile_id, KEY, count] = key
+            lists[b, tile_id, TILE_KEY, count] = ti.max(key, lists[b, n_tiles, NUMER, src] / d_max)
+            lists[b, tile_id, ROW, count] = lists[b, n_tiles, ROW, src]
+            count += 1
+    return count
+
+
+@ti.func
+def cast_ray(prims: ti.template(), cams: ti.template(), lists: ti.template(), b, tile_id, count, u, v, height, width,
+             bound, drone_radius, drone_height):
+    """Depth of pixel (u, v) of camera b, or `bound` if nothing is nearer: the tile's
+    candidates nearest first, until the next (whose key bounds all later ones) can only
+    be farther than the hit already found; a candidate whose tile key already says so is
+    skipped. Ground and ceiling first."""
+    sb = b // (cams.shape[0] // prims.shape[0])
+    o, forward, left, up, tan_x = load_camera(cams, b)
+    tan_y = tan_x * height / width
+    d = forward + pixel_slope(u, height) * tan_y * up + pixel_slope(v, width) * tan_x * left
+    t_best = ti.min(ray_plane_z(o, d, prims[sb, 0, HEADER_GROUND]), ray_plane_z(o, d, prims[sb, 0, HEADER_CEILING]),
+                    bound)
+    for k in range(count):
+        if lists[b, tile_id, KEY, k] >= t_best:
+            break
+        if lists[b, tile_id, TILE_KEY, k] < t_best:
+            row = ti.cast(lists[b, tile_id, ROW, k], ti.i32)
+            t_best = ti.min(t_best, ray_row(prims, cams, sb, row, o, d, drone_radius, drone_height))
+    return t_best
+
+
 @ti.kernel
 def render_kernel(prims: ti.types.ndarray(), cams: ti.types.ndarray(), lists: ti.types.ndarray(),
                   depth: ti.types.ndarray(), tile: ti.i32, cull: ti.i32, group: ti.i32,
@@ -305,102 +407,17 @@ def render_kernel(prims: ti.types.ndarray(), cams: ti.types.ndarray(), lists: ti
     as KEY...; the image's count at [b, T + 1, 0, 0]; depth [B, H, W] out. group,
     drone_radius, drone_height: the swarm's G, r, h (G = 1: no drones). Depths beyond
     max_depth are reported as max_depth."""
-    height = depth.shape[1]
-    width = depth.shape[2]
-    tiles_u = (height + tile - 1) // tile
-    tiles_v = (width + tile - 1) // tile
-    n_tiles = tiles_u * tiles_v
-    n_prims = prims.shape[1] - 1
-    n_rows = prims.shape[1]
-    per_scene = depth.shape[0] // prims.shape[0]
-
-    # Pass 1, per camera: the rows that can meet a ray of the image (the image's cone:
-    # axis f, half-angle to the corner rays, |d| <= the corner's), their screen bounds,
-    # and their order by the lower bound on the depth of a hit (insertion sort of
-    # (KEY, SRC) pairs, once per image).
+    height, width = depth.shape[1], depth.shape[2]
+    n_tiles = ((height + tile - 1) // tile) * ((width + tile - 1) // tile)
     for b in range(depth.shape[0]):
-        sb = b // per_scene
-        o, forward, left, up, tan_x = load_camera(cams, b)
-        tan_y = tan_x * height / width
-        corner = vec3(1.0, pixel_slope(0, width) * tan_x, pixel_slope(0, height) * tan_y)
-        cos_t = 1.0 / corner.norm() - CONE_MARGIN
-        sin_t = ti.sqrt(ti.max(1.0 - cos_t * cos_t, 0.0))
-        first = (b // group) * group
-        count = 0
-        for k in range(n_prims + group):
-            row = k + 1
-            if k >= n_prims:
-                row = n_rows + first + k - n_prims  # drone first + j of this group
-            drone = row - n_rows
-            if k < n_prims or (drone != b and drone < depth.shape[0]):
-                keep, t_near = cull_row(prims, cams, sb, row, o, forward, forward, cos_t, sin_t, corner.norm(),
-                                        drone_radius, max_depth)
-                if cull == 0:
-                    keep = True
-                    if row < n_rows:
-                        keep = prims[sb, row, 0] >= 0.0  # not a padding row
-                    t_near = -INF
-                if keep:
-                    lists[b, n_tiles, ROW, count] = row
-                    screen_bound(prims, cams, lists, b, n_tiles, count, sb, row, o, forward, left, up,
-                                 drone_radius)
-                    if cull == 0:  # the reference: every ray tests every row
-                        lists[b, n_tiles, KIND, count] = BOUND_ALL
-                        lists[b, n_tiles, NUMER, count] = -INF
-                    slot = count
-                    while slot > 0 and lists[b, n_tiles, KEY, slot - 1] > t_near:
-                        lists[b, n_tiles, KEY, slot] = lists[b, n_tiles, KEY, slot - 1]
-                        lists[b, n_tiles, SRC, slot] = lists[b, n_tiles, SRC, slot - 1]
-                        slot -= 1
-                    lists[b, n_tiles, KEY, slot] = t_near
-                    lists[b, n_tiles, SRC, slot] = count
-                    count += 1
-        lists[b, n_tiles + 1, 0, 0] = count
-
-    # Pass 2, per camera and tile: keep of the image's sorted list the rows whose screen
-    # bound meets the tile's slopes (order kept), then cast the tile's rays.
+        image_list(prims, cams, lists, b, n_tiles, height, width, group, cull, drone_radius, max_depth)
     for b, tile_id in ti.ndrange(depth.shape[0], n_tiles):
-        sb = b // per_scene
-        o, forward, left, up, tan_x = load_camera(cams, b)
-        tan_y = tan_x * height / width
-        ground = prims[sb, 0, HEADER_GROUND]
-        ceiling = prims[sb, 0, HEADER_CEILING]
-        u0 = (tile_id // tiles_v) * tile
-        v0 = (tile_id % tiles_v) * tile
-        u1 = ti.min(u0 + tile, height) - 1
-        v1 = ti.min(v0 + tile, width) - 1
-        # The tile's slopes (pixel_slope falls along rows and columns).
-        su_hi, su_lo = pixel_slope(u0, height) * tan_y, pixel_slope(u1, height) * tan_y
-        sv_hi, sv_lo = pixel_slope(v0, width) * tan_x, pixel_slope(v1, width) * tan_x
-        slack = CONE_MARGIN * (1.0 + ti.max(-su_lo, su_hi) + ti.max(-sv_lo, sv_hi))
-        # |d| <= d_max for every ray of the tile (the corners are the longest).
-        d_max = ti.sqrt(1.0 + ti.max(sv_lo * sv_lo, sv_hi * sv_hi) + ti.max(su_lo * su_lo, su_hi * su_hi))
-
-        count = 0
-        for k in range(ti.cast(lists[b, n_tiles + 1, 0, 0], ti.i32)):
-            src = ti.cast(lists[b, n_tiles, SRC, k], ti.i32)
-            if bound_meets_tile(lists, b, n_tiles, src, su_lo, su_hi, sv_lo, sv_hi, slack):
-                key = lists[b, n_tiles, KEY, k]
-                lists[b, tile_id, KEY, count] = key
-                lists[b, tile_id, TILE_KEY, count] = ti.max(key, lists[b, n_tiles, NUMER, src] / d_max)
-                lists[b, tile_id, ROW, count] = lists[b, n_tiles, ROW, src]
-                count += 1
-
-        # Cast the tile's rays, nearest candidates first, until the next (whose key
-        # bounds all later ones) can only be farther than the hit already found; a
-        # candidate whose tile key already says so is skipped.
+        u0, u1, v0, v1 = tile_pixels(tile_id, tile, height, width)
+        count = tile_list(cams, lists, b, tile_id, n_tiles, u0, u1, v0, v1, height, width)
         for u in range(u0, u1 + 1):
-            su = pixel_slope(u, height) * tan_y
             for v in range(v0, v1 + 1):
-                d = forward + su * up + pixel_slope(v, width) * tan_x * left
-                t_best = ti.min(ray_plane_z(o, d, ground), ray_plane_z(o, d, ceiling), max_depth)
-                for k in range(count):
-                    if lists[b, tile_id, KEY, k] >= t_best:
-                        break
-                    if lists[b, tile_id, TILE_KEY, k] < t_best:
-                        row = ti.cast(lists[b, tile_id, ROW, k], ti.i32)
-                        t_best = ti.min(t_best, ray_row(prims, cams, sb, row, o, d, drone_radius, drone_height))
-                depth[b, u, v] = t_best
+                depth[b, u, v] = cast_ray(prims, cams, lists, b, tile_id, count, u, v, height, width, max_depth,
+                                          drone_radius, drone_height)
 
 
 _scratch: dict = {}
@@ -489,21 +506,30 @@ def render_depth(scene: Scene, pos: torch.Tensor, R: torch.Tensor, width: int = 
     positions pos, as spheroids (see the module docstring); the scene batch may be B / G.
     `max_depth`: depths beyond it read max_depth (exactly `render_depth(...).clamp(max=
     max_depth)`, faster: what lies beyond is culled)."""
+    B, fov = _check_render(scene, pos, R, width, height, tile, fov_x_half_tan, swarm)
+    depth = torch.empty(B, height, width, dtype=pos.dtype, device=pos.device)
+    if B:
+        render_kernel(*_kernel_inputs(scene, pos, R, fov, width, height, tile, swarm, depth), int(tile),
+                      int(bool(cull)), *(swarm or SINGLE).kernel_args(), float(max_depth))
+    return depth
+
+
+def _check_render(scene, pos, R, width, height, tile, fov_x_half_tan, swarm) -> tuple[int, torch.Tensor]:
+    """(B, fov [B]) of a valid render call; ValueError naming the problem otherwise."""
     B = check_camera(scene, pos, R, swarm)
     if width < 1 or height < 1 or tile < 1:
         raise ValueError(f"width, height and tile must be >= 1, got {width}, {height}, {tile}")
-    fov = check_fov(fov_x_half_tan, B, pos.dtype).to(pos.device)
-    depth = torch.empty(B, height, width, dtype=pos.dtype, device=pos.device)
-    if B == 0:
-        return depth
+    return B, check_fov(fov_x_half_tan, B, pos.dtype).to(pos.device)
+
+
+def _kernel_inputs(scene, pos, R, fov, width, height, tile, swarm, out) -> tuple:
+    """(prims, cams, lists, out): the render kernels' packed scene, cameras and scratch."""
+    B = pos.shape[0]
     prims = scene.packed().to(pos.device)
     cams = torch.cat([pos.detach(), R.detach().reshape(B, 9), fov[:, None]], dim=1)
     num_tiles = ((height + tile - 1) // tile) * ((width + tile - 1) // tile)
-    group, radius, height_ratio = (swarm or SINGLE).kernel_args()
-    lists = _tile_lists(B, num_tiles + 2, prims.shape[1] - 1 + group - 1)
-    render_kernel(prims, cams, lists, depth, int(tile), int(bool(cull)), group, radius, height_ratio,
-                  float(max_depth))
-    return depth
+    group = (swarm or SINGLE).group_size
+    return prims, cams, _tile_lists(B, num_tiles + 2, prims.shape[1] - 1 + group - 1), out
 
 
 def camera_rotation(R: torch.Tensor, pitch_deg: float | torch.Tensor) -> torch.Tensor:
@@ -600,6 +626,71 @@ def depth_to_policy_input(depth: torch.Tensor, noise_std: float = DEPTH_NOISE_ST
     out = torch.empty(depth.shape[0], depth.shape[1] // POLICY_POOL, depth.shape[2] // POLICY_POOL,
                       dtype=depth.dtype, device=depth.device)
     policy_input_kernel(depth, out, seed, float(noise_std))
+    return out
+
+
+PRUNE_SLACK = 1e-6
+"""Relative widening of the depth below which a pixel can still raise its block's max
+(`render_policy_input`): far above float32 rounding of the depth (6e-8)."""
+
+
+@ti.kernel
+def render_policy_input_kernel(prims: ti.types.ndarray(), cams: ti.types.ndarray(), lists: ti.types.ndarray(),
+                               out: ti.types.ndarray(), tile: ti.i32, group: ti.i32, drone_radius: ti.f64,
+                               drone_height: ti.f64, seed: ti.u32, noise_std: ti.f64):
+    """out [B, H / 4, W / 4] = policy_input_kernel of render_kernel(max_depth=24), in one
+    launch (arguments as render_kernel's; tile a multiple of POLICY_POOL). A block's max
+    of x = 3 / clamp(d, 0.3, 24) - 0.6 + noise only grows, so once it holds `best` a
+    pixel with noise n matters only if its depth is below 3 / (best + 0.6 - n): its ray
+    stops there (the same value whenever it matters, so the same input)."""
+    height, width = out.shape[1] * POLICY_POOL, out.shape[2] * POLICY_POOL
+    n_tiles = ((height + tile - 1) // tile) * ((width + tile - 1) // tile)
+    for b in range(out.shape[0]):
+        image_list(prims, cams, lists, b, n_tiles, height, width, group, 1, drone_radius, DEPTH_CLAMP[1])
+    for b, tile_id in ti.ndrange(out.shape[0], n_tiles):
+        u0, u1, v0, v1 = tile_pixels(tile_id, tile, height, width)
+        count = tile_list(cams, lists, b, tile_id, n_tiles, u0, u1, v0, v1, height, width)
+        for i in range(u0 // POLICY_POOL, u1 // POLICY_POOL + 1):
+            for j in range(v0 // POLICY_POOL, v1 // POLICY_POOL + 1):
+                best = -INF
+                for di in range(POLICY_POOL):
+                    for dj in range(POLICY_POOL):
+                        u, v = i * POLICY_POOL + di, j * POLICY_POOL + dj
+                        noise = 0.0
+                        if noise_std > 0.0:
+                            noise = noise_std * gaussian_noise(seed, ti.cast((b * height + u) * width + v, ti.u32))
+                        bound = DEPTH_CLAMP[1]
+                        threshold = best + DEPTH_INPUT_OFFSET - noise
+                        if threshold > 0.0:
+                            bound = ti.min(bound, DEPTH_INPUT_SCALE / threshold * (1.0 + PRUNE_SLACK))
+                        t = cast_ray(prims, cams, lists, b, tile_id, count, u, v, height, width, bound,
+                                     drone_radius, drone_height)
+                        if t < bound or bound == DEPTH_CLAMP[1]:
+                            out[b, i, j] = t  # rounds the depth to out's dtype, as the depth image does
+                            d = ti.min(ti.max(ti.cast(out[b, i, j], ti.f64), DEPTH_CLAMP[0]), DEPTH_CLAMP[1])
+                            x = DEPTH_INPUT_SCALE / d - DEPTH_INPUT_OFFSET
+                            if noise_std > 0.0:
+                                x += noise
+                            best = ti.max(best, x)
+                out[b, i, j] = best
+
+
+def render_policy_input(scene: Scene, pos: torch.Tensor, R: torch.Tensor, width: int = DEFAULT_WIDTH,
+                        height: int = DEFAULT_HEIGHT, fov_x_half_tan: float | torch.Tensor = DEFAULT_FOV_X_HALF_TAN,
+                        noise_std: float = DEPTH_NOISE_STD, generator: torch.Generator = None,
+                        swarm: Swarm | None = None, tile: int = TILE) -> torch.Tensor:
+    """The policy input [B, height / 4, width / 4] of the cameras, equal to
+    `depth_to_policy_input(render_depth(..., max_depth=24), noise_std, generator)`
+    (same draws from `generator`) in one kernel launch that casts each ray only as far as
+    can still change its 4 x 4 block's max (tested equal)."""
+    B, fov = _check_render(scene, pos, R, width, height, tile, fov_x_half_tan, swarm)
+    if height % POLICY_POOL or width % POLICY_POOL or tile % POLICY_POOL:
+        raise ValueError(f"height, width and tile must be multiples of {POLICY_POOL}, got {height}, {width}, {tile}")
+    seed = int(torch.randint(0, 2**32 - 1, (1,), generator=generator)) if noise_std > 0 else 0
+    out = torch.empty(B, height // POLICY_POOL, width // POLICY_POOL, dtype=pos.dtype, device=pos.device)
+    if B:
+        render_policy_input_kernel(*_kernel_inputs(scene, pos, R, fov, width, height, tile, swarm, out), int(tile),
+                                   *(swarm or SINGLE).kernel_args(), seed, float(noise_std))
     return out
 
 
