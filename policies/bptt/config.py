@@ -265,8 +265,8 @@ PRESETS = {
     "single-agent": "the published single_agent.args: speed multiplier 4, camera pitch 20 deg, ground "
                     "voxels, random scene yaw, yaw drift, code-form avoidance with clearance 3.0, collision 7.5",
     "quick": "a CPU-sized run that learns visibly in minutes: B 32, 90 steps, 300 iterations, lr 2e-3",
-    "odometry-free": "paper without the velocity input, with yaw drift (no position either); "
-                     "velocity-estimate MSE at weight 2",
+    "odometry-free": "single-agent without the velocity input (the published single_agent.args with --no_odom): "
+                     "yaw drift, so no position either; velocity-estimate MSE at weight 2",
     "bptt": "paper without gradient decay (alpha = 0): the paper's ablation",
     "tiny": "seconds, for tests: B 4, 12 steps, 4 iterations",
     "swarm": "the published multi_agent.args: groups of 4 or 8 drones per scene (drawn per iteration) that "
@@ -281,12 +281,11 @@ def preset(name: str) -> TrainConfig:
     """The TrainConfig of a preset in `PRESETS`."""
     if name == "paper":
         return TrainConfig()
-    if name == "single-agent":
+    if name in ("single-agent", "odometry-free"):
         return TrainConfig(speed_multiplier=4.0, ground_voxels=True, scene_yaw_rotation=True, yaw_drift=True,
                            obstacle_loss="code", loss_clearance=3.0, loss_collision=7.5,
+                           use_velocity=name == "single-agent",
                            sim=SimConfig(camera_pitch_deg=20.0, camera_fov_x_half_tan=0.82))
-    if name == "odometry-free":
-        return TrainConfig(use_velocity=False, yaw_drift=True)
     if name == "bptt":
         return TrainConfig(sim=SimConfig(decay_alpha=0.0))
     if name == "quick":
