@@ -286,3 +286,19 @@ def test_swap_classification_on_scripted_trajectories():
     late = classify_swarm(p, start, goal, dt, scene, 6, drone_radius=0.15)
     assert late.timeout.tolist() == [True] and not bool(late.collision.any())
     assert summarize_swarm(late)["completion_time"] is None
+
+
+def test_swap_figure_shows_the_paths_not_the_whole_wall():
+    from types import SimpleNamespace
+
+    from policies.evaluation.figures import SWARM_VIEW_MARGIN, plt, swarm_trajectories_figure
+
+    scene, p, start, goal = scripted_swap()
+    traj = SimpleNamespace(p=p, start=start, goal=goal, dt=torch.full(p.shape[:2], 1.0 / 15, dtype=F64))
+    fig = swarm_trajectories_figure(traj, scene, 6)
+    (x0, x1), (y0, y1) = fig.axes[0].get_xlim(), fig.axes[0].get_ylim()
+    plt.close(fig)
+    reach = torch.cat([p.reshape(-1, 3), start, goal])
+    assert x0 == pytest.approx(float(reach[:, 0].min()) - SWARM_VIEW_MARGIN)
+    assert y1 == pytest.approx(float(reach[:, 1].max()) + SWARM_VIEW_MARGIN)
+    assert y1 - y0 < 20, "the wall runs on for 60 m either side; the view stays on the drones"

@@ -129,11 +129,21 @@ def swarm_trajectories_figure(traj, scene, group_size: int, run: int = 0, end_st
         ax.plot(p[second, j, 0], p[second, j, 1], ".", color=colour, ms=4, mec="k", mew=0.3)
         ax.plot(start[j, 0], start[j, 1], "o", color=colour, ms=7, mec="k")
         ax.plot(goal[j, 0], goal[j, 1], "*", color=colour, ms=12, mec="k")
+    # The view: the drones' paths, starts and goals with a margin (a swap wall runs on
+    # for 60 m either side).
+    points = np.concatenate([p.reshape(-1, 3), start, goal])
+    low, high = points[:, :2].min(axis=0) - SWARM_VIEW_MARGIN, points[:, :2].max(axis=0) + SWARM_VIEW_MARGIN
+    ax.set_xlim(low[0], high[0])
+    ax.set_ylim(low[1], high[1])
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.text(0.01, 0.01, f"pale -> full: t = 0 -> {t[-1]:.1f} s; dots every 1 s", transform=ax.transAxes, fontsize=8)
     return fig
+
+
+SWARM_VIEW_MARGIN = 1.5
+"""Metres shown around the swarm's paths, starts and goals."""
 
 
 def trajectory_figures(traj, scene=None) -> dict:
