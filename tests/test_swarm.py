@@ -300,5 +300,6 @@ def test_swap_figure_shows_the_paths_not_the_whole_wall():
     plt.close(fig)
     reach = torch.cat([p.reshape(-1, 3), start, goal])
     assert x0 == pytest.approx(float(reach[:, 0].min()) - SWARM_VIEW_MARGIN)
+    assert x1 == pytest.approx(float(reach[:, 0].max()) + SWARM_VIEW_MARGIN)
     assert y1 == pytest.approx(float(reach[:, 1].max()) + SWARM_VIEW_MARGIN)
     assert y1 - y0 < 20, "the wall runs on for 60 m either side; the view stays on the drones"
