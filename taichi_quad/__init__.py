@@ -13,7 +13,7 @@ from .config import SimConfig
 from .distance import nearest_point, obstacle_distance
 from .env import QuadEnv
 from .eval_scenes import SCENE_FAMILIES, scene_family, scene_family_names
-from .render import NO_HIT_DEPTH, camera_rotation, depth_to_policy_input, render_depth, render_policy_input
+from .render import NO_HIT_DEPTH, camera_rotation, depth_to_policy_input, render_depth
 from .scene import Scene, load_scene, save_scene
 from .training_scenes import random_scenes
 
@@ -21,5 +21,5 @@ __version__ = "0.1.0"
 __all__ = ["init", "device", "SimConfig", "QuadEnv", "__version__",
            "Scene", "load_scene", "save_scene", "random_scenes",
            "SCENE_FAMILIES", "scene_family", "scene_family_names",
-           "NO_HIT_DEPTH", "camera_rotation", "depth_to_policy_input", "render_depth", "render_policy_input",
+           "NO_HIT_DEPTH", "camera_rotation", "depth_to_policy_input", "render_depth",
            "nearest_point", "obstacle_distance"]

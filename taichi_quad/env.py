@@ -260,17 +260,11 @@ class QuadEnv:
                             max_depth=max_depth)
 
     def depth_input(self, generator: torch.Generator | None = None) -> torch.Tensor:
-        """The policy's depth input `[B, 12, 16]`: normalised, noised, max-pooled
-        (`render.render_policy_input`: the depth image's pooled input in one launch)."""
-        from .render import depth_to_policy_input, render_policy_input
-        c = self.config
-        generator = generator if generator is not None else self.generator
-        if self.scene is None:
-            return depth_to_policy_input(self.render_depth(), c.depth_noise_std, generator)
-        return render_policy_input(self.scene, self.p.detach().contiguous(), self.camera_rotation().contiguous(),
-                                   width=c.depth_width, height=c.depth_height,
-                                   fov_x_half_tan=self.camera_fov_x_half_tan, noise_std=c.depth_noise_std,
-                                   generator=generator, swarm=self.swarm)
+        """The policy's depth input `[B, 12, 16]`: normalised, noised, max-pooled. The
+        input clamps depth at 24 m, so the image is rendered only that far (exact)."""
+        from .render import DEPTH_CLAMP, depth_to_policy_input
+        return depth_to_policy_input(self.render_depth(max_depth=DEPTH_CLAMP[1]), self.config.depth_noise_std,
+                                     generator if generator is not None else self.generator)
 
     def obstacle_distance(self, points: torch.Tensor) -> torch.Tensor:
         """Signed distance from `points [B, K, 3]` to the nearest obstacle surface,

@@ -376,18 +376,23 @@ def tile_list(cams: ti.template(), lists: ti.template(), b, tile_id, n_tiles, u0
 
 
 @ti.func
-def cast_ray(prims: ti.template(), cams: ti.template(), lists: ti.template(), b, tile_id, count, u, v, height, width,
-             bound, drone_radius, drone_height):
-    """Depth of pixel (u, v) of camera b, or `bound` if nothing is nearer: the tile's
+def tile_camera(prims: ti.template(), cams: ti.template(), b, height, width):
+    """What every ray of camera b needs, loaded once per tile: (scene index, o, forward,
+    left, up, tan_x, tan_y, ground, ceiling)."""
+    sb = b // (cams.shape[0] // prims.shape[0])
+    o, forward, left, up, tan_x = load_camera(cams, b)
+    return (sb, o, forward, left, up, tan_x, tan_x * height / width, prims[sb, 0, HEADER_GROUND],
+            prims[sb, 0, HEADER_CEILING])
+
+
+@ti.func
+def cast_ray(prims: ti.template(), cams: ti.template(), lists: ti.template(), b, tile_id, count, sb, o, d, ground,
+             ceiling, bound, drone_radius, drone_height):
+    """Depth along ray d from o of camera b, or `bound` if nothing is nearer: the tile's
     candidates nearest first, until the next (whose key bounds all later ones) can only
     be farther than the hit already found; a candidate whose tile key already says so is
     skipped. Ground and ceiling first."""
-    sb = b // (cams.shape[0] // prims.shape[0])
-    o, forward, left, up, tan_x = load_camera(cams, b)
-    tan_y = tan_x * height / width
-    d = forward + pixel_slope(u, height) * tan_y * up + pixel_slope(v, width) * tan_x * left
-    t_best = ti.min(ray_plane_z(o, d, prims[sb, 0, HEADER_GROUND]), ray_plane_z(o, d, prims[sb, 0, HEADER_CEILING]),
-                    bound)
+    t_best = ti.min(ray_plane_z(o, d, ground), ray_plane_z(o, d, ceiling), bound)
     for k in range(count):
         if lists[b, tile_id, KEY, k] >= t_best:
             break
@@ -414,10 +419,13 @@ def render_kernel(prims: ti.types.ndarray(), cams: ti.types.ndarray(), lists: ti
     for b, tile_id in ti.ndrange(depth.shape[0], n_tiles):
         u0, u1, v0, v1 = tile_pixels(tile_id, tile, height, width)
         count = tile_list(cams, lists, b, tile_id, n_tiles, u0, u1, v0, v1, height, width)
+        sb, o, forward, left, up, tan_x, tan_y, ground, ceiling = tile_camera(prims, cams, b, height, width)
         for u in range(u0, u1 + 1):
+            su = pixel_slope(u, height) * tan_y
             for v in range(v0, v1 + 1):
-                depth[b, u, v] = cast_ray(prims, cams, lists, b, tile_id, count, u, v, height, width, max_depth,
-                                          drone_radius, drone_height)
+                d = forward + su * up + pixel_slope(v, width) * tan_x * left
+                depth[b, u, v] = cast_ray(prims, cams, lists, b, tile_id, count, sb, o, d, ground, ceiling,
+                                          max_depth, drone_radius, drone_height)
 
 
 _scratch: dict = {}
@@ -626,71 +634,6 @@ def depth_to_policy_input(depth: torch.Tensor, noise_std: float = DEPTH_NOISE_ST
     out = torch.empty(depth.shape[0], depth.shape[1] // POLICY_POOL, depth.shape[2] // POLICY_POOL,
                       dtype=depth.dtype, device=depth.device)
     policy_input_kernel(depth, out, seed, float(noise_std))
-    return out
-
-
-PRUNE_SLACK = 1e-6
-"""Relative widening of the depth below which a pixel can still raise its block's max
-(`render_policy_input`): far above float32 rounding of the depth (6e-8)."""
-
-
-@ti.kernel
-def render_policy_input_kernel(prims: ti.types.ndarray(), cams: ti.types.ndarray(), lists: ti.types.ndarray(),
-                               out: ti.types.ndarray(), tile: ti.i32, group: ti.i32, drone_radius: ti.f64,
-                               drone_height: ti.f64, seed: ti.u32, noise_std: ti.f64):
-    """out [B, H / 4, W / 4] = policy_input_kernel of render_kernel(max_depth=24), in one
-    launch (arguments as render_kernel's; tile a multiple of POLICY_POOL). A block's max
-    of x = 3 / clamp(d, 0.3, 24) - 0.6 + noise only grows, so once it holds `best` a
-    pixel with noise n matters only if its depth is below 3 / (best + 0.6 - n): its ray
-    stops there (the same value whenever it matters, so the same input)."""
-    height, width = out.shape[1] * POLICY_POOL, out.shape[2] * POLICY_POOL
-    n_tiles = ((height + tile - 1) // tile) * ((width + tile - 1) // tile)
-    for b in range(out.shape[0]):
-        image_list(prims, cams, lists, b, n_tiles, height, width, group, 1, drone_radius, DEPTH_CLAMP[1])
-    for b, tile_id in ti.ndrange(out.shape[0], n_tiles):
-        u0, u1, v0, v1 = tile_pixels(tile_id, tile, height, width)
-        count = tile_list(cams, lists, b, tile_id, n_tiles, u0, u1, v0, v1, height, width)
-        for i in range(u0 // POLICY_POOL, u1 // POLICY_POOL + 1):
-            for j in range(v0 // POLICY_POOL, v1 // POLICY_POOL + 1):
-                best = -INF
-                for di in range(POLICY_POOL):
-                    for dj in range(POLICY_POOL):
-                        u, v = i * POLICY_POOL + di, j * POLICY_POOL + dj
-                        noise = 0.0
-                        if noise_std > 0.0:
-                            noise = noise_std * gaussian_noise(seed, ti.cast((b * height + u) * width + v, ti.u32))
-                        bound = DEPTH_CLAMP[1]
-                        threshold = best + DEPTH_INPUT_OFFSET - noise
-                        if threshold > 0.0:
-                            bound = ti.min(bound, DEPTH_INPUT_SCALE / threshold * (1.0 + PRUNE_SLACK))
-                        t = cast_ray(prims, cams, lists, b, tile_id, count, u, v, height, width, bound,
-                                     drone_radius, drone_height)
-                        if t < bound or bound == DEPTH_CLAMP[1]:
-                            out[b, i, j] = t  # rounds the depth to out's dtype, as the depth image does
-                            d = ti.min(ti.max(ti.cast(out[b, i, j], ti.f64), DEPTH_CLAMP[0]), DEPTH_CLAMP[1])
-                            x = DEPTH_INPUT_SCALE / d - DEPTH_INPUT_OFFSET
-                            if noise_std > 0.0:
-                                x += noise
-                            best = ti.max(best, x)
-                out[b, i, j] = best
-
-
-def render_policy_input(scene: Scene, pos: torch.Tensor, R: torch.Tensor, width: int = DEFAULT_WIDTH,
-                        height: int = DEFAULT_HEIGHT, fov_x_half_tan: float | torch.Tensor = DEFAULT_FOV_X_HALF_TAN,
-                        noise_std: float = DEPTH_NOISE_STD, generator: torch.Generator = None,
-                        swarm: Swarm | None = None, tile: int = TILE) -> torch.Tensor:
-    """The policy input [B, height / 4, width / 4] of the cameras, equal to
-    `depth_to_policy_input(render_depth(..., max_depth=24), noise_std, generator)`
-    (same draws from `generator`) in one kernel launch that casts each ray only as far as
-    can still change its 4 x 4 block's max (tested equal)."""
-    B, fov = _check_render(scene, pos, R, width, height, tile, fov_x_half_tan, swarm)
-    if height % POLICY_POOL or width % POLICY_POOL or tile % POLICY_POOL:
-        raise ValueError(f"height, width and tile must be multiples of {POLICY_POOL}, got {height}, {width}, {tile}")
-    seed = int(torch.randint(0, 2**32 - 1, (1,), generator=generator)) if noise_std > 0 else 0
-    out = torch.empty(B, height // POLICY_POOL, width // POLICY_POOL, dtype=pos.dtype, device=pos.device)
-    if B:
-        render_policy_input_kernel(*_kernel_inputs(scene, pos, R, fov, width, height, tile, swarm, out), int(tile),
-                                   *(swarm or SINGLE).kernel_args(), seed, float(noise_std))
     return out
 
 

@@ -332,45 +332,6 @@ def test_fused_policy_input_kernel_matches_eager_twin_and_noise_varies_with_seed
 
 
 
-@pytest.mark.parametrize("dtype, noise_std", [(torch.float32, 0.02), (torch.float64, 0.02), (torch.float32, 0.0)])
-def test_render_policy_input_equals_render_then_pool(dtype, noise_std):
-    """The one-launch input (rays pruned once they cannot change their block's max)
-    against rendering the image and pooling it, with the same generator draws; cameras
-    down the corridor, inside the forest and looking anywhere, and a swarm. Equal to the
-    rounding of the noise's addition (Taichi's fast math may fuse it differently in the
-    two kernels); a ray pruned too early would change a value by 1e-3 or more."""
-    from taichi_quad.render import render_policy_input
-    from taichi_quad.swarm import Swarm
-    scene, start, goal, _ = random_scenes(8, torch.Generator().manual_seed(44), yaw_rotation=True, dtype=dtype)
-    pos, R = random_poses(scene, 8, seed=45, dtype=dtype)
-    pos[:4], R[:4] = (x.to(dtype) for x in frontal_cameras(start[:4].double(), goal[:4].double()))
-    fov = torch.linspace(0.78, 0.86, 8, dtype=dtype)
-    fused = render_policy_input(scene, pos, R, fov_x_half_tan=fov, noise_std=noise_std,
-                                generator=torch.Generator().manual_seed(7))
-    image = render_depth(scene, pos, R, fov_x_half_tan=fov, max_depth=24.0)
-    pooled = depth_to_policy_input(image, noise_std=noise_std, generator=torch.Generator().manual_seed(7))
-    tol = {"rtol": 0.0, "atol": 1e-12 if dtype == torch.float64 else 1e-5}
-    assert fused.dtype == dtype
-    torch.testing.assert_close(fused, pooled, **tol)
-    assert (image < 24.0).float().mean() > 0.3 and (image >= 24.0).any()
-    swarm = Swarm(group_size=4, radius=0.15, height_ratio=0.25)
-    near = pos.clone()
-    near[1::2] = near[0::2] + torch.tensor([1.0, 0.2, 0.0], dtype=dtype)  # pairs that see each other
-    shared = Scene.create(spheres=scene.spheres[:2], cylinders=scene.cylinders[:2], boxes=scene.boxes[:2],
-                          ground_z=0.0, dtype=dtype)
-    fused = render_policy_input(shared, near, R, noise_std=noise_std, swarm=swarm, generator=torch.Generator())
-    pooled = depth_to_policy_input(render_depth(shared, near, R, swarm=swarm, max_depth=24.0), noise_std=noise_std,
-                                   generator=torch.Generator())
-    torch.testing.assert_close(fused, pooled, **tol)
-
-
-def test_render_policy_input_rejects_sizes_that_do_not_pool():
-    from taichi_quad.render import render_policy_input
-    with pytest.raises(ValueError, match="multiples of 4"):
-        render_policy_input(one_sphere((3.0, 0.0, 0.0), 1.0), ORIGIN, EYE, width=62)
-    with pytest.raises(ValueError, match="multiples of 4"):
-        render_policy_input(one_sphere((3.0, 0.0, 0.0), 1.0), ORIGIN, EYE, tile=6)
-
 def test_pixel_noise_is_standard_normal_and_uncorrelated_and_is_what_the_input_adds():
     from taichi_quad.render import pixel_noise
 

@@ -211,11 +211,9 @@ def bench_render(batch_size: int = 64, width: int = 64, height: int = 48) -> dic
     Taichi kernel on cameras on the start-goal line, facing the goal, pitched up 10
     degrees; the frontal row: cameras at the start of the same scenes looking level down
     the corridor (along x, towards the goal's side), every obstacle ahead of them; and
-    nearest points, 10 per env; the policy-input row: `render_policy_input` (the depth
-    image's pooled, noised policy input in one launch, rays cast only as far as can
-    change it) of the training cameras, counted as the image's rays; the swarm rows: the same for B = 64 drones in
+    nearest points, 10 per env; the swarm rows: the same for B = 64 drones in
     groups of 8 sharing a scene (`group_scenes`), each seeing and counting the other 7 (on the running device)."""
-    from taichi_quad import camera_rotation, device, nearest_point, random_scenes, render_depth, render_policy_input
+    from taichi_quad import camera_rotation, device, nearest_point, random_scenes, render_depth
 
     g = torch.Generator().manual_seed(0)
     scene, start, goal, _ = random_scenes(batch_size, g)
@@ -236,7 +234,6 @@ def bench_render(batch_size: int = 64, width: int = 64, height: int = 48) -> dic
     frontal_pos = start.contiguous().to(device())
     frontal_s = _timeit(lambda: render_depth(scene, frontal_pos, frontal_R, width, height), 50)
     nearest_s = _timeit(lambda: nearest_point(scene, points), 200)
-    input_s = _timeit(lambda: render_policy_input(scene, pos, R, width, height), 50)
     from taichi_quad.swarm import Swarm, group_scenes
 
     swarm = Swarm(group_size=8)
@@ -252,8 +249,6 @@ def bench_render(batch_size: int = 64, width: int = 64, height: int = 48) -> dic
     return {
         "render_mrays_per_s": rays / taichi_s / 1e6,
         "render_ms": 1e3 * taichi_s,
-        "render_policy_input_mrays_per_s": rays / input_s / 1e6,
-        "render_policy_input_ms": 1e3 * input_s,
         "render_frontal_mrays_per_s": rays / frontal_s / 1e6,
         "render_frontal_ms": 1e3 * frontal_s,
         "nearest_point_ms": 1e3 * nearest_s,
