@@ -104,10 +104,10 @@ class _RecordingPolicy:
 class _RecordingEnv(QuadEnv):
     """A QuadEnv that keeps every rendered depth image."""
 
-    def render_depth(self):
-        image = super().render_depth()
+    def render_depth(self, max_depth: float | None = None):
+        image = super().render_depth()  # recorded whole (to NO_HIT_DEPTH), as a camera gives it
         self.frames.append(image.detach().clone())
-        return image
+        return image if max_depth is None else image.clamp(max=max_depth)
 
 
 def record_steps(policy: CRNNPolicy, cfg, steps: int = 40, seed: int = 0) -> RecordedSteps:
