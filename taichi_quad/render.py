@@ -203,14 +203,17 @@ BOUND_MIN_GAP = 1e-4
 """Bounds only where a^2 - rho^2 (|V2|^2 - r^2) exceeds this fraction of a^2 (|V2|^2), so
 their rounding stays far below CONE_MARGIN; nearer rows get BOUND_ALL."""
 
-# List columns. Slot T (the image's list, sorted by key): KEY (lower bound on the depth
-# of any hit), SRC (where its entry lies). Entry k of slot T (unsorted): ROW, KIND,
-# P0..P5 (the bound), NUMER (cylinders: |V2| - r, the tile's key is then NUMER / d_max
-# if larger than KEY; balls: -INF, their KEY holds for every tile).
-# A tile's slot: KEY, TILE_KEY, ROW in the image's order.
+# The lists of camera b: lists[b, column, entry]. Tile t owns columns TILE_COLUMNS t +
+# (KEY, TILE_KEY, ROW): its kept entries in the image's order. The image list owns the
+# LIST_COLUMNS columns from TILE_COLUMNS T on: sorted by key, KEY (lower bound on the
+# depth of any hit) and SRC (where its entry lies); entry k unsorted: ROW, KIND, P0..P5
+# (the bound), NUMER (cylinders: |V2| - r, the tile's key is then NUMER / d_max if
+# larger than KEY; balls: -INF, their KEY holds for every tile). The next column holds
+# the image list's count.
 KEY, SRC, ROW, KIND, P0, NUMER = 0, 1, 2, 3, 4, 10
 TILE_KEY = 1
 LIST_COLUMNS = 11
+TILE_COLUMNS = 3
 
 
 @ti.func
@@ -234,7 +237,7 @@ def half_plane(g, f2, u2, l2):
 def screen_bound(prims: ti.template(), cams: ti.template(), lists: ti.template(), b, at, slot, sb, row, o,
                  forward, left, up, drone_radius):
     """Write row `row`'s screen bound (KIND, P0..P5) and NUMER into entry `slot` of
-    list `at` of camera b."""
+    camera b's list whose first column is `at`."""
     n_rows = prims.shape[1]
     kind = PRIM_SPHERE
     centre = vec3(0.0, 0.0, 0.0)
@@ -271,25 +274,25 @@ def screen_bound(prims: ti.template(), cams: ti.template(), lists: ti.template()
             g2 = -(q * v2 + radius * perp) / dist2
             p[0], p[1], p[2] = half_plane(g1, f2, u2, l2)
             p[3], p[4], p[5] = half_plane(g2, f2, u2, l2)
-    lists[b, at, KIND, slot] = bound
+    lists[b, at + KIND, slot] = bound
     for c in ti.static(range(6)):
-        lists[b, at, P0 + c, slot] = p[c]
-    lists[b, at, NUMER, slot] = numer
+        lists[b, at + P0 + c, slot] = p[c]
+    lists[b, at + NUMER, slot] = numer
 
 
 @ti.func
 def bound_meets_tile(lists: ti.template(), b, at, k, su_lo, su_hi, sv_lo, sv_hi, slack):
     """Does entry k's screen bound meet the tile's slope rectangle?"""
-    bound = ti.cast(lists[b, at, KIND, k], ti.i32)
+    bound = ti.cast(lists[b, at + KIND, k], ti.i32)
     keep = True
     if bound == BOUND_RECT:
-        keep = (lists[b, at, P0 + 1, k] >= sv_lo and lists[b, at, P0, k] <= sv_hi
-                and lists[b, at, P0 + 3, k] >= su_lo and lists[b, at, P0 + 2, k] <= su_hi)
+        keep = (lists[b, at + P0 + 1, k] >= sv_lo and lists[b, at + P0, k] <= sv_hi
+                and lists[b, at + P0 + 3, k] >= su_lo and lists[b, at + P0 + 2, k] <= su_hi)
     elif bound == BOUND_WEDGE:
         for h in ti.static(range(2)):
-            c0 = lists[b, at, P0 + 3 * h, k]
-            cu = lists[b, at, P0 + 3 * h + 1, k]
-            cv = lists[b, at, P0 + 3 * h + 2, k]
+            c0 = lists[b, at + P0 + 3 * h, k]
+            cu = lists[b, at + P0 + 3 * h + 1, k]
+            cv = lists[b, at + P0 + 3 * h + 2, k]
             if c0 + ti.max(cu * su_lo, cu * su_hi) + ti.max(cv * sv_lo, cv * sv_hi) < -slack:
                 keep = False
     return keep
@@ -304,6 +307,7 @@ def image_list(prims: ti.template(), cams: ti.template(), lists: ti.template(), 
     SRC) pairs, once per image), into slot n_tiles; the count into [b, n_tiles + 1, 0, 0]."""
     n_prims = prims.shape[1] - 1
     n_rows = prims.shape[1]
+    img = n_tiles * TILE_COLUMNS  # the image list's first column
     sb = b // (cams.shape[0] // prims.shape[0])
     o, forward, left, up, tan_x = load_camera(cams, b)
     tan_y = tan_x * height / width
@@ -326,20 +330,20 @@ def image_list(prims: ti.template(), cams: ti.template(), lists: ti.template(), 
                     keep = prims[sb, row, 0] >= 0.0  # not a padding row
                 t_near = -INF
             if keep:
-                lists[b, n_tiles, ROW, count] = row
-                screen_bound(prims, cams, lists, b, n_tiles, count, sb, row, o, forward, left, up, drone_radius)
+                lists[b, img + ROW, count] = row
+                screen_bound(prims, cams, lists, b, img, count, sb, row, o, forward, left, up, drone_radius)
                 if cull == 0:  # the reference: every ray tests every row
-                    lists[b, n_tiles, KIND, count] = BOUND_ALL
-                    lists[b, n_tiles, NUMER, count] = -INF
+                    lists[b, img + KIND, count] = BOUND_ALL
+                    lists[b, img + NUMER, count] = -INF
                 slot = count
-                while slot > 0 and lists[b, n_tiles, KEY, slot - 1] > t_near:
-                    lists[b, n_tiles, KEY, slot] = lists[b, n_tiles, KEY, slot - 1]
-                    lists[b, n_tiles, SRC, slot] = lists[b, n_tiles, SRC, slot - 1]
+                while slot > 0 and lists[b, img + KEY, slot - 1] > t_near:
+                    lists[b, img + KEY, slot] = lists[b, img + KEY, slot - 1]
+                    lists[b, img + SRC, slot] = lists[b, img + SRC, slot - 1]
                     slot -= 1
-                lists[b, n_tiles, KEY, slot] = t_near
-                lists[b, n_tiles, SRC, slot] = count
+                lists[b, img + KEY, slot] = t_near
+                lists[b, img + SRC, slot] = count
                 count += 1
-    lists[b, n_tiles + 1, 0, 0] = count
+    lists[b, img + LIST_COLUMNS, 0] = count
 
 
 @ti.func
@@ -355,6 +359,7 @@ def tile_pixels(tile_id, tile, height, width):
 def tile_list(cams: ti.template(), lists: ti.template(), b, tile_id, n_tiles, u0, u1, v0, v1, height, width):
     """Pass 2's culling for camera b's tile: keep of the image's sorted list the rows whose
     screen bound meets the tile's slopes (order kept) in slot tile_id; returns the count."""
+    img, own = n_tiles * TILE_COLUMNS, tile_id * TILE_COLUMNS  # the image's and the tile's first columns
     tan_x = cams[b, CAM_TAN_X]
     tan_y = tan_x * height / width
     # The tile's slopes (pixel_slope falls along rows and columns).
@@ -364,13 +369,13 @@ def tile_list(cams: ti.template(), lists: ti.template(), b, tile_id, n_tiles, u0
     # |d| <= d_max for every ray of the tile (the corners are the longest).
     d_max = ti.sqrt(1.0 + ti.max(sv_lo * sv_lo, sv_hi * sv_hi) + ti.max(su_lo * su_lo, su_hi * su_hi))
     count = 0
-    for k in range(ti.cast(lists[b, n_tiles + 1, 0, 0], ti.i32)):
-        src = ti.cast(lists[b, n_tiles, SRC, k], ti.i32)
-        if bound_meets_tile(lists, b, n_tiles, src, su_lo, su_hi, sv_lo, sv_hi, slack):
-            key = lists[b, n_tiles, KEY, k]
-            lists[b, tile_id, KEY, count] = key
-            lists[b, tile_id, TILE_KEY, count] = ti.max(key, lists[b, n_tiles, NUMER, src] / d_max)
-            lists[b, tile_id, ROW, count] = lists[b, n_tiles, ROW, src]
+    for k in range(ti.cast(lists[b, img + LIST_COLUMNS, 0], ti.i32)):
+        src = ti.cast(lists[b, img + SRC, k], ti.i32)
+        if bound_meets_tile(lists, b, img, src, su_lo, su_hi, sv_lo, sv_hi, slack):
+            key = lists[b, img + KEY, k]
+            lists[b, own + KEY, count] = key
+            lists[b, own + TILE_KEY, count] = ti.max(key, lists[b, img + NUMER, src] / d_max)
+            lists[b, own + ROW, count] = lists[b, img + ROW, src]
             count += 1
     return count
 
@@ -392,12 +397,13 @@ def cast_ray(prims: ti.template(), cams: ti.template(), lists: ti.template(), b,
     candidates nearest first, until the next (whose key bounds all later ones) can only
     be farther than the hit already found; a candidate whose tile key already says so is
     skipped. Ground and ceiling first."""
+    own = tile_id * TILE_COLUMNS
     t_best = ti.min(ray_plane_z(o, d, ground), ray_plane_z(o, d, ceiling), bound)
     for k in range(count):
-        if lists[b, tile_id, KEY, k] >= t_best:
+        if lists[b, own + KEY, k] >= t_best:
             break
-        if lists[b, tile_id, TILE_KEY, k] < t_best:
-            row = ti.cast(lists[b, tile_id, ROW, k], ti.i32)
+        if lists[b, own + TILE_KEY, k] < t_best:
+            row = ti.cast(lists[b, own + ROW, k], ti.i32)
             t_best = ti.min(t_best, ray_row(prims, cams, sb, row, o, d, drone_radius, drone_height))
     return t_best
 
@@ -407,9 +413,9 @@ def render_kernel(prims: ti.types.ndarray(), cams: ti.types.ndarray(), lists: ti
                   depth: ti.types.ndarray(), tile: ti.i32, cull: ti.i32, group: ti.i32,
                   drone_radius: ti.f64, drone_height: ti.f64, max_depth: ti.f64):
     """prims [Bs, 1 + N, 8] packed scene (Bs = 1, B / group or B); cams [B, 13]: pos, R
-    row-major, tan_x (see CAM_*); lists [B, T + 2, LIST_COLUMNS, N + group - 1] float64
-    scratch: per tile (slots 0..T-1) and for the image (slot T) the kept rows, columns
-    as KEY...; the image's count at [b, T + 1, 0, 0]; depth [B, H, W] out. group,
+    row-major, tan_x (see CAM_*); lists [B, TILE_COLUMNS T + LIST_COLUMNS + 1, N + group
+    - 1] float64 scratch for the T tiles' and the image's lists (see KEY...); depth
+    [B, H, W] out. group,
     drone_radius, drone_height: the swarm's G, r, h (G = 1: no drones). Depths beyond
     max_depth are reported as max_depth."""
     height, width = depth.shape[1], depth.shape[2]
@@ -435,8 +441,8 @@ def _tile_lists(batch_size: int, num_tiles: int, num_rows: int) -> torch.Tensor:
     key = (batch_size, num_tiles, num_rows, _ti.device())
     if key not in _scratch:
         _scratch.clear()
-        _scratch[key] = torch.empty(batch_size, num_tiles, LIST_COLUMNS, max(num_rows, 1), dtype=torch.float64,
-                                    device=_ti.device())
+        _scratch[key] = torch.empty(batch_size, TILE_COLUMNS * num_tiles + LIST_COLUMNS + 1, max(num_rows, 1),
+                                    dtype=torch.float64, device=_ti.device())
     return _scratch[key]
 
 
@@ -537,7 +543,7 @@ def _kernel_inputs(scene, pos, R, fov, width, height, tile, swarm, out) -> tuple
     cams = torch.cat([pos.detach(), R.detach().reshape(B, 9), fov[:, None]], dim=1)
     num_tiles = ((height + tile - 1) // tile) * ((width + tile - 1) // tile)
     group = (swarm or SINGLE).group_size
-    return prims, cams, _tile_lists(B, num_tiles + 2, prims.shape[1] - 1 + group - 1), out
+    return prims, cams, _tile_lists(B, num_tiles, prims.shape[1] - 1 + group - 1), out
 
 
 def camera_rotation(R: torch.Tensor, pitch_deg: float | torch.Tensor) -> torch.Tensor:
