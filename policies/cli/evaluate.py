@@ -105,7 +105,7 @@ def add_parser(sub) -> None:
 
 class RowBar:
     """A tqdm bar over the rows (scene, speed) of an evaluation, episodes as postfix;
-    a callable for `evaluate(progress=...)`."""
+    a callable for `evaluate(progress=...)`, and a context that closes the bar."""
 
     def __init__(self, rows: int, episodes: int, plots: bool, quiet: bool, desc: str = "eval"):
         from tqdm import tqdm
@@ -123,18 +123,21 @@ class RowBar:
     def close(self) -> None:
         self.bar.close()
 
+    def __enter__(self) -> RowBar:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
 
 def run_evaluation(checkpoint, scenes, scene_files, speeds, episodes, seed, plots_dir, quiet, **kwargs) -> dict:
     """`evaluate` with a progress bar (unless quiet); returns the report."""
     from ..evaluation.evaluate import evaluate
 
     rows = len(speeds) * (len(scenes) + len(scene_files))
-    bar = RowBar(rows, episodes, bool(plots_dir), quiet)
-    try:
+    with RowBar(rows, episodes, bool(plots_dir), quiet) as bar:
         return evaluate(checkpoint, scenes=scenes, scene_files=scene_files, speeds=speeds, episodes=episodes,
                         seed=seed, plots_dir=plots_dir, progress=bar, **kwargs)
-    finally:
-        bar.close()
 
 
 def run(args) -> int:
@@ -189,15 +192,13 @@ def run_swarm(args) -> int:
         return 2
     speeds = args.speeds or list(DEFAULT_SWARM_SPEEDS)
     radius = {} if args.goal_radius is None else {"goal_radius": args.goal_radius}
-    bar = RowBar(len(speeds), args.episodes, bool(args.plots), args.quiet, desc=f"eval {args.task}")
     try:
-        report = evaluate_swarm(args.checkpoint, args.task, speeds=speeds, episodes=args.episodes, seed=args.seed,
-                                drone_radius=args.drone_radius, time_limit=args.time_limit, plots_dir=args.plots,
-                                progress=bar, **radius)
+        with RowBar(len(speeds), args.episodes, bool(args.plots), args.quiet, desc=f"eval {args.task}") as bar:
+            report = evaluate_swarm(args.checkpoint, args.task, speeds=speeds, episodes=args.episodes,
+                                    seed=args.seed, drone_radius=args.drone_radius, time_limit=args.time_limit,
+                                    plots_dir=args.plots, progress=bar, **radius)
     except ValueError as exc:
         print(f"taichi-quad eval: error: {exc}", file=sys.stderr)
         return 2
-    finally:
-        bar.close()
     print(format_swarm_table(report))
     return _write_outputs(report, args)

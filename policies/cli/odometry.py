@@ -44,18 +44,16 @@ def run(args) -> int:
         print(f"taichi-quad odometry-compare: error: {exc}", file=sys.stderr)
         return 2
     modes = (2 if args.odometry else 0) + (1 if args.no_odometry else 0)
-    bar = RowBar(modes * len(args.speeds) * len(args.scenes), args.episodes, True, args.quiet,
-                 desc="odometry-compare")
     try:
-        report = compare_odometry(args.odometry, args.no_odometry, args.out, speeds=args.speeds,
-                                  episodes=args.episodes, scenes=args.scenes, seed=args.seed,
-                                  drone_radius=args.drone_radius, goal_radius=args.goal_radius,
-                                  time_limit=args.time_limit, drift=drift_model(args), progress=bar)
+        with RowBar(modes * len(args.speeds) * len(args.scenes), args.episodes, True, args.quiet,
+                    desc="odometry-compare") as bar:
+            report = compare_odometry(args.odometry, args.no_odometry, args.out, speeds=args.speeds,
+                                      episodes=args.episodes, scenes=args.scenes, seed=args.seed,
+                                      drone_radius=args.drone_radius, goal_radius=args.goal_radius,
+                                      time_limit=args.time_limit, drift=drift_model(args), progress=bar)
     except ValueError as exc:
         print(f"taichi-quad odometry-compare: error: {exc}", file=sys.stderr)
         return 2
-    finally:
-        bar.close()
     print(format_compare_table(report))
     print(f"wrote {args.out}/odometry.json, " + ", ".join(report["figures"]))
     return 0
