@@ -94,7 +94,8 @@ def headline(report: dict | None) -> str:
     best = max(first, key=lambda r: r["success_rate"])
     worst = min(first, key=lambda r: r["success_rate"])
     episodes = rows[0]["episodes"]
-    return (f"success over {len(families)} families ({episodes} episodes each): {', '.join(parts)}; "
+    noun = "family" if len(families) == 1 else "families"
+    return (f"success over {len(families)} {noun} ({episodes} episodes each): {', '.join(parts)}; "
             f"at {speeds[0]:g} m/s best {best['scene']} {best['success_rate']:.0%}, "
             f"worst {worst['scene']} {worst['success_rate']:.0%}")
 
