@@ -28,6 +28,7 @@ from .bptt.config import TrainConfig
 from .bptt.trainer import make_optimizer, train_iteration
 from .evaluation.evaluate import DEFAULT_SPEEDS, evaluate, evaluate_batch, summarize
 from .network import policy_for
+from .runfolder import atomic_write_text
 
 METHODS = ("bptt_decay", "bptt_no_decay", "ppo")
 LABELS = {"bptt_decay": "BPTT with decay", "bptt_no_decay": "BPTT (alpha = 0)", "ppo": "PPO"}
@@ -77,13 +78,12 @@ def run_bptt(cfg: TrainConfig, iters: int, eval_at, evaluate_fn, log_path: str, 
     return curve
 
 
-def run_ppo(cfg: TrainConfig, iters: int, eval_at, evaluate_fn, out_dir: str, progress=print) -> list:
-    from .ppo.config import PPOConfig
+def run_ppo(cfg: TrainConfig, ppo, iters: int, eval_at, evaluate_fn, out_dir: str, progress=print) -> list:
     from .ppo.network import actor_for
     from .ppo.task import ppo_train_config
     from .ppo.trainer import train_ppo
 
-    ppo = PPOConfig(total_steps=iters * cfg.batch_size * cfg.horizon)
+    ppo = ppo.replace(total_steps=iters * cfg.batch_size * cfg.horizon)
     ppo_cfg = ppo_train_config(cfg)
     torch.manual_seed(cfg.seed)
     curve = [[0, *evaluate_fn(actor_for(ppo_cfg, ppo), ppo_cfg)]]   # an untrained actor, as BPTT's first point
@@ -102,11 +102,35 @@ def samples_to_reach(curve: list, level: float) -> int | None:
     return next((samples for samples, success, _ in curve if success >= level), None)
 
 
+def method_setup(method: str, cfg: TrainConfig, ppo, budget: int, eval_every: int, episodes: int,
+                 speed: float) -> dict:
+    """What a method's curve depends on: a finished curve in the output folder with the same
+    setup is reused, so that methods can run in separate processes into one folder."""
+    setup = {"method": method, "budget": budget, "eval_every": eval_every, "episodes": episodes,
+             "speed": speed, "config": cfg.to_dict()}
+    if method == "ppo":
+        setup["ppo"] = ppo.to_dict()
+    return json.loads(json.dumps(setup))   # as read back from curve.json (tuples as lists)
+
+
+def finished_curve(path: str, setup: dict) -> dict | None:
+    """The `curve.json` at `path` if it holds a curve of exactly `setup`, else None."""
+    try:
+        with open(path) as f:
+            saved = json.load(f)
+    except (OSError, ValueError):
+        return None
+    return saved if isinstance(saved, dict) and saved.get("setup") == setup else None
+
+
 def compare(cfg: TrainConfig, budget: int, out_dir: str, eval_every: int, episodes: int = 32,
-            speed: float = DEFAULT_SPEEDS[0], methods=METHODS, progress=print) -> dict:
+            speed: float = DEFAULT_SPEEDS[0], methods=METHODS, ppo=None, progress=print) -> dict:
     """Train every method of `methods` for `budget` samples from `cfg` (its seed, batch,
-    horizon; decay from `cfg.sim.decay_alpha`, which must be > 0); write
-    `out_dir/compare.json`, `out_dir/compare.png` and each method's log. Returns the JSON."""
+    horizon; decay from `cfg.sim.decay_alpha`, which must be > 0; PPO's hyperparameters from
+    `ppo`, a PPOConfig, Table S2 by default); write `out_dir/compare.json`,
+    `out_dir/compare.png` and each method's log and `curve.json`. A method whose
+    `out_dir/METHOD/curve.json` holds a finished curve of the same setup is not trained
+    again but read. Returns the JSON."""
     samples_per_iter = cfg.batch_size * cfg.horizon
     if budget < samples_per_iter:
         raise ValueError(f"budget {budget} is below one iteration ({samples_per_iter} samples: "
@@ -120,6 +144,14 @@ def compare(cfg: TrainConfig, budget: int, out_dir: str, eval_every: int, episod
     unknown = set(methods) - set(METHODS)
     if unknown:
         raise ValueError(f"unknown methods {sorted(unknown)}; known: {', '.join(METHODS)}")
+    if "ppo" in methods and ppo is None:
+        from .ppo.config import PPOConfig
+        ppo = PPOConfig()
+    if ppo is not None:
+        ppo.validate()
+        if samples_per_iter % ppo.minibatches:
+            raise ValueError(f"PPOConfig.minibatches = {ppo.minibatches} must divide the rollout's "
+                             f"{samples_per_iter} samples (batch_size x horizon)")
     iters = math.ceil(budget / samples_per_iter)
     every = eval_every // samples_per_iter
     eval_at = lambda it: it % every == 0
@@ -127,30 +159,40 @@ def compare(cfg: TrainConfig, budget: int, out_dir: str, eval_every: int, episod
     os.makedirs(out_dir, exist_ok=True)
     curves, wall = {}, {}
     for method in methods:
+        folder = os.path.join(out_dir, method)
+        setup = method_setup(method, cfg, ppo, budget, eval_every, episodes, speed)
+        saved = finished_curve(os.path.join(folder, "curve.json"), setup)
+        if saved is not None:
+            progress(f"{method}: reusing the finished curve in {folder}")
+            curves[method], wall[method] = saved["curve"], saved["wall_s"]
+            continue
         progress(f"{method}: {iters} iterations of {samples_per_iter} samples")
         t0 = time.time()
-        folder = os.path.join(out_dir, method)
         os.makedirs(folder, exist_ok=True)
         if method == "ppo":
-            curves[method] = run_ppo(cfg, iters, eval_at, evaluate_fn, folder, progress)
+            curves[method] = run_ppo(cfg, ppo, iters, eval_at, evaluate_fn, folder, progress)
         else:
             run_cfg = cfg if method == "bptt_decay" else cfg.replace(sim=cfg.sim.replace(decay_alpha=0.0))
             curves[method] = run_bptt(run_cfg, iters, eval_at, evaluate_fn, os.path.join(folder, "metrics.jsonl"),
                                       progress)
         wall[method] = time.time() - t0
-        with open(os.path.join(folder, "curve.json"), "w") as f:
-            json.dump({"curve": curves[method], "wall_s": wall[method]}, f)
+        atomic_json(os.path.join(folder, "curve.json"), {"curve": curves[method], "wall_s": wall[method],
+                                                         "setup": setup})
     result = {"curves": curves, "samples_to_reach_ppo_best": {}}
     if "ppo" in curves:
         best = max(success for _, success, _ in curves["ppo"])
         result["samples_to_reach_ppo_best"] = {m: samples_to_reach(c, best) for m, c in curves.items()}
-    with open(os.path.join(out_dir, "compare.json"), "w") as f:
-        json.dump(result, f, indent=1)
-    with open(os.path.join(out_dir, "compare_setup.json"), "w") as f:
-        json.dump({"budget": budget, "eval_every": eval_every, "episodes": episodes, "speed": speed,
-                   "samples_per_iteration": samples_per_iter, "wall_s": wall, "config": cfg.to_dict()}, f, indent=1)
+    atomic_json(os.path.join(out_dir, "compare.json"), result)
+    atomic_json(os.path.join(out_dir, "compare_setup.json"),
+                {"budget": budget, "eval_every": eval_every, "episodes": episodes, "speed": speed,
+                 "samples_per_iteration": samples_per_iter, "wall_s": wall, "config": cfg.to_dict(),
+                 **({"ppo": ppo.to_dict()} if "ppo" in curves else {})})
     figure(result, os.path.join(out_dir, "compare.png"), speed)
     return result
+
+
+def atomic_json(path: str, data: dict) -> None:
+    atomic_write_text(path, json.dumps(data, indent=1))
 
 
 def figure(result: dict, path: str, speed: float) -> None:

@@ -52,3 +52,25 @@ def test_cli_reports_bad_budget_in_one_line(tmp_path, capsys):
     assert main(["compare", "--budget", "1", "--preset", "tiny", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "budget" in err[0]
+
+
+def test_a_finished_curve_of_the_same_setup_is_read_not_trained_again(tmp_path):
+    out = str(tmp_path / "cmp")
+    kwargs = dict(budget=48, eval_every=48, episodes=1, speed=4.0)
+    first = compare(preset("tiny"), out_dir=out, methods=("bptt_decay",), progress=lambda m: None, **kwargs)
+    messages = []
+    both = compare(preset("tiny"), out_dir=out, methods=("bptt_decay", "bptt_no_decay"), progress=messages.append,
+                   **kwargs)
+    assert both["curves"]["bptt_decay"] == first["curves"]["bptt_decay"]
+    assert any(m.startswith("bptt_decay: reusing") for m in messages)
+    assert not any(m.startswith("bptt_no_decay: reusing") for m in messages)
+    # another setup (here the seed) trains again
+    messages.clear()
+    compare(preset("tiny").replace(seed=1), out_dir=out, methods=("bptt_decay",), progress=messages.append, **kwargs)
+    assert not any("reusing" in m for m in messages)
+
+
+def test_ppo_minibatches_that_do_not_divide_the_rollout_fail_before_training(tmp_path):
+    from policies.ppo.config import PPOConfig
+    with pytest.raises(ValueError, match="minibatches"):
+        compare(preset("tiny"), budget=48, eval_every=48, out_dir=str(tmp_path), ppo=PPOConfig(minibatches=5))

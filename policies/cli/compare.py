@@ -19,7 +19,13 @@ def add_parser(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of every method (default 0)")
     p.add_argument("--batch-size", type=int, help="environments per iteration (default: the preset's)")
     p.add_argument("--horizon", type=int, help="steps per rollout and episode (default: the preset's)")
-    p.add_argument("--methods", default="bptt_decay,bptt_no_decay,ppo", help="comma-separated subset")
+    p.add_argument("--methods", default="bptt_decay,bptt_no_decay,ppo",
+                   help="comma-separated subset; a method whose DIR/METHOD/curve.json holds a finished curve of "
+                        "the same setup is read, not trained again (so methods can run in separate processes "
+                        "into one DIR, and a last call with all of them writes the comparison)")
+    p.add_argument("--ppo-lr", type=float, help="PPO's learning rate (default: PPOConfig's, SB3's 3e-4)")
+    p.add_argument("--ppo-minibatches", type=int,
+                   help="PPO minibatches per epoch (default: PPOConfig's 1, the whole rollout as in Table S2)")
     p.set_defaults(func=run)
 
 
@@ -36,8 +42,17 @@ def run(args) -> int:
         samples_per_iter = cfg.batch_size * cfg.horizon
         eval_every = args.eval_every or max(samples_per_iter, args.budget // 10 // samples_per_iter * samples_per_iter)
         speed = args.speed if args.speed is not None else DEFAULT_SPEEDS[0]
+        methods = tuple(m for m in args.methods.split(",") if m)
+        ppo = None
+        if "ppo" in methods:
+            from ..ppo.config import PPOConfig
+            ppo = PPOConfig()
+            if args.ppo_lr is not None:
+                ppo = ppo.replace(lr=args.ppo_lr)
+            if args.ppo_minibatches is not None:
+                ppo = ppo.replace(minibatches=args.ppo_minibatches)
         result = compare(cfg, args.budget, args.out, eval_every, episodes=args.episodes, speed=speed,
-                         methods=tuple(m for m in args.methods.split(",") if m))
+                         methods=methods, ppo=ppo)
     except ValueError as exc:
         print(f"taichi-quad compare: error: {exc}", file=sys.stderr)
         return 2

@@ -47,6 +47,9 @@ class PPOConfig:
         if self.ent_coef < 0 or self.weight_decay < 0:
             raise bad("ent_coef" if self.ent_coef < 0 else "weight_decay", "must be >= 0")
 
+    def replace(self, **changes) -> PPOConfig:
+        return dataclasses.replace(self, **changes)
+
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
