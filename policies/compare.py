@@ -10,7 +10,9 @@ success = the goal reached without collision) at one target speed. `compare.json
     {"curves": {method: [[samples, success_rate, avg_speed], ...]},
      "samples_to_reach_ppo_best": {method: samples or null}}
 where a method reaches PPO's best when its success rate first is at least PPO's highest
-(avg_speed: mean speed of the successful episodes, null if none succeeded).
+(avg_speed: mean speed of the successful episodes, null if none succeeded), and
+`"ppo_reward_plateau"` (`reward_plateau` of PPO's training reward, from 20 iterations on)
+says whether PPO's curve has flattened within the budget.
 """
 from __future__ import annotations
 
@@ -102,6 +104,28 @@ def samples_to_reach(curve: list, level: float) -> int | None:
     return next((samples for samples, success, _ in curve if success >= level), None)
 
 
+PLATEAU_FRACTION = 0.1
+"""PPO's training reward has flattened when the last tenth of its iterations gained less
+than this fraction of the whole run's gain over the tenth before it."""
+
+
+def reward_plateau(rewards: list) -> dict:
+    """Has a training reward curve flattened? Mean reward per step of the first, the
+    second-to-last and the last tenth of the iterations; `last_tenth_gain` (last minus
+    second-to-last) against `total_gain` (last minus first); `flattened` when
+    last_tenth_gain < PLATEAU_FRACTION x total_gain, or when the run gained nothing."""
+    n = len(rewards)
+    if n < 20:
+        raise ValueError(f"a plateau needs at least 20 iterations, got {n}")
+    tenth = n // 10
+    mean = lambda part: sum(part) / len(part)
+    first, before_last, last = mean(rewards[:tenth]), mean(rewards[-2 * tenth:-tenth]), mean(rewards[-tenth:])
+    total_gain, last_gain = last - first, last - before_last
+    return {"first_tenth": first, "second_to_last_tenth": before_last, "last_tenth": last,
+            "total_gain": total_gain, "last_tenth_gain": last_gain,
+            "flattened": bool(total_gain <= 0 or last_gain < PLATEAU_FRACTION * total_gain)}
+
+
 def method_setup(method: str, cfg: TrainConfig, ppo, budget: int, eval_every: int, episodes: int,
                  speed: float) -> dict:
     """What a method's curve depends on: a finished curve in the output folder with the same
@@ -182,6 +206,9 @@ def compare(cfg: TrainConfig, budget: int, out_dir: str, eval_every: int, episod
     if "ppo" in curves:
         best = max(success for _, success, _ in curves["ppo"])
         result["samples_to_reach_ppo_best"] = {m: samples_to_reach(c, best) for m, c in curves.items()}
+        rewards = read_rewards(os.path.join(out_dir, "ppo", "metrics.jsonl"))
+        if len(rewards) >= 20:
+            result["ppo_reward_plateau"] = reward_plateau(rewards)
     atomic_json(os.path.join(out_dir, "compare.json"), result)
     atomic_json(os.path.join(out_dir, "compare_setup.json"),
                 {"budget": budget, "eval_every": eval_every, "episodes": episodes, "speed": speed,
@@ -189,6 +216,15 @@ def compare(cfg: TrainConfig, budget: int, out_dir: str, eval_every: int, episod
                  **({"ppo": ppo.to_dict()} if "ppo" in curves else {})})
     figure(result, os.path.join(out_dir, "compare.png"), speed)
     return result
+
+
+def read_rewards(path: str) -> list:
+    """The training reward per step of each iteration of a PPO metrics.jsonl ([] if none)."""
+    try:
+        with open(path) as f:
+            return [json.loads(line)["reward"] for line in f if line.strip()]
+    except FileNotFoundError:
+        return []
 
 
 def atomic_json(path: str, data: dict) -> None:

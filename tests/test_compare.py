@@ -74,3 +74,15 @@ def test_ppo_minibatches_that_do_not_divide_the_rollout_fail_before_training(tmp
     from policies.ppo.config import PPOConfig
     with pytest.raises(ValueError, match="minibatches"):
         compare(preset("tiny"), budget=48, eval_every=48, out_dir=str(tmp_path), ppo=PPOConfig(minibatches=5))
+
+
+def test_reward_plateau_tells_a_flat_tail_from_a_rising_one():
+    from policies.compare import reward_plateau
+    rising = [float(i) for i in range(100)]                       # gains as much at the end as anywhere
+    saturating = [1.0 - 0.9 ** i for i in range(100)]             # the last tenth gains ~0.003 of ~1
+    assert not reward_plateau(rising)["flattened"]
+    plateau = reward_plateau(saturating)
+    assert plateau["flattened"] and 0 < plateau["last_tenth_gain"] < 0.01 * plateau["total_gain"]
+    assert reward_plateau([-1.0] * 50)["flattened"]               # no gain at all
+    with pytest.raises(ValueError, match="20 iterations"):
+        reward_plateau([0.0] * 10)
