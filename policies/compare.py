@@ -28,6 +28,7 @@ from taichi_quad import scene_family
 
 from .bptt.config import TrainConfig
 from .bptt.trainer import make_optimizer, train_iteration
+from .checkpoint import save_checkpoint
 from .evaluation.evaluate import DEFAULT_SPEEDS, evaluate, evaluate_batch, summarize
 from .network import policy_for
 from .runfolder import atomic_write_text
@@ -56,7 +57,9 @@ def evaluate_policy(policy, cfg: TrainConfig, speed: float, episodes: int, seed:
 
 def run_bptt(cfg: TrainConfig, iters: int, eval_at, evaluate_fn, log_path: str, progress=print) -> list:
     """`iters` BPTT iterations of `cfg` (cosine schedule over them); evaluates before
-    iteration i when `eval_at(i)` and after the last. Returns the curve."""
+    iteration i when `eval_at(i)` and after the last. Writes the final policy as
+    checkpoint.pt beside `log_path` (as PPO's run does; `taichi-quad eval` flies both).
+    Returns the curve."""
     cfg = cfg.replace(iters=iters)
     torch.manual_seed(cfg.seed)
     policy = policy_for(cfg)
@@ -77,6 +80,7 @@ def run_bptt(cfg: TrainConfig, iters: int, eval_at, evaluate_fn, log_path: str, 
             log.write(json.dumps({"iter": it, "samples": (it + 1) * samples_per_iter, **metrics,
                                   "wall_s": time.time() - t0}) + "\n")
             log.flush()
+    save_checkpoint(os.path.join(os.path.dirname(log_path), "checkpoint.pt"), cfg, policy, iteration=iters)
     return curve
 
 

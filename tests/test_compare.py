@@ -29,6 +29,9 @@ def test_compare_on_a_tiny_budget_writes_its_json_and_figure(tmp_path):
     assert os.path.getsize(os.path.join(out, "compare.png")) > 10_000
     for method in METHODS:
         assert os.path.exists(os.path.join(out, method, "curve.json"))
+        # every method's final policy is a checkpoint that eval flies
+        assert main(["eval", os.path.join(out, method, "checkpoint.pt"), "--scenes", "random", "--speeds", "4",
+                     "--episodes", "1", "--json", os.path.join(out, method, "eval.json")]) == 0
 
 
 def test_samples_to_reach_is_the_first_evaluation_at_the_level():
