@@ -213,12 +213,14 @@ def compare(cfg: TrainConfig, budget: int, out_dir: str, eval_every: int, episod
         rewards = read_rewards(os.path.join(out_dir, "ppo", "metrics.jsonl"))
         if len(rewards) >= 20:
             result["ppo_reward_plateau"] = reward_plateau(rewards)
+    else:
+        rewards = None
     atomic_json(os.path.join(out_dir, "compare.json"), result)
     atomic_json(os.path.join(out_dir, "compare_setup.json"),
                 {"budget": budget, "eval_every": eval_every, "episodes": episodes, "speed": speed,
                  "samples_per_iteration": samples_per_iter, "wall_s": wall, "config": cfg.to_dict(),
                  **({"ppo": ppo.to_dict()} if "ppo" in curves else {})})
-    figure(result, os.path.join(out_dir, "compare.png"), speed)
+    figure(result, os.path.join(out_dir, "compare.png"), speed, rewards)
     return result
 
 
@@ -235,32 +237,56 @@ def atomic_json(path: str, data: dict) -> None:
     atomic_write_text(path, json.dumps(data, indent=1))
 
 
-def figure(result: dict, path: str, speed: float) -> None:
-    """Success rate against simulated samples per method (paper Fig. 6E style), PPO's best
-    as a dashed line, the average speed of the successful episodes written at each point."""
+def figure(result: dict, path: str, speed: float, ppo_rewards: list | None = None) -> None:
+    """Left: success rate against simulated samples per method (paper Fig. 6E style),
+    PPO's best as a dashed line, dotted lines where BPTT with decay and PPO first reach
+    it, the average speed of the successful episodes written at about 8 points per
+    curve. Right, when `ppo_rewards` (per iteration) and the plateau are there: PPO's
+    training reward per step and the means of the tenths that judge its plateau."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    plateau = result.get("ppo_reward_plateau")
+    panels = 2 if plateau is not None and ppo_rewards else 1
+    fig, axes = plt.subplots(1, panels, figsize=(6.4 * panels, 4.0), squeeze=False)
+    ax = axes[0, 0]
     for i, (method, curve) in enumerate(result["curves"].items()):
         x = [p[0] for p in curve]
         y = [p[1] for p in curve]
-        ax.plot(x, y, "o-", color=f"C{i}", label=LABELS[method], ms=4)
-        for samples, success, avg in curve:
+        ax.plot(x, y, "o-", color=f"C{i}", label=LABELS[method], ms=3)
+        every = max(1, math.ceil(len(curve) / 8))
+        for samples, success, avg in curve[::every]:
             if avg is not None:
                 ax.annotate(f"{avg:.1f}", (samples, success), textcoords="offset points", xytext=(0, 5),
                             fontsize=7, color=f"C{i}", ha="center")
     if "ppo" in result["curves"]:
         best = max(p[1] for p in result["curves"]["ppo"])
         ax.axhline(best, color="gray", ls="--", lw=0.8, label="PPO's best")
-        reach = result["samples_to_reach_ppo_best"].get("bptt_decay")
-        if reach is not None:
-            ax.axvline(reach, color="C0", ls=":", lw=0.8)
+        for i, method in enumerate(result["curves"]):
+            reach = result["samples_to_reach_ppo_best"].get(method)
+            if reach is not None and method in ("bptt_decay", "ppo"):
+                ax.axvline(reach, color=f"C{i}", ls=":", lw=0.8)
     ax.set(xlabel="simulated environment steps", ylabel=f"success rate (random scenes, {speed:g} m/s)",
            ylim=(-0.03, 1.05))
-    ax.legend(fontsize=8, loc="upper left")
+    ax.legend(fontsize=8, loc="center right")
     ax.set_title("numbers: average speed (m/s) of the successful episodes", fontsize=8)
+    if panels == 2:
+        ax = axes[0, 1]
+        n = len(ppo_rewards)
+        per_iter = result["curves"]["ppo"][-1][0] / n
+        x = [(k + 1) * per_iter for k in range(n)]
+        ax.plot(x, ppo_rewards, color="C2", lw=0.6, alpha=0.5, label="PPO, per iteration")
+        tenth = n // 10
+        for (lo, hi), key in (((0, tenth), "first_tenth"), ((n - 2 * tenth, n - tenth), "second_to_last_tenth"),
+                              ((n - tenth, n), "last_tenth")):
+            ax.plot([x[lo], x[hi - 1]], [plateau[key]] * 2, color="k", lw=2)
+        verdict = "flattened" if plateau["flattened"] else "still rising"
+        ax.set(xlabel="simulated environment steps", ylabel="training reward per step (-loss)",
+               title=f"PPO's training reward: {verdict} (last tenth gained "
+                     f"{plateau['last_tenth_gain']:.3f} of {plateau['total_gain']:.3f})")
+        ax.title.set_fontsize(8)
+        ax.legend(fontsize=8, loc="lower right")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

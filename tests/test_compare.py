@@ -89,3 +89,16 @@ def test_reward_plateau_tells_a_flat_tail_from_a_rising_one():
     assert reward_plateau([-1.0] * 50)["flattened"]               # no gain at all
     with pytest.raises(ValueError, match="20 iterations"):
         reward_plateau([0.0] * 10)
+
+
+def test_figure_adds_the_reward_panel_when_ppo_has_a_plateau(tmp_path):
+    from PIL import Image
+
+    from policies.compare import figure, reward_plateau
+    curves = {m: [[0, 0.0, None], [100, 0.5, 2.0], [200, 0.6, 2.1]] for m in METHODS}
+    rewards = [-5.0 + 0.1 * k for k in range(40)]
+    result = {"curves": curves, "samples_to_reach_ppo_best": {m: 200 for m in METHODS}}
+    figure(result, str(tmp_path / "one.png"), 3.0)
+    figure({**result, "ppo_reward_plateau": reward_plateau(rewards)}, str(tmp_path / "two.png"), 3.0, rewards)
+    one, two = Image.open(tmp_path / "one.png").size, Image.open(tmp_path / "two.png").size
+    assert two[1] == one[1] and two[0] > 1.8 * one[0]
