@@ -272,7 +272,8 @@ PRESETS = {
     "swarm": "the published multi_agent.args: groups of 4 or 8 drones per scene (drawn per iteration) that "
              "see each other, gates on, B 256, 180 steps, fov tan 0.82, code-form avoidance with clearance 2.0, "
              "collision 5.0",
-    "swarm-cpu": "swarm sized for 2 CPU cores: B 32 in groups of 4 or 8, 90 steps, 3000 iterations",
+    "swarm-cpu": "swarm sized for 2 CPU cores: B 32 in groups of 4 or 8, the published 180 steps (at 90 few "
+                 "episodes reach the gate), 3000 iterations",
 }
 """Preset name -> what it sets (shown by `taichi-quad train --help`)."""
 
@@ -293,7 +294,7 @@ def preset(name: str) -> TrainConfig:
     if name == "tiny":
         return TrainConfig(iters=4, batch_size=4, horizon=12, substeps=2)
     if name in ("swarm", "swarm-cpu"):
-        size = {"batch_size": 256, "horizon": 180} if name == "swarm" else {"batch_size": 32, "horizon": 90,
+        size = {"batch_size": 256, "horizon": 180} if name == "swarm" else {"batch_size": 32, "horizon": 180,
                                                                               "iters": 3000}
         return TrainConfig(**size, group_sizes=GROUP_SIZES, gate_probability=1.0, obstacle_loss="code",
                            loss_clearance=2.0, loss_collision=5.0, sim=SimConfig(camera_fov_x_half_tan=0.82))

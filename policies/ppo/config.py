@@ -31,6 +31,12 @@ class PPOConfig:
     """Width of the one hidden layer of the actor's and of the critic's head."""
     goal_radius: float = 1.0
     """An episode ends on arrival within this distance (m) of its goal."""
+    normalize_reward: bool = True
+    """Learn from the reward divided by the running std of the discounted return
+    (Stable-Baselines3's `VecNormalize`, rewards only, no clipping; Table S2 does not say).
+    The crash penalty makes returns span two orders of magnitude: without the scaling
+    the critic explained none of the return (explained variance 0 over 4M steps in the
+    first comparison run). Logged rewards and the evaluation stay unscaled."""
 
     def validate(self) -> None:
         def bad(name, why):

@@ -19,6 +19,7 @@ import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from stable_baselines3.common.vec_env import VecNormalize
 
 from ..bptt.config import TrainConfig
 from ..checkpoint import save_checkpoint
@@ -50,7 +51,9 @@ class RolloutStats(BaseCallback):
         self.rewards, self.speeds, self.ended, self.arrived, self.collided = [], [], 0, 0, 0
 
     def _on_step(self) -> bool:
-        self.rewards.append(float(np.mean(self.locals["rewards"])))
+        env = self.model.get_env()
+        rewards = env.get_original_reward() if isinstance(env, VecNormalize) else self.locals["rewards"]
+        self.rewards.append(float(np.mean(rewards)))
         self.speeds.append(float(self.venv.env.v.norm(dim=1).mean()))
         for info in self.locals["infos"]:
             if "terminal_observation" in info:
@@ -77,7 +80,10 @@ def make_model(cfg: TrainConfig, ppo: PPOConfig):
         features_extractor_kwargs=dict(use_velocity=cfg.use_velocity, first_stride=cfg.first_stride),
         net_arch=dict(pi=[ppo.hidden], vf=[ppo.hidden]), activation_fn=HEAD_ACTIVATION,
         optimizer_class=torch.optim.AdamW, optimizer_kwargs=dict(weight_decay=ppo.weight_decay))
-    model = PPO("MultiInputPolicy", SB3VecEnv(venv, cfg.seed), learning_rate=ppo.lr, n_steps=cfg.horizon,
+    env = SB3VecEnv(venv, cfg.seed)
+    if ppo.normalize_reward:
+        env = VecNormalize(env, norm_obs=False, norm_reward=True, clip_reward=math.inf, gamma=ppo.gamma)
+    model = PPO("MultiInputPolicy", env, learning_rate=ppo.lr, n_steps=cfg.horizon,
                 batch_size=rollout_steps // ppo.minibatches, n_epochs=ppo.n_epochs, gamma=ppo.gamma,
                 gae_lambda=ppo.gae_lambda, clip_range=ppo.clip_range, ent_coef=ppo.ent_coef,
                 policy_kwargs=policy_kwargs, seed=cfg.seed, device="cpu", verbose=0)
