@@ -10,7 +10,8 @@ success = the goal reached without collision) at one target speed. `compare.json
     {"curves": {method: [[samples, success_rate, avg_speed], ...]},
      "samples_to_reach_ppo_best": {method: samples or null}}
 where a method reaches PPO's best when its success rate first is at least PPO's highest
-(avg_speed: mean speed of the successful episodes, null if none succeeded), and
+(avg_speed: mean speed of the successful episodes, null if none succeeded);
+`"samples_to_reach_success"`: {level: {method: samples or null}} for SUCCESS_LEVELS; and
 `"ppo_reward_plateau"` (`reward_plateau` of PPO's training reward, from 20 iterations on)
 says whether PPO's curve has flattened within the budget.
 """
@@ -108,6 +109,10 @@ def samples_to_reach(curve: list, level: float) -> int | None:
     return next((samples for samples, success, _ in curve if success >= level), None)
 
 
+SUCCESS_LEVELS = (0.5, 0.8, 0.9)
+"""`samples_to_reach_success` in compare.json: the samples each method needs to first reach
+these success rates (a fixed level is less at the mercy of one lucky evaluation than PPO's
+best)."""
 PLATEAU_FRACTION = 0.1
 """PPO's training reward has flattened when the last tenth of its iterations gained less
 than this fraction of the whole run's gain over the tenth before it."""
@@ -206,7 +211,9 @@ def compare(cfg: TrainConfig, budget: int, out_dir: str, eval_every: int, episod
         wall[method] = time.time() - t0
         atomic_json(os.path.join(folder, "curve.json"), {"curve": curves[method], "wall_s": wall[method],
                                                          "setup": setup})
-    result = {"curves": curves, "samples_to_reach_ppo_best": {}}
+    result = {"curves": curves, "samples_to_reach_ppo_best": {},
+              "samples_to_reach_success": {f"{level:g}": {m: samples_to_reach(c, level) for m, c in curves.items()}
+                                           for level in SUCCESS_LEVELS}}
     if "ppo" in curves:
         best = max(success for _, success, _ in curves["ppo"])
         result["samples_to_reach_ppo_best"] = {m: samples_to_reach(c, best) for m, c in curves.items()}

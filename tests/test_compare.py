@@ -19,7 +19,10 @@ def test_compare_on_a_tiny_budget_writes_its_json_and_figure(tmp_path):
     assert status == 0
     with open(os.path.join(out, "compare.json")) as f:
         result = json.load(f)
-    assert set(result) == {"curves", "samples_to_reach_ppo_best"}
+    assert set(result) == {"curves", "samples_to_reach_ppo_best", "samples_to_reach_success"}
+    for level, reach in result["samples_to_reach_success"].items():
+        assert set(reach) == set(METHODS)
+        assert all(reach[m] == samples_to_reach(result["curves"][m], float(level)) for m in METHODS)
     assert set(result["curves"]) == set(METHODS) == set(result["samples_to_reach_ppo_best"])
     for curve in result["curves"].values():
         assert [p[0] for p in curve] == [0, 48, 96]
