@@ -56,18 +56,18 @@ def evaluate_policy(policy, cfg: TrainConfig, speed: float, episodes: int, seed:
     return s["success_rate"], s["avg_speed"]
 
 
-def run_bptt(cfg: TrainConfig, iters: int, eval_at, evaluate_fn, log_path: str, progress=print) -> list:
+def run_bptt(cfg: TrainConfig, iters: int, eval_at, evaluate_fn, out_dir: str, progress=print) -> list:
     """`iters` BPTT iterations of `cfg` (cosine schedule over them); evaluates before
-    iteration i when `eval_at(i)` and after the last. Writes the final policy as
-    checkpoint.pt beside `log_path` (as PPO's run does; `taichi-quad eval` flies both).
-    Returns the curve."""
+    iteration i when `eval_at(i)` and after the last. Writes metrics.jsonl and the final
+    policy as checkpoint.pt to `out_dir` (as PPO's run does; `taichi-quad eval` flies
+    both). Returns the curve."""
     cfg = cfg.replace(iters=iters)
     torch.manual_seed(cfg.seed)
     policy = policy_for(cfg)
     optimizer, scheduler = make_optimizer(cfg, policy)
     samples_per_iter = cfg.batch_size * cfg.horizon
     curve = []
-    with open(log_path, "w") as log:
+    with open(os.path.join(out_dir, "metrics.jsonl"), "w") as log:
         for it in range(iters + 1):
             if eval_at(it) or it == iters:
                 point = [it * samples_per_iter, *evaluate_fn(policy, cfg)]
@@ -81,7 +81,7 @@ def run_bptt(cfg: TrainConfig, iters: int, eval_at, evaluate_fn, log_path: str, 
             log.write(json.dumps({"iter": it, "samples": (it + 1) * samples_per_iter, **metrics,
                                   "wall_s": time.time() - t0}) + "\n")
             log.flush()
-    save_checkpoint(os.path.join(os.path.dirname(log_path), "checkpoint.pt"), cfg, policy, iteration=iters)
+    save_checkpoint(os.path.join(out_dir, "checkpoint.pt"), cfg, policy, iteration=iters)
     return curve
 
 
@@ -181,10 +181,7 @@ def compare(cfg: TrainConfig, budget: int, out_dir: str, eval_every: int, episod
         from .ppo.config import PPOConfig
         ppo = PPOConfig()
     if ppo is not None:
-        ppo.validate()
-        if samples_per_iter % ppo.minibatches:
-            raise ValueError(f"PPOConfig.minibatches = {ppo.minibatches} must divide the rollout's "
-                             f"{samples_per_iter} samples (batch_size x horizon)")
+        ppo.validate(samples_per_iter)
     iters = math.ceil(budget / samples_per_iter)
     every = eval_every // samples_per_iter
     eval_at = lambda it: it % every == 0
@@ -206,22 +203,19 @@ def compare(cfg: TrainConfig, budget: int, out_dir: str, eval_every: int, episod
             curves[method] = run_ppo(cfg, ppo, iters, eval_at, evaluate_fn, folder, progress)
         else:
             run_cfg = cfg if method == "bptt_decay" else cfg.replace(sim=cfg.sim.replace(decay_alpha=0.0))
-            curves[method] = run_bptt(run_cfg, iters, eval_at, evaluate_fn, os.path.join(folder, "metrics.jsonl"),
-                                      progress)
+            curves[method] = run_bptt(run_cfg, iters, eval_at, evaluate_fn, folder, progress)
         wall[method] = time.time() - t0
         atomic_json(os.path.join(folder, "curve.json"), {"curve": curves[method], "wall_s": wall[method],
                                                          "setup": setup})
     result = {"curves": curves, "samples_to_reach_ppo_best": {},
               "samples_to_reach_success": {f"{level:g}": {m: samples_to_reach(c, level) for m, c in curves.items()}
                                            for level in SUCCESS_LEVELS}}
+    rewards = read_rewards(os.path.join(out_dir, "ppo", "metrics.jsonl")) if "ppo" in curves else []
     if "ppo" in curves:
         best = max(success for _, success, _ in curves["ppo"])
         result["samples_to_reach_ppo_best"] = {m: samples_to_reach(c, best) for m, c in curves.items()}
-        rewards = read_rewards(os.path.join(out_dir, "ppo", "metrics.jsonl"))
         if len(rewards) >= 20:
             result["ppo_reward_plateau"] = reward_plateau(rewards)
-    else:
-        rewards = None
     atomic_json(os.path.join(out_dir, "compare.json"), result)
     atomic_json(os.path.join(out_dir, "compare_setup.json"),
                 {"budget": budget, "eval_every": eval_every, "episodes": episodes, "speed": speed,

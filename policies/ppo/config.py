@@ -38,7 +38,9 @@ class PPOConfig:
     the critic explained none of the return (explained variance 0 over 4M steps in the
     first comparison run). Logged rewards and the evaluation stay unscaled."""
 
-    def validate(self) -> None:
+    def validate(self, rollout_steps: int | None = None) -> None:
+        """Range checks; with `rollout_steps` (batch_size x horizon) also that the
+        minibatches divide the rollout."""
         def bad(name, why):
             return ValueError(f"PPOConfig.{name} = {getattr(self, name)!r}: {why}")
         for name in ("total_steps", "n_epochs", "minibatches", "hidden"):
@@ -52,6 +54,8 @@ class PPOConfig:
                 raise bad(name, "must be > 0")
         if self.ent_coef < 0 or self.weight_decay < 0:
             raise bad("ent_coef" if self.ent_coef < 0 else "weight_decay", "must be >= 0")
+        if rollout_steps is not None and rollout_steps % self.minibatches:
+            raise bad("minibatches", f"must divide the rollout's {rollout_steps} samples (batch_size x horizon)")
 
     def replace(self, **changes) -> PPOConfig:
         return dataclasses.replace(self, **changes)

@@ -72,9 +72,7 @@ def make_model(cfg: TrainConfig, ppo: PPOConfig):
     """(SB3 PPO model, its QuadVectorEnv) for a PPO TrainConfig (see `ppo_train_config`)."""
     venv = make_vector_env(cfg, ppo)
     rollout_steps = cfg.batch_size * cfg.horizon
-    if rollout_steps % ppo.minibatches:
-        raise ValueError(f"PPOConfig.minibatches = {ppo.minibatches} must divide the rollout's "
-                         f"{rollout_steps} samples (batch_size x horizon)")
+    ppo.validate(rollout_steps)
     policy_kwargs = dict(
         features_extractor_class=CRNNFeaturesExtractor,
         features_extractor_kwargs=dict(use_velocity=cfg.use_velocity, first_stride=cfg.first_stride),
