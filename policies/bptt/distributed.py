@@ -165,7 +165,9 @@ def setup(cfg) -> Share | None:
         if not dist.is_available():
             raise RuntimeError("WORLD_SIZE > 1 but this torch build has no torch.distributed")
         dist.init_process_group(backend_for(torch.device("cpu")), init_method="env://")
-        atexit.register(dist.destroy_process_group)
+        global _OWN_GROUP
+        _OWN_GROUP = True
+        atexit.register(_destroy_own_group)   # runs that end by an exception
         rank, world = dist.get_rank(), dist.get_world_size()
     else:
         return None
@@ -176,6 +178,26 @@ def setup(cfg) -> Share | None:
         raise ValueError(f"batch_size {cfg.batch_size} in groups of up to {max(cfg.group_sizes)} gives some of the "
                          f"{world} ranks no environment (it needs at least one group per rank)")
     return Share(rank, world)
+
+
+_OWN_GROUP = False
+"""Whether `setup` initialised the default process group (then this module destroys it)."""
+
+
+def _destroy_own_group() -> None:
+    if _OWN_GROUP and dist.is_initialized():
+        dist.destroy_process_group()
+
+
+def finish(share: Share | None) -> None:
+    """The ranks of a finished run leave together: a barrier (rank 0 may still be writing
+    its checkpoint), then the process group that `setup` made is destroyed while the
+    interpreter is whole. Left to interpreter exit, about one run in four aborted in a
+    gloo thread ("terminate called without an active exception", SIGABRT)."""
+    if share is None:
+        return
+    dist.barrier()
+    _destroy_own_group()
 
 
 def load_for_resume(path: str, share: Share | None) -> dict:

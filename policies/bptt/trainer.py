@@ -261,9 +261,12 @@ def train(cfg: TrainConfig, out_dir: str, resume: str | None = None, progress: b
                          + (f" (the checkpoint is at iteration {start_iter}; a resumed run never "
                             f"moves backwards)" if stop_at < start_iter else f" (--iters is {cfg.iters})"))
     if share is not None and not share.is_main:  # data-parallel: rank 0 alone writes to out_dir
-        return distributed.follow(share, cfg, payload, resume, start_iter, end_iter)
-    with runfolder.prepare(out_dir, resume, force), _StopSignals() as signals:
-        return _train_locked(cfg, out_dir, payload, resume, start_iter, end_iter, progress, signals, share)
+        metrics = distributed.follow(share, cfg, payload, resume, start_iter, end_iter)
+    else:
+        with runfolder.prepare(out_dir, resume, force), _StopSignals() as signals:
+            metrics = _train_locked(cfg, out_dir, payload, resume, start_iter, end_iter, progress, signals, share)
+    distributed.finish(share)
+    return metrics
 
 
 def _train_locked(cfg, out_dir, payload, resume, start_iter, end_iter, progress, signals, share=None) -> dict:
