@@ -16,6 +16,7 @@ from policies.evaluation.odometry import (
     DriftModel,
     compare_odometry,
     drift_generator,
+    reached_behind,
     resolve_velocity_input,
 )
 from policies.network import policy_for
@@ -180,6 +181,41 @@ def test_eval_with_drift_reports_its_input_and_parameters(checkpoints, tmp_path,
     assert "velocity input: drift" in capsys.readouterr().out
 
 
+# -- the paper's criterion: the area behind the obstacles -------------------------------------
+def scripted(points, clearance=None):
+    """p [T, 1, 3] through the given (x, y) points at z 0, and distances [T, 1] (default 9 m)."""
+    p = torch.tensor([[x, y, 0.0] for x, y in points], dtype=torch.float64)[:, None]
+    d = torch.full((len(points), 1), 9.0, dtype=torch.float64) if clearance is None else \
+        torch.tensor(clearance, dtype=torch.float64)[:, None]
+    return p, d
+
+
+def test_reached_behind_classifies_scripted_flights():
+    start, goal = torch.tensor([[0.0, 0.0, 0.0]]), torch.tensor([[20.0, 0.0, 0.0]])
+
+    def behind(points, clearance=None, half_width=6.0):
+        p, d = scripted(points, clearance)
+        return bool(reached_behind(p, start, goal, d, 0.15, 5.0, half_width)[0])
+
+    # Crosses the goal plane 10 m to the side, never within 5 m of the goal: behind, not our success.
+    assert behind([(5, 4), (15, 9), (21, 10)], half_width=12.0)
+    # ... but that flight left a 6 m site on the way.
+    assert not behind([(5, 4), (15, 9), (21, 10)])
+    # Within the goal radius, short of the plane: behind (our success implies the paper's).
+    assert behind([(10, 0), (16, 1)])
+    # Short of both: not behind.
+    assert not behind([(10, 0), (14, 1)])
+    # A collision before the crossing fails; one after it does not count.
+    assert not behind([(10, 0), (14, 1), (21, 0)], clearance=[9.0, 0.1, 9.0])
+    assert behind([(10, 0), (21, 0), (22, 0)], clearance=[9.0, 9.0, 0.1])
+    # A diagonal start-goal line: the plane is normal to it, not to x.
+    goal_diag = torch.tensor([[12.0, 16.0, 0.0]])                            # 20 m away
+    p, d = scripted([(6, 8), (12.6, 16.8)])                                   # 21 m along the line
+    assert bool(reached_behind(p, start, goal_diag, d, 0.15, 0.5)[0])
+    p, d = scripted([(6, 8), (15, 12)])             # 18.6 m along, 4.8 m off, 5 m from the goal
+    assert not bool(reached_behind(p, start, goal_diag, d, 0.15, 0.5)[0])
+
+
 # -- the comparison -----------------------------------------------------------------------------
 def test_comparison_writes_its_json_and_figures(checkpoints, tmp_path, capsys):
     out = tmp_path / "compare"
@@ -191,7 +227,7 @@ def test_comparison_writes_its_json_and_figures(checkpoints, tmp_path, capsys):
     assert [(r["mode"], r["target_speed"]) for r in rows] == [(m, s) for m in ("true", "drift", "none")
                                                               for s in (4.0, 10.0)]
     for r in rows:
-        assert r["episodes"] == 3 and 0 <= r["success_rate"] <= 1 and r["max_speed"] > 0
+        assert r["episodes"] == 3 and 0 <= r["success_rate"] <= r["reached_behind_rate"] <= 1 and r["max_speed"] > 0
         assert r["velocity_estimate_rmse"] > 0 and len(r["velocity_estimate_error"]) >= 1
     fed = {r["mode"]: r["fed_velocity_rmse"] for r in rows}
     assert fed["true"] == 0 and fed["drift"] > 0 and fed["none"] is None

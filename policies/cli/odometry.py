@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import sys
 
-from ..evaluation.odometry import DEFAULT_COMPARE_SCENES, DEFAULT_COMPARE_SPEEDS
-from .checks import writable_dir_path
+from ..evaluation.odometry import DEFAULT_COMPARE_SCENES, DEFAULT_COMPARE_SPEEDS, SITE_HALF_WIDTH
+from .checks import float_in_range, writable_dir_path
 from .evaluate import add_drift_options, add_episode_options, drift_model, episodes, scene_names, speeds
 from .options import add_command, add_quiet
 from .pretrained import checkpoint_argument
@@ -29,6 +29,10 @@ def add_parser(sub) -> None:
                    help="comma-separated evaluation scene families")
     add_episode_options(p)
     add_drift_options(p)
+    p.add_argument("--site-half-width", type=float_in_range(0.0, 1000.0, low_open=True), default=SITE_HALF_WIDTH,
+                   metavar="M", help="half-width (m) of the test site of the paper's criterion, reached the area "
+                                     "behind the obstacles (reached_behind_rate): a drone farther than this from "
+                                     "the start-goal line has left the site; in (0, 1000]")
     p.add_argument("--out", required=True, metavar="DIR", type=writable_dir_path, help="output folder")
     add_quiet(p)
     p.set_defaults(func=run)
@@ -50,7 +54,8 @@ def run(args) -> int:
             report = compare_odometry(args.odometry, args.no_odometry, args.out, speeds=args.speeds,
                                       episodes=args.episodes, scenes=args.scenes, seed=args.seed,
                                       drone_radius=args.drone_radius, goal_radius=args.goal_radius,
-                                      time_limit=args.time_limit, drift=drift_model(args), progress=bar)
+                                      time_limit=args.time_limit, drift=drift_model(args),
+                                      site_half_width=args.site_half_width, progress=bar)
     except ValueError as exc:
         print(f"taichi-quad odometry-compare: error: {exc}", file=sys.stderr)
         return 2

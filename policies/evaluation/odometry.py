@@ -128,6 +128,35 @@ MODE_LABELS = {"true": "odometry, true state", "drift": "odometry with drift", "
 DEFAULT_COMPARE_SPEEDS = (4.0, 7.0, 10.0)
 """The paper's three target speeds (m/s)."""
 DEFAULT_COMPARE_SCENES = ("forest",)
+SITE_HALF_WIDTH = 6.0
+"""Half-width (m) of the test site of the paper's criterion (`reached_behind`): the
+`forest` family's obstacles stand within 6 m of the start-goal line."""
+
+
+def reached_behind(p: torch.Tensor, start: torch.Tensor, goal: torch.Tensor, distance: torch.Tensor,
+                   drone_radius: float, goal_radius: float, site_half_width: float = SITE_HALF_WIDTH) -> torch.Tensor:
+    """The paper's criterion for Fig. 5, "reach the area behind the obstacles" of a
+    bounded test site: [B] bool, the drone gets within `goal_radius` of its goal (our
+    success) or crosses the plane through the goal normal to the start-goal line, before
+    its first collision (`distance` [T, B] below `drone_radius`) and without leaving the
+    site (more than `site_half_width` from that line at any step until then). So it
+    holds wherever our success does. p [T, B, 3] after each step, start and goal [B, 3]."""
+    p, start, goal = p.double(), start.double(), goal.double()
+    length = (goal - start).norm(dim=1)
+    axis = (goal - start) / length.clamp(min=1e-9)[:, None]
+    offset = p - start[None]
+    progress = (offset * axis[None]).sum(-1)                                               # [T, B]
+    lateral = (offset - progress[..., None] * axis[None]).norm(dim=-1)
+    T = p.shape[0]
+    never = torch.full((p.shape[1],), T, dtype=torch.long)
+
+    def first(event):
+        return torch.where(event.any(0), event.float().argmax(0), never)
+
+    behind = first((progress >= length[None]) | ((p - goal[None]).norm(dim=-1) < goal_radius))
+    left_site = first(lateral > site_half_width)
+    hit = first(distance < drone_radius)
+    return (behind < T) & (behind < left_site) & (behind < hit)
 
 
 def _rms(x: torch.Tensor, until: torch.Tensor) -> float:
@@ -165,14 +194,17 @@ def load_compared(odometry_checkpoint: str | None, no_odometry_checkpoint: str |
 def compare_odometry(odometry_checkpoint: str | None, no_odometry_checkpoint: str | None, out_dir: str,
                      speeds=DEFAULT_COMPARE_SPEEDS, episodes: int = 32, scenes=DEFAULT_COMPARE_SCENES,
                      seed: int = 0, drone_radius: float = 0.15, goal_radius: float = 5.0,
-                     time_limit: float | None = None, drift: DriftModel | None = None, progress=print) -> dict:
+                     time_limit: float | None = None, drift: DriftModel | None = None,
+                     site_half_width: float = SITE_HALF_WIDTH, progress=print) -> dict:
     """Fly the odometry policy with true and drifting state and the odometry-free policy
     on the same episodes (the evaluator's scene batches) at each target speed; write
     `out_dir/odometry.json` and the figures; return the report. Per row: success,
     collision and timeout rates; `max_speed` the mean over all episodes of each one's
     peak speed until it ended (`max_speed_std` its std, `max_speed_successful` over the
-    successful ones); `velocity_estimate_rmse` the head's v_pred against the true
-    velocity and `fed_velocity_rmse` the fed velocity's (0 true, null odometry-free)."""
+    successful ones); `reached_behind_rate` the paper's criterion (`reached_behind`), as
+    against ours (`success_rate`: the goal within `goal_radius`); `velocity_estimate_rmse`
+    the head's v_pred against the true velocity and `fed_velocity_rmse` the fed
+    velocity's (0 true, null odometry-free)."""
     from . import figures
     from .evaluate import _scene_batches, evaluate_batch, summarize
 
@@ -197,6 +229,8 @@ def compare_odometry(odometry_checkpoint: str | None, no_odometry_checkpoint: st
                 peaks, ok = outcome.peak_speed.double(), outcome.success
                 row = {"mode": velocity_input, "label": MODE_LABELS[velocity_input], "checkpoint": checkpoints[role],
                        "scene": name, "target_speed": float(speed), **summarize(outcome),
+                       "reached_behind_rate": float(reached_behind(traj.p, start, goal, traj.distance, drone_radius,
+                                                                   goal_radius, site_half_width).double().mean()),
                        "max_speed": float(peaks.mean()),
                        "max_speed_std": float(peaks.std()) if peaks.numel() > 1 else 0.0,
                        "max_speed_successful": float(peaks[ok].mean()) if ok.any() else None,
@@ -211,7 +245,8 @@ def compare_odometry(odometry_checkpoint: str | None, no_odometry_checkpoint: st
                     progress(format_compare_row(row))
     dt = next(iter(policies.values()))[1].sim.dt
     report = {"results": results, "checkpoints": checkpoints, "scenes": list(scenes), "seed": seed,
-              "drone_radius": drone_radius, "goal_radius": goal_radius, "control_period_s": dt,
+              "drone_radius": drone_radius, "goal_radius": goal_radius, "site_half_width": site_half_width,
+              "control_period_s": dt,
               "drift": asdict(drift)}
     written = []
     for fig, file_name in ((compare_figure(report, flights), "odometry_success_speed.png"),
@@ -228,7 +263,8 @@ def compare_odometry(odometry_checkpoint: str | None, no_odometry_checkpoint: st
 
 def compare_figure(report: dict, flights: dict):
     """Fig. 5 B-C: success rate per target speed and mode (bars labelled with the number
-    of successful episodes), and the distribution of each episode's maximum speed."""
+    of successful episodes; behind each, pale, the rate of the paper's criterion
+    `reached_behind`), and the distribution of each episode's maximum speed."""
     from .figures import plt
 
     modes = [m for m, _ in MODES if any(r["mode"] == m for r in report["results"])]
@@ -236,15 +272,19 @@ def compare_figure(report: dict, flights: dict):
     fig, (ax_s, ax_v) = plt.subplots(1, 2, figsize=(11, 4))
     width = 0.8 / max(len(modes), 1)
     for i, mode in enumerate(modes):
-        xs, rates, counts = [], [], []
+        xs, rates, behind_rates, counts = [], [], [], []
         for j, speed in enumerate(speeds):
             rows = [r for r in report["results"] if r["mode"] == mode and r["target_speed"] == speed]
             n = sum(r["episodes"] for r in rows)
             ok = sum(round(r["success_rate"] * r["episodes"]) for r in rows)
+            behind = sum(round(r["reached_behind_rate"] * r["episodes"]) for r in rows)
             xs.append(j + (i - (len(modes) - 1) / 2) * width)
             rates.append(100 * ok / max(n, 1))
+            behind_rates.append(100 * behind / max(n, 1))
             counts.append(f"{ok}/{n}")
         bars = ax_s.bar(xs, rates, width, label=MODE_LABELS[mode])
+        # The paper's looser criterion (reached the area behind the obstacles) as a pale bar.
+        ax_s.bar(xs, behind_rates, width, color=bars.patches[0].get_facecolor(), alpha=0.3)
         ax_s.bar_label(bars, counts, fontsize=7)
         peaks = [torch.cat(flights[(mode, speed)]).numpy() for speed in speeds]
         box = ax_v.boxplot(peaks, positions=xs, widths=0.9 * width, patch_artist=True, manage_ticks=False,
@@ -255,7 +295,7 @@ def compare_figure(report: dict, flights: dict):
         ax.set_xticks(range(len(speeds)), [f"{s:g}" for s in speeds])
         ax.set_xlabel("target speed [m/s]")
         ax.grid(alpha=0.3, axis="y")
-    ax_s.set_ylabel("success rate [%]")
+    ax_s.set_ylabel("success rate [%] (pale: reached the area behind)")
     ax_s.set_ylim(0, 125)
     ax_s.set_yticks(range(0, 101, 20))
     ax_s.legend(fontsize=8, loc="upper center", ncol=len(modes))
@@ -293,14 +333,14 @@ def velocity_error_figure(report: dict):
     return fig
 
 
-HEADER = (f"{'mode':>6s} {'scene':>8s} {'speed':>6s} {'episodes':>8s} {'success':>8s} {'max_v':>6s} "
+HEADER = (f"{'mode':>6s} {'scene':>8s} {'speed':>6s} {'episodes':>8s} {'success':>8s} {'behind':>6s} {'max_v':>6s} "
           f"{'v_pred_rmse':>11s} {'fed_rmse':>8s}")
 
 
 def format_compare_row(r: dict) -> str:
     fed = f"{r['fed_velocity_rmse']:8.2f}" if r["fed_velocity_rmse"] is not None else f"{'-':>8s}"
     return (f"{r['mode']:>6s} {r['scene']:>8s} {r['target_speed']:6.1f} {r['episodes']:8d} {r['success_rate']:8.2f} "
-            f"{r['max_speed']:6.2f} {r['velocity_estimate_rmse']:11.2f} {fed}")
+            f"{r['reached_behind_rate']:6.2f} {r['max_speed']:6.2f} {r['velocity_estimate_rmse']:11.2f} {fed}")
 
 
 def format_compare_table(report: dict) -> str:
