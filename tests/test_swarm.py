@@ -288,6 +288,32 @@ def test_swap_classification_on_scripted_trajectories():
     assert summarize_swarm(late)["completion_time"] is None
 
 
+def test_swap_gate_side_sets_the_opening_and_keeps_the_draws():
+    from policies.evaluation.swarm import SWAP_GATE_SIDE, task_batch
+
+    narrow_scene, narrow_start, _ = task_batch("swap", 3, 2.0, seed=4)
+    wide_scene, wide_start, _ = task_batch("swap", 3, 2.0, seed=4, gate_side=1.5)
+    torch.testing.assert_close(narrow_start, wide_start)       # the same draws at every side
+    for scene, side in ((narrow_scene, SWAP_GATE_SIDE), (wide_scene, 1.5)):
+        boxes = scene.boxes.double()
+        # The opening's centre: between the left and right boxes, the lower and upper ones.
+        y = 0.5 * ((boxes[:, 0, 1] + boxes[:, 0, 4]) + (boxes[:, 1, 1] - boxes[:, 1, 4]))
+        z = 0.5 * ((boxes[:, 2, 2] + boxes[:, 2, 5]) + (boxes[:, 3, 2] - boxes[:, 3, 5]))
+        centre = torch.stack([torch.zeros_like(y), y, z], -1)[:, None]
+        clearance = obstacle_distance(scene.to(F64), centre.contiguous())[:, 0]
+        torch.testing.assert_close(clearance, torch.full_like(clearance, 0.5 * side))
+    with pytest.raises(ValueError, match="gate side"):
+        task_batch("swap", 1, 2.0, seed=0, gate_side=0.1)
+
+
+def test_eval_gate_side_is_refused_outside_the_swap_task(capsys):
+    from policies.cli.main import main
+
+    assert main(["eval", "swarm", "--task", "swarm-forest", "--gate-side", "2"]) == 2     # refused before flying
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--gate-side applies to --task swap" in err[0]
+
+
 def test_swap_figure_shows_the_paths_not_the_whole_wall():
     from types import SimpleNamespace
 

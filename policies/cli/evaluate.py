@@ -9,6 +9,7 @@ from taichi_quad import scene_family_names
 
 from ..bptt.config import MAX_SEED
 from ..evaluation.odometry import BIAS_WALK_STD, SCALE_STD, VELOCITY_INPUTS
+from ..evaluation.swarm import SWAP_GATE_SIDE, SWAP_GATE_SIDE_RANGE
 from ..evaluation.swarm import TASKS as SWARM_TASKS
 from .checks import float_in_range, float_list, int_in_range, name_list, writable_dir_path, writable_file_path
 from .options import add_command, add_quiet
@@ -91,6 +92,10 @@ def add_parser(sub) -> None:
                         "through one narrow gate; swarm-forest: six drones cross a forest abreast (README, "
                         "'Swarms'; goal radius 1.2 m unless --goal-radius)")
     p.set_defaults(goal_radius=None)
+    low, high = SWAP_GATE_SIDE_RANGE
+    p.add_argument("--gate-side", type=float_in_range(low, high), metavar="M",
+                   help=f"--task swap: side (m) of the gate's square opening, in [{low:g}, {high:g}] (default "
+                        f"{SWAP_GATE_SIDE:g}, the narrowest gate of the training scenes)")
     p.add_argument("--velocity-input", choices=VELOCITY_INPUTS, metavar="{" + ",".join(VELOCITY_INPUTS) + "}",
                    help="the state the policy is fed: true (position and velocity), drift (a drifting VIO-like "
                         "estimate of both), none (odometry-free: no velocity, the target frozen at goal - start); "
@@ -143,6 +148,9 @@ def run_evaluation(checkpoint, scenes, scene_files, speeds, episodes, seed, plot
 def run(args) -> int:
     from ..evaluation.evaluate import DEFAULT_SCENES, DEFAULT_SPEEDS, format_table
 
+    if args.gate_side is not None and args.task != "swap":
+        print(f"taichi-quad eval: error: --gate-side applies to --task swap, not {args.task}", file=sys.stderr)
+        return 2
     if args.task != "single":
         if args.velocity_input is not None:
             print(f"taichi-quad eval: error: --velocity-input applies to --task single, not {args.task}",
@@ -191,12 +199,14 @@ def run_swarm(args) -> int:
               file=sys.stderr)
         return 2
     speeds = args.speeds or list(DEFAULT_SWARM_SPEEDS)
-    radius = {} if args.goal_radius is None else {"goal_radius": args.goal_radius}
+    options = {} if args.goal_radius is None else {"goal_radius": args.goal_radius}
+    if args.gate_side is not None:
+        options["gate_side"] = args.gate_side
     try:
         with RowBar(len(speeds), args.episodes, bool(args.plots), args.quiet, desc=f"eval {args.task}") as bar:
             report = evaluate_swarm(args.checkpoint, args.task, speeds=speeds, episodes=args.episodes,
                                     seed=args.seed, drone_radius=args.drone_radius, time_limit=args.time_limit,
-                                    plots_dir=args.plots, progress=bar, **radius)
+                                    plots_dir=args.plots, progress=bar, **options)
     except ValueError as exc:
         print(f"taichi-quad eval: error: {exc}", file=sys.stderr)
         return 2

@@ -64,12 +64,21 @@ FOREST_LATERAL = (-2.5, -1.5, -0.5, 0.5, 1.5, 2.5)
 """y offsets (m) of the six forest drones from the family's start and goal line."""
 
 
-def swap_task(runs: int, generator: torch.Generator, dtype=torch.float32):
+SWAP_GATE_SIDE_RANGE = (0.4, 8.0)
+"""Allowed gate sides (m) of `--gate-side`. The opening's centre is within 0.2 m of
+z = 0, 1 m above the ground, so from a side of about 1.6 m the ground bounds it below."""
+
+
+def swap_task(runs: int, generator: torch.Generator, dtype=torch.float32, gate_side: float = SWAP_GATE_SIDE):
     """`runs` swap scenes and their 6 x runs starts and goals: (scene [runs], start
-    [6 runs, 3], goal [6 runs, 3]); drones 0-2 of a run start at x = -4, 3-5 at x = +4."""
+    [6 runs, 3], goal [6 runs, 3]); drones 0-2 of a run start at x = -4, 3-5 at x = +4.
+    `gate_side` (m): the opening's side (default the narrowest training gate)."""
+    low, high = SWAP_GATE_SIDE_RANGE
+    if not low <= gate_side <= high:
+        raise ValueError(f"gate side must be in [{low:g}, {high:g}] m, got {gate_side:g}")
     hole_y = SWAP_GATE_JITTER[0] * (2 * torch.rand(runs, generator=generator, dtype=torch.float64) - 1)
     hole_z = SWAP_GATE_JITTER[1] * (2 * torch.rand(runs, generator=generator, dtype=torch.float64) - 1)
-    side = torch.full((runs,), SWAP_GATE_SIDE, dtype=torch.float64)
+    side = torch.full((runs,), float(gate_side), dtype=torch.float64)
     wall = gate_wall_boxes(0.0, hole_y, hole_z, side, GROUND_Z, SWAP_WALL_TOP)
     inner = float(wall[0, :, 1:2].abs().add(wall[0, :, 4:5]).max())   # |y| where the gate wall ends
     half_z, centre_z = 0.5 * (SWAP_WALL_TOP - GROUND_Z), 0.5 * (SWAP_WALL_TOP + GROUND_Z)
@@ -157,13 +166,14 @@ def summarize_swarm(outcome: SwarmOutcome) -> dict:
             "drone_collisions_per_drone": outcome.drone_collision.sum(0).tolist()}
 
 
-def task_batch(task: str, runs: int, speed: float, seed: int):
-    """(scene [runs], start [6 runs, 3], goal [6 runs, 3]) of a task, deterministic in (seed, speed)."""
+def task_batch(task: str, runs: int, speed: float, seed: int, gate_side: float = SWAP_GATE_SIDE):
+    """(scene [runs], start [6 runs, 3], goal [6 runs, 3]) of a task, deterministic in
+    (seed, speed); `gate_side`: the swap gate's (the same draws at every side)."""
     if task not in TASKS:
         raise ValueError(f"unknown swarm task {task!r}; known: {', '.join(TASKS)}")
     g = torch.Generator().manual_seed(seed * 7919 + TASKS.index(task) * 104729 + int(round(speed * 1000)))
     if task == "swap":
-        return swap_task(runs, g)
+        return swap_task(runs, g, gate_side=gate_side)
     return swarm_forest_task(runs, g, speed)
 
 
@@ -174,9 +184,10 @@ def task_swarm(cfg) -> Swarm:
 
 
 def fly_task(policy, cfg, task: str, runs: int, speed: float, seed: int, drone_radius: float,
-             goal_radius: float, time_limit: float | None = None, env_type=None):
+             goal_radius: float, time_limit: float | None = None, env_type=None,
+             gate_side: float = SWAP_GATE_SIDE):
     """Fly `runs` runs of a task; returns (scene, Trajectory, SwarmOutcome, env)."""
-    scene, start, goal = task_batch(task, runs, speed, seed)
+    scene, start, goal = task_batch(task, runs, speed, seed, gate_side)
     kwargs = {} if env_type is None else {"env_type": env_type}
     traj, _, env = evaluate_batch(policy, cfg, scene, start, goal, speed, seed, drone_radius, goal_radius,
                                   time_limit=time_limit, record_depth=env_type is not None,
@@ -193,14 +204,17 @@ def _mean_where(x: torch.Tensor, ok: torch.Tensor) -> float | None:
 
 def evaluate_swarm(checkpoint: str, task: str, speeds=DEFAULT_SWARM_SPEEDS, episodes: int = 50, seed: int = 0,
                    drone_radius: float = 0.15, goal_radius: float = SWARM_GOAL_RADIUS,
-                   time_limit: float | None = None, plots_dir: str | None = None, progress=print) -> dict:
+                   time_limit: float | None = None, plots_dir: str | None = None, progress=print,
+                   gate_side: float = SWAP_GATE_SIDE) -> dict:
     """The task's rows (one per target speed, `episodes` runs each) in the layout of
-    `evaluate.evaluate`'s report, plus the swarm columns."""
+    `evaluate.evaluate`'s report, plus the swarm columns; `gate_side`: swap only."""
+    if task != "swap" and gate_side != SWAP_GATE_SIDE:
+        raise ValueError(f"a gate side applies to the swap task, not {task}")
     policy, cfg = load_policy(checkpoint)
     results, examples = [], {}
     for speed in speeds:
         scene, traj, outcome, _ = fly_task(policy, cfg, task, episodes, speed, seed, drone_radius, goal_radius,
-                                           time_limit)
+                                           time_limit, gate_side=gate_side)
         speed_b = traj.v.detach().norm(dim=-1)
         ok = outcome.success.repeat_interleave(SWARM_DRONES)
         row = {"scene": task, "target_speed": float(speed), **summarize_swarm(outcome),
@@ -211,14 +225,16 @@ def evaluate_swarm(checkpoint: str, task: str, speeds=DEFAULT_SWARM_SPEEDS, epis
             progress(format_swarm_row(row))
     report = {"results": results, "checkpoint": checkpoint, "seed": seed, "task": task,
               "drones_per_run": SWARM_DRONES, "drone_radius": drone_radius, "goal_radius": goal_radius}
+    if task == "swap":
+        report["gate_side"] = float(gate_side)
     if plots_dir:
         report["plots"] = write_swarm_plots(plots_dir, task, examples, policy, cfg, seed, drone_radius, goal_radius,
-                                            time_limit)
+                                            time_limit, gate_side)
     return report
 
 
 def write_swarm_plots(plots_dir: str, task: str, examples: dict, policy, cfg, seed: int, drone_radius: float,
-                      goal_radius: float, time_limit: float | None) -> list[str]:
+                      goal_radius: float, time_limit: float | None, gate_side: float = SWAP_GATE_SIDE) -> list[str]:
     """Per speed: the top-down trajectories of run 0 coloured by drone and time; for the
     lowest speed an animation (GIF) of one run."""
     from . import figures, video
@@ -235,7 +251,8 @@ def write_swarm_plots(plots_dir: str, task: str, examples: dict, policy, cfg, se
         figures.plt.close(fig)
         written.append(path)
     speed = min(examples)
-    flight = swarm_flight(policy, cfg, task, speed, seed, drone_radius, goal_radius, time_limit)
+    flight = swarm_flight(policy, cfg, task, speed, seed, drone_radius, goal_radius, time_limit,
+                          gate_side=gate_side)
     gif = os.path.join(plots_dir, f"{task}_{speed:g}ms.gif")
     written.append(video.write_video(gif, flight, cfg.sim.dt))
     return written
@@ -246,7 +263,7 @@ ANIMATION_FPV = (160, 120)
 
 
 def swarm_flight(policy, cfg, task: str, speed: float, seed: int, drone_radius: float, goal_radius: float,
-                 time_limit: float | None = None, view: int = 0):
+                 time_limit: float | None = None, view: int = 0, gate_side: float = SWAP_GATE_SIDE):
     """One run of a task recorded for `video.write_video` (every drone on the map, drone
     `view`'s first-person view with the other drones in it)."""
     from . import video
@@ -260,7 +277,7 @@ def swarm_flight(policy, cfg, task: str, speed: float, seed: int, drone_radius: 
                 self.record["fpv"][-1] = render_with_swarm(self, width, height)[view]
 
     scene, traj, outcome, env = fly_task(policy, cfg, task, 1, speed, seed, drone_radius, goal_radius,
-                                         time_limit, env_type=SwarmRecordingEnv)
+                                         time_limit, env_type=SwarmRecordingEnv, gate_side=gate_side)
     rec = env.record
     K = traj.p.shape[0]
     stack = lambda xs: torch.stack(xs[:K]).double().numpy()  # noqa: E731
