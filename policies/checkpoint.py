@@ -3,8 +3,9 @@ reads and writes through this module.
 
 A checkpoint is a dict saved by `torch.save` and read with `weights_only=True` (no
 pickled code runs on load): `format`, `config` (the TrainConfig as JSON), `iteration`,
-`model`, `optimizer`, `scheduler` (state dicts; empty for a bare policy), `torch_rng`
-and `extra` (JSON). Writes are atomic: a temporary file in the same folder, then
+`model`, `optimizer`, `scheduler` (state dicts; empty for a bare policy), `torch_rng`,
+`extra` (JSON) and `trainer_state` (what a trainer other than BPTT needs to resume, e.g.
+PPO's critic and optimiser; empty otherwise). Writes are atomic: a temporary file in the same folder, then
 `os.replace`; a failed write (full disk) removes the temporary and keeps the old file.
 """
 from __future__ import annotations
@@ -23,7 +24,7 @@ CHECKPOINT_FORMAT = "taichi-quad-policy-v1"
 
 
 def save_checkpoint(path: str, cfg: TrainConfig, policy, optimizer=None, scheduler=None, iteration: int = 0,
-                    extra: dict | None = None) -> None:
+                    extra: dict | None = None, trainer_state: dict | None = None) -> None:
     """Write a checkpoint atomically. If the write fails (a full disk, an I/O error) the
     temporary file is removed, the previous checkpoint at `path` stays as it was, and
     `OutputWriteError` (an OSError) says which file and why."""
@@ -36,6 +37,7 @@ def save_checkpoint(path: str, cfg: TrainConfig, policy, optimizer=None, schedul
         "scheduler": scheduler.state_dict() if scheduler is not None else {},
         "torch_rng": torch.get_rng_state(),
         "extra": json.dumps(extra or {}),
+        "trainer_state": trainer_state or {},
     }
     buffer = io.BytesIO()
     torch.save(payload, buffer)
@@ -119,6 +121,8 @@ def load_checkpoint(path: str, for_resume: bool = False) -> dict:
         raise ValueError(f"checkpoint {path!r} holds non-finite weights ({', '.join(bad[:3])}); "
                          f"it is from a diverged run")
     if for_resume:
+        if payload["extra"].get("algo") == "ppo":
+            raise ValueError(f"checkpoint {path!r} is a PPO run's: resume it with --algo ppo")
         missing = [k for k in ("optimizer", "scheduler", "torch_rng")
                    if not isinstance(payload.get(k), (dict, torch.Tensor)) or len(payload.get(k)) == 0]
         if missing:

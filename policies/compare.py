@@ -101,7 +101,7 @@ def run_ppo(cfg: TrainConfig, ppo, iters: int, eval_at, evaluate_fn, out_dir: st
             curve.append([samples, *evaluate_fn(actor, ppo_cfg)])
             progress(f"  samples {samples:>9d}  success {curve[-1][1]:.2f}  avg speed {curve[-1][2]}")
 
-    train_ppo(cfg, ppo, out_dir, progress=False, on_iteration=on_iteration)
+    train_ppo(cfg, ppo, out_dir, progress=False, on_iteration=on_iteration, force=True)
     return curve
 
 

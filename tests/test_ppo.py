@@ -1,7 +1,9 @@
 """The PPO baseline: its reward is minus the trainer's per-step loss, the trainer's loss is
-the time-mean of that per-step loss, a few PPO updates change the policy, and its
-checkpoint is flown by the evaluator."""
+the time-mean of that per-step loss, a few PPO updates change the policy, its
+checkpoint is flown by the evaluator, and a PPO run stops and resumes as a BPTT run does."""
+import json
 import os
+import signal
 
 import numpy as np
 import pytest
@@ -21,7 +23,14 @@ from policies.network import policy_for  # noqa: E402
 from policies.ppo.config import PPOConfig  # noqa: E402
 from policies.ppo.network import PPOActor  # noqa: E402
 from policies.ppo.task import history_trajectory, make_vector_env, ppo_train_config  # noqa: E402
-from policies.ppo.trainer import export_actor, make_model, train_ppo  # noqa: E402
+from policies.ppo.trainer import (  # noqa: E402
+    export_actor,
+    make_model,
+    ppo_training_state,
+    restore_ppo_training_state,
+    train_ppo,
+)
+from policies.runfolder import RunFolderError  # noqa: E402
 from taichi_quad import scene_family  # noqa: E402
 
 
@@ -101,4 +110,73 @@ def test_train_algo_ppo_on_the_command_line(tmp_path, capsys):
     assert main(["train", "--algo", "ppo", "--preset", "tiny", "--iters", "1", "--out", out, "--no-progress"]) == 0
     assert "PPO iteration 0, 48 samples" in capsys.readouterr().out
     assert isinstance(load_policy(os.path.join(out, "checkpoint.pt"))[0], PPOActor)
-    assert main(["train", "--algo", "ppo", "--preset", "tiny", "--stop-at", "1", "--out", out]) == 2
+    # The folder holds a run: a new one needs --resume or --force (one line, exit 2).
+    assert main(["train", "--algo", "ppo", "--preset", "tiny", "--out", out, "--no-progress"]) == 2
+    assert "already holds a run" in capsys.readouterr().err
+
+
+def rows(folder):
+    with open(os.path.join(folder, "metrics.jsonl")) as f:
+        return [json.loads(line) for line in f]
+
+
+def test_ppo_training_state_round_trips_into_a_fresh_model():
+    cfg, ppo = tiny(), PPOConfig(total_steps=48)
+    torch.manual_seed(0)
+    model, _ = make_model(cfg, ppo)
+    model.learn(cfg.batch_size * cfg.horizon)
+    state = ppo_training_state(model)
+    numpy_draw = np.random.rand()
+    fresh, _ = make_model(cfg, ppo)
+    restore_ppo_training_state(fresh, state, "test.pt")
+    for key, value in model.policy.state_dict().items():      # actor and critic
+        assert torch.equal(value, fresh.policy.state_dict()[key]), key
+    saved_opt, fresh_opt = model.policy.optimizer.state_dict(), fresh.policy.optimizer.state_dict()
+    for i, param_state in saved_opt["state"].items():
+        assert torch.equal(param_state["exp_avg_sq"], fresh_opt["state"][i]["exp_avg_sq"])
+    assert fresh.num_timesteps == model.num_timesteps == 48
+    assert float(fresh.get_env().ret_rms.var) == float(model.get_env().ret_rms.var) != 1.0
+    assert np.random.rand() == numpy_draw          # numpy's RNG continues where the state was taken
+    other, _ = make_model(tiny(use_velocity=False), ppo)
+    with pytest.raises(ValueError, match="does not fit this PPO run"):
+        restore_ppo_training_state(other, state, "test.pt")
+
+
+def test_ppo_run_stops_resumes_and_keeps_the_folder_rules(tmp_path):
+    cfg, ppo = preset("tiny"), PPOConfig(total_steps=3 * 48)
+    out = str(tmp_path / "run")
+    train_ppo(cfg, ppo, out, progress=False, stop_at=1)
+    ckpt = os.path.join(out, "checkpoint.pt")
+    first = torch.load(ckpt, weights_only=True)
+    assert first["iteration"] == 1 and [r["iter"] for r in rows(out)] == [0]
+    with pytest.raises(RunFolderError, match="already holds a run"):
+        train_ppo(cfg, ppo, out, progress=False)
+    seen = []
+    metrics = train_ppo(cfg, ppo, out, progress=False, resume=ckpt, on_iteration=lambda it, s, a: seen.append(s))
+    assert seen == [96, 144] and metrics["samples"] == 144
+    assert [r["iter"] for r in rows(out)] == [0, 1, 2]
+    final = torch.load(ckpt, weights_only=True)
+    assert final["iteration"] == 3 and final["trainer_state"]["num_timesteps"] == 144
+    assert json.loads(final["extra"])["samples"] == 144
+    with pytest.raises(ValueError, match="at iteration 3, past the run's 2 iterations"):
+        train_ppo(cfg, ppo.replace(total_steps=96), out, progress=False, resume=ckpt)
+
+
+def test_a_sigterm_stops_a_ppo_run_with_a_checkpoint_it_resumes_from(tmp_path):
+    from policies.bptt.trainer import TrainingInterrupted
+    from policies.cli.main import main
+
+    cfg, ppo = preset("tiny"), PPOConfig(total_steps=4 * 48)
+    out = str(tmp_path / "run")
+    with pytest.raises(TrainingInterrupted, match="--algo ppo --resume"):
+        train_ppo(cfg, ppo, out, progress=False, on_iteration=lambda it, s, a: os.kill(os.getpid(), signal.SIGTERM))
+    ckpt = os.path.join(out, "checkpoint.pt")
+    assert torch.load(ckpt, weights_only=True)["iteration"] == 1 and len(rows(out)) == 1
+    # A BPTT resume of it, and a PPO resume of a BPTT checkpoint, are refused in one line.
+    assert main(["train", "--resume", ckpt, "--out", out, "--no-progress"]) == 2
+    bptt_out = str(tmp_path / "bptt")
+    assert main(["train", "--preset", "tiny", "--iters", "1", "--out", bptt_out, "--no-progress"]) == 0
+    assert main(["train", "--algo", "ppo", "--resume", os.path.join(bptt_out, "checkpoint.pt"), "--out",
+                 bptt_out, "--no-progress"]) == 2
+    assert main(["train", "--algo", "ppo", "--resume", ckpt, "--out", out, "--iters", "2", "--no-progress"]) == 0
+    assert [r["iter"] for r in rows(out)] == [0, 1]

@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
 import time
 
 import numpy as np
@@ -21,6 +22,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.vec_env import VecNormalize
 
+from .. import runfolder
 from ..bptt.config import TrainConfig
 from ..checkpoint import save_checkpoint
 from ..network import FEATURE_DIM
@@ -68,8 +70,9 @@ class RolloutStats(BaseCallback):
                 "episodes": self.ended, "success": self.arrived / n, "collision": self.collided / n}
 
 
-def make_model(cfg: TrainConfig, ppo: PPOConfig):
-    """(SB3 PPO model, its QuadVectorEnv) for a PPO TrainConfig (see `ppo_train_config`)."""
+def make_model(cfg: TrainConfig, ppo: PPOConfig, env_seed: int | None = None):
+    """(SB3 PPO model, its QuadVectorEnv) for a PPO TrainConfig (see `ppo_train_config`);
+    the environments' first episodes are drawn from `env_seed` (default cfg.seed)."""
     venv = make_vector_env(cfg, ppo)
     rollout_steps = cfg.batch_size * cfg.horizon
     ppo.validate(rollout_steps)
@@ -78,7 +81,7 @@ def make_model(cfg: TrainConfig, ppo: PPOConfig):
         features_extractor_kwargs=dict(use_velocity=cfg.use_velocity, first_stride=cfg.first_stride),
         net_arch=dict(pi=[ppo.hidden], vf=[ppo.hidden]), activation_fn=HEAD_ACTIVATION,
         optimizer_class=torch.optim.AdamW, optimizer_kwargs=dict(weight_decay=ppo.weight_decay))
-    env = SB3VecEnv(venv, cfg.seed)
+    env = SB3VecEnv(venv, cfg.seed if env_seed is None else env_seed)
     if ppo.normalize_reward:
         env = VecNormalize(env, norm_obs=False, norm_reward=True, clip_reward=math.inf, gamma=ppo.gamma)
     model = PPO("MultiInputPolicy", env, learning_rate=ppo.lr, n_steps=cfg.horizon,
@@ -103,47 +106,159 @@ def ppo_checkpoint_extra(ppo: PPOConfig, samples: int) -> dict:
     return {"algo": "ppo", "ppo": ppo.to_dict(), "samples": samples}
 
 
-def train_ppo(cfg: TrainConfig, ppo: PPOConfig, out_dir: str, progress: bool = True,
-              on_iteration=None) -> dict:
+RESUME_SEED_STRIDE = 1_000_003
+"""A resumed run's environments start fresh episodes, drawn from the seed + this x the
+iteration it resumes at (SB3 keeps no episode in flight across a save)."""
+
+
+def ppo_training_state(model) -> dict:
+    """What a resume needs beyond the exported actor: SB3's whole policy (actor, critic,
+    log std) and its optimiser, the step count, the reward scaling's running statistics
+    and numpy's RNG (SB3 shuffles minibatches with it; torch's is the checkpoint's own).
+    Tensors and numbers only, so that the checkpoint loads with `weights_only`."""
+    _, keys, pos, has_gauss, gauss = np.random.get_state()
+    state = {"policy": model.policy.state_dict(), "optimizer": model.policy.optimizer.state_dict(),
+             "num_timesteps": int(model.num_timesteps),
+             "numpy_rng": {"keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+                           "has_gauss": int(has_gauss), "gauss": float(gauss)}}
+    env = model.get_env()
+    if isinstance(env, VecNormalize):
+        rms = env.ret_rms
+        state["return_rms"] = {"mean": float(rms.mean), "var": float(rms.var), "count": float(rms.count)}
+    return state
+
+
+def restore_ppo_training_state(model, state: dict, path: str) -> None:
+    """Load `ppo_training_state`'s dict into a fresh model of the same run; a state that
+    does not fit raises ValueError naming the checkpoint."""
+    try:
+        model.policy.load_state_dict(state["policy"])
+        model.policy.optimizer.load_state_dict(state["optimizer"])
+        model.num_timesteps = int(state["num_timesteps"])
+        rng = state["numpy_rng"]
+        np.random.set_state(("MT19937", rng["keys"].numpy().astype(np.uint32), int(rng["pos"]),
+                             int(rng["has_gauss"]), float(rng["gauss"])))
+        env = model.get_env()
+        if isinstance(env, VecNormalize) != ("return_rms" in state):
+            raise ValueError("its reward scaling (normalize_reward) differs from this run's")
+        if isinstance(env, VecNormalize):
+            rms = state["return_rms"]
+            env.ret_rms.mean, env.ret_rms.var = np.float64(rms["mean"]), np.float64(rms["var"])
+            env.ret_rms.count = float(rms["count"])
+    except (KeyError, TypeError, ValueError, RuntimeError, IndexError) as exc:
+        detail = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ValueError(f"checkpoint {path!r} does not fit this PPO run: {detail}") from None
+
+
+def load_ppo_checkpoint(path: str) -> tuple[dict, PPOConfig]:
+    """(checkpoint payload, its PPOConfig) of a PPO run's checkpoint that can be resumed;
+    ValueError (one line, naming the file) otherwise."""
+    from ..checkpoint import load_checkpoint
+
+    payload = load_checkpoint(path)
+    if payload["extra"].get("algo") != "ppo":
+        raise ValueError(f"checkpoint {path!r} is not a PPO run's (resume a BPTT run without --algo ppo)")
+    if not payload.get("trainer_state"):
+        raise ValueError(f"checkpoint {path!r} cannot be resumed: it holds the actor alone, not PPO's "
+                         f"training state (written before PPO runs could resume); start a new run")
+    return payload, PPOConfig.from_dict(payload["extra"]["ppo"])
+
+
+def train_ppo(cfg: TrainConfig, ppo: PPOConfig, out_dir: str, progress: bool = True, on_iteration=None,
+              resume: str | None = None, stop_at: int | None = None, force: bool = False) -> dict:
     """Train and write metrics.jsonl, TensorBoard events, config.json and checkpoint.pt
-    (the exported actor) to `out_dir`. `on_iteration(iteration, samples, actor)` is
-    called after every iteration. Returns the last iteration's metrics."""
-    from torch.utils.tensorboard import SummaryWriter
-    from tqdm import tqdm
+    (the exported actor, which `eval` flies, and the training state) to `out_dir`.
+    `on_iteration(iteration, samples, actor)` is called after every iteration. Returns
+    the last iteration's metrics.
+
+    As BPTT's `train`: the run folder is locked, and one that holds a run needs `resume`
+    (its own checkpoint.pt) or `force`; a checkpoint is written every
+    `cfg.checkpoint_every_s`, at the end, at `stop_at` and after the iteration in which
+    a SIGINT/SIGTERM came (then TrainingInterrupted). A resumed run continues the
+    weights, optimiser, reward scaling and RNG states, with fresh episodes."""
+    from ..bptt.trainer import TrainingInterrupted, _StopSignals
 
     cfg = ppo_train_config(cfg)
     cfg.validate()
     ppo.validate()
-    os.makedirs(out_dir, exist_ok=True)
-    torch.manual_seed(cfg.seed)
-    model, venv = make_model(cfg, ppo)
     rollout_steps = cfg.batch_size * cfg.horizon
     iters = math.ceil(ppo.total_steps / rollout_steps)
+    start_iter, payload = 0, None
+    if resume:
+        payload, _ = load_ppo_checkpoint(resume)
+        start_iter = payload["iteration"]
+    if isinstance(stop_at, bool) or (stop_at is not None and not isinstance(stop_at, int)):
+        raise ValueError(f"--stop-at must be an integer, got {stop_at!r}")
+    end_iter = iters if stop_at is None else stop_at
+    if start_iter > iters:
+        raise ValueError(f"the checkpoint is at iteration {start_iter}, past the run's {iters} iterations "
+                         f"(raise --iters)")
+    if not start_iter <= end_iter <= iters:
+        raise ValueError(f"--stop-at {stop_at} is outside the iteration range [{start_iter}, {iters}]")
+    with runfolder.prepare(out_dir, resume, force), _StopSignals() as signals:
+        metrics = _train_ppo_locked(cfg, ppo, out_dir, payload, resume, start_iter, end_iter, progress,
+                                    on_iteration, signals)
+    if signals.signum is not None:
+        name = signal.Signals(signals.signum).name
+        path = os.path.join(out_dir, "checkpoint.pt")
+        raise TrainingInterrupted(f"stopped by {name} after PPO iteration {metrics.get('iter', start_iter - 1)}; "
+                                  f"continue with --algo ppo --resume {path}", signals.signum)
+    return metrics
+
+
+def _train_ppo_locked(cfg, ppo, out_dir, payload, resume, start_iter, end_iter, progress, on_iteration,
+                      signals) -> dict:
+    from torch.utils.tensorboard import SummaryWriter
+    from tqdm import tqdm
+
+    rollout_steps = cfg.batch_size * cfg.horizon
+    torch.manual_seed(cfg.seed)
+    model, venv = make_model(cfg, ppo, env_seed=cfg.seed + RESUME_SEED_STRIDE * start_iter)
+    if payload is not None:
+        restore_ppo_training_state(model, payload["trainer_state"], resume)
+        torch.set_rng_state(payload["torch_rng"])
     metrics_path = os.path.join(out_dir, "metrics.jsonl")
-    if os.path.exists(metrics_path):
-        os.remove(metrics_path)
-    with open(os.path.join(out_dir, "config.json"), "w") as f:
-        json.dump({**cfg.to_dict(), "ppo": ppo.to_dict()}, f, indent=2)
-    writer = SummaryWriter(os.path.join(out_dir, "tb"))
-    metrics = {}
+    ckpt_path = os.path.join(out_dir, "checkpoint.pt")
+    if resume:
+        runfolder.trim_metrics(metrics_path, start_iter)
+    runfolder.atomic_write_text(os.path.join(out_dir, "config.json"),
+                                json.dumps({**cfg.to_dict(), "ppo": ppo.to_dict()}, indent=2))
     t_start = time.time()
-    for it in tqdm(range(iters), disable=not progress, dynamic_ncols=True):
-        t0 = time.time()
-        stats = RolloutStats(venv)
-        model.learn(rollout_steps, callback=stats, log_interval=None, reset_num_timesteps=it == 0)
-        train_values = {"ppo_" + k.split("/", 1)[1]: float(v) for k, v in model.logger.name_to_value.items()
-                        if k.startswith("train/")}
-        model.logger.name_to_value.clear()
-        metrics = {"iter": it, "samples": (it + 1) * rollout_steps, **stats.summary(), **train_values,
-                   "wall_s": time.time() - t0}
-        with open(metrics_path, "a") as f:
-            f.write(json.dumps(metrics) + "\n")
-        for k, v in metrics.items():
-            if k != "iter":
-                writer.add_scalar(k, v, it)
-        if on_iteration is not None:
-            on_iteration(it, metrics["samples"], export_actor(model, cfg, ppo))
-    save_checkpoint(os.path.join(out_dir, "checkpoint.pt"), cfg, export_actor(model, cfg, ppo), iteration=iters,
-                    extra={**ppo_checkpoint_extra(ppo, iters * rollout_steps), "train_wall_s": time.time() - t_start})
-    writer.close()
+    wall_before = payload["extra"].get("train_wall_s", 0.0) if payload is not None else 0.0
+
+    def save(iteration: int) -> None:
+        extra = {**ppo_checkpoint_extra(ppo, iteration * rollout_steps),
+                 "train_wall_s": wall_before + time.time() - t_start}
+        save_checkpoint(ckpt_path, cfg, export_actor(model, cfg, ppo), iteration=iteration, extra=extra,
+                        trainer_state=ppo_training_state(model))
+
+    writer = SummaryWriter(os.path.join(out_dir, "tb"), purge_step=start_iter if resume else None)
+    metrics, last_save, done = {}, time.time(), start_iter
+    try:
+        for it in tqdm(range(start_iter, end_iter), initial=start_iter, total=end_iter, disable=not progress,
+                       dynamic_ncols=True):
+            if signals.signum is not None:
+                break
+            t0 = time.time()
+            stats = RolloutStats(venv)
+            model.learn(rollout_steps, callback=stats, log_interval=None, reset_num_timesteps=it == 0)
+            train_values = {"ppo_" + k.split("/", 1)[1]: float(v) for k, v in model.logger.name_to_value.items()
+                            if k.startswith("train/")}
+            model.logger.name_to_value.clear()
+            metrics = {"iter": it, "samples": (it + 1) * rollout_steps, **stats.summary(), **train_values,
+                       "wall_s": time.time() - t0}
+            with open(metrics_path, "a") as f:
+                f.write(json.dumps(metrics) + "\n")
+            done = it + 1
+            for k, v in metrics.items():
+                if k != "iter":
+                    writer.add_scalar(k, v, it)
+            if on_iteration is not None:
+                on_iteration(it, metrics["samples"], export_actor(model, cfg, ppo))
+            if time.time() - last_save > cfg.checkpoint_every_s:
+                save(done)
+                last_save = time.time()
+        save(done)
+    finally:
+        writer.close()
     return metrics
