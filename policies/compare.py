@@ -21,6 +21,7 @@ import inspect
 import json
 import math
 import os
+import signal
 import time
 
 import torch
@@ -56,53 +57,130 @@ def evaluate_policy(policy, cfg: TrainConfig, speed: float, episodes: int, seed:
     return s["success_rate"], s["avg_speed"]
 
 
-def run_bptt(cfg: TrainConfig, iters: int, eval_at, evaluate_fn, out_dir: str, progress=print) -> list:
+PARTIAL_CURVE = "curve.partial.json"
+"""A method's curve so far, {"setup", "curve", "wall_s"}, written at every evaluation:
+with the method's checkpoint.pt it lets an interrupted comparison continue."""
+
+
+class PartialCurve:
+    """A method's evaluation points as they come, each written at once to PARTIAL_CURVE;
+    `wall_s` adds this process's time to that of the runs it continues."""
+
+    def __init__(self, folder: str, setup: dict, points: list | None = None, wall_before: float = 0.0):
+        self.path, self.setup = os.path.join(folder, PARTIAL_CURVE), setup
+        self.points, self.wall_before, self.t0 = list(points or []), wall_before, time.time()
+
+    def wall_s(self) -> float:
+        return self.wall_before + time.time() - self.t0
+
+    def add(self, point: list) -> None:
+        self.points.append(point)
+        atomic_json(self.path, {"setup": self.setup, "curve": self.points, "wall_s": self.wall_s()})
+
+
+def resume_point(folder: str, setup: dict, samples_per_iter: int, method: str) -> tuple[int, PartialCurve] | None:
+    """(iteration, curve so far) from which an interrupted method continues: its
+    checkpoint.pt and a partial curve of exactly `setup`; the curve keeps the points the
+    checkpoint's policy had reached (BPTT evaluates before an iteration, so the point at
+    the checkpoint's own iteration is evaluated again; PPO after one). None: start afresh."""
+    from .checkpoint import load_checkpoint
+
+    saved = finished_curve(os.path.join(folder, PARTIAL_CURVE), setup)
+    path = os.path.join(folder, "checkpoint.pt")
+    if saved is None or not os.path.exists(path):
+        return None
+    try:
+        payload = load_checkpoint(path)
+    except ValueError:
+        return None
+    resumable = payload.get("trainer_state") if method == "ppo" else payload.get("optimizer")
+    iteration = payload["iteration"]
+    if not resumable or iteration < 1:
+        return None
+    reached = iteration * samples_per_iter
+    keep = [p for p in saved["curve"] if (p[0] <= reached if method == "ppo" else p[0] < reached)]
+    return iteration, PartialCurve(folder, setup, keep, float(saved.get("wall_s", 0.0)))
+
+
+def run_bptt(cfg: TrainConfig, iters: int, eval_at, evaluate_fn, out_dir: str, progress=print,
+             curve: PartialCurve | None = None, start: int = 0) -> list:
     """`iters` BPTT iterations of `cfg` (cosine schedule over them); evaluates before
-    iteration i when `eval_at(i)` and after the last. Writes metrics.jsonl and the final
-    policy as checkpoint.pt to `out_dir` (as PPO's run does; `taichi-quad eval` flies
-    both). Returns the curve."""
+    iteration i when `eval_at(i)` and after the last, adding each point to `curve`.
+    Writes metrics.jsonl and checkpoint.pt (every `cfg.checkpoint_every_s`, on
+    SIGINT/SIGTERM, then TrainingInterrupted, and the final policy, which `taichi-quad
+    eval` flies) to `out_dir`. `start` > 0: continue from the checkpoint there (bit for
+    bit), `curve` holding the points before it (`resume_point`). Returns the points."""
+    from . import runfolder
+    from .bptt.trainer import TrainingInterrupted, _StopSignals
+    from .checkpoint import load_checkpoint, restore_training_state
+
     cfg = cfg.replace(iters=iters)
     torch.manual_seed(cfg.seed)
     policy = policy_for(cfg)
     optimizer, scheduler = make_optimizer(cfg, policy)
     samples_per_iter = cfg.batch_size * cfg.horizon
-    curve = []
-    with open(os.path.join(out_dir, "metrics.jsonl"), "w") as log:
-        for it in range(iters + 1):
+    ckpt_path = os.path.join(out_dir, "checkpoint.pt")
+    metrics_path = os.path.join(out_dir, "metrics.jsonl")
+    curve = curve if curve is not None else PartialCurve(out_dir, {})
+    if start:
+        restore_training_state(load_checkpoint(ckpt_path), ckpt_path, policy, optimizer, scheduler)
+        runfolder.trim_metrics(metrics_path, start)
+
+    def save(iteration: int) -> None:
+        save_checkpoint(ckpt_path, cfg, policy, optimizer, scheduler, iteration=iteration)
+
+    last_save = time.time()
+    with _StopSignals() as signals, open(metrics_path, "a" if start else "w") as log:
+        for it in range(start, iters + 1):
             if eval_at(it) or it == iters:
                 point = [it * samples_per_iter, *evaluate_fn(policy, cfg)]
-                curve.append(point)
+                curve.add(point)
                 progress(f"  samples {point[0]:>9d}  success {point[1]:.2f}  avg speed {point[2]}")
             if it == iters:
                 break
+            if signals.signum is not None:
+                save(it)
+                raise TrainingInterrupted(f"stopped by {signal.Signals(signals.signum).name} before iteration {it} "
+                                          f"of {out_dir}; the same command continues it", signals.signum)
             t0 = time.time()
             metrics, _ = train_iteration(cfg, policy, optimizer, it)
             scheduler.step()
             log.write(json.dumps({"iter": it, "samples": (it + 1) * samples_per_iter, **metrics,
                                   "wall_s": time.time() - t0}) + "\n")
             log.flush()
-    save_checkpoint(os.path.join(out_dir, "checkpoint.pt"), cfg, policy, iteration=iters)
-    return curve
+            if time.time() - last_save > cfg.checkpoint_every_s:
+                save(it + 1)
+                last_save = time.time()
+    save(iters)
+    return curve.points
 
 
-def run_ppo(cfg: TrainConfig, ppo, iters: int, eval_at, evaluate_fn, out_dir: str, progress=print) -> list:
+def run_ppo(cfg: TrainConfig, ppo, iters: int, eval_at, evaluate_fn, out_dir: str, progress=print,
+            curve: PartialCurve | None = None, start: int = 0) -> list:
+    """PPO for `iters` iterations (`policies.ppo.trainer.train_ppo`, which checkpoints and
+    resumes), evaluated before the first and after every iteration i with `eval_at(i + 1)`
+    and after the last, each point added to `curve`. `start` > 0: continue from the
+    checkpoint in `out_dir` (`resume_point`). Returns the points."""
     from .ppo.network import actor_for
     from .ppo.task import ppo_train_config
     from .ppo.trainer import train_ppo
 
     ppo = ppo.replace(total_steps=iters * cfg.batch_size * cfg.horizon)
     ppo_cfg = ppo_train_config(cfg)
-    torch.manual_seed(cfg.seed)
-    curve = [[0, *evaluate_fn(actor_for(ppo_cfg, ppo), ppo_cfg)]]   # an untrained actor, as BPTT's first point
-    progress(f"  samples {0:>9d}  success {curve[0][1]:.2f}  avg speed {curve[0][2]}")
+    curve = curve if curve is not None else PartialCurve(out_dir, {})
+    if not start:
+        torch.manual_seed(cfg.seed)
+        curve.add([0, *evaluate_fn(actor_for(ppo_cfg, ppo), ppo_cfg)])   # an untrained actor, as BPTT's first
+        progress(f"  samples {0:>9d}  success {curve.points[0][1]:.2f}  avg speed {curve.points[0][2]}")
 
     def on_iteration(it, samples, actor):
         if eval_at(it + 1) or it + 1 == iters:
-            curve.append([samples, *evaluate_fn(actor, ppo_cfg)])
-            progress(f"  samples {samples:>9d}  success {curve[-1][1]:.2f}  avg speed {curve[-1][2]}")
+            curve.add([samples, *evaluate_fn(actor, ppo_cfg)])
+            progress(f"  samples {samples:>9d}  success {curve.points[-1][1]:.2f}  avg speed {curve.points[-1][2]}")
 
-    train_ppo(cfg, ppo, out_dir, progress=False, on_iteration=on_iteration, force=True)
-    return curve
+    resume = os.path.join(out_dir, "checkpoint.pt") if start else None
+    train_ppo(cfg, ppo, out_dir, progress=False, on_iteration=on_iteration, resume=resume, force=not start)
+    return curve.points
 
 
 def samples_to_reach(curve: list, level: float) -> int | None:
@@ -163,7 +241,9 @@ def compare(cfg: TrainConfig, budget: int, out_dir: str, eval_every: int, episod
     `ppo`, a PPOConfig, Table S2 by default); write `out_dir/compare.json`,
     `out_dir/compare.png` and each method's log and `curve.json`. A method whose
     `out_dir/METHOD/curve.json` holds a finished curve of the same setup is not trained
-    again but read. Returns the JSON."""
+    again but read; one interrupted (SIGINT/SIGTERM: TrainingInterrupted, or killed) with
+    a partial curve of the same setup continues from its last checkpoint (`resume_point`).
+    Returns the JSON."""
     samples_per_iter = cfg.batch_size * cfg.horizon
     if budget < samples_per_iter:
         raise ValueError(f"budget {budget} is below one iteration ({samples_per_iter} samples: "
@@ -196,15 +276,18 @@ def compare(cfg: TrainConfig, budget: int, out_dir: str, eval_every: int, episod
             progress(f"{method}: reusing the finished curve in {folder}")
             curves[method], wall[method] = saved["curve"], saved["wall_s"]
             continue
-        progress(f"{method}: {iters} iterations of {samples_per_iter} samples")
-        t0 = time.time()
         os.makedirs(folder, exist_ok=True)
+        start, curve = resume_point(folder, setup, samples_per_iter, method) or (0, PartialCurve(folder, setup))
+        if start:
+            progress(f"{method}: continuing the interrupted run in {folder} at iteration {start} of {iters}")
+        else:
+            progress(f"{method}: {iters} iterations of {samples_per_iter} samples")
         if method == "ppo":
-            curves[method] = run_ppo(cfg, ppo, iters, eval_at, evaluate_fn, folder, progress)
+            curves[method] = run_ppo(cfg, ppo, iters, eval_at, evaluate_fn, folder, progress, curve, start)
         else:
             run_cfg = cfg if method == "bptt_decay" else cfg.replace(sim=cfg.sim.replace(decay_alpha=0.0))
-            curves[method] = run_bptt(run_cfg, iters, eval_at, evaluate_fn, folder, progress)
-        wall[method] = time.time() - t0
+            curves[method] = run_bptt(run_cfg, iters, eval_at, evaluate_fn, folder, progress, curve, start)
+        wall[method] = curve.wall_s()
         atomic_json(os.path.join(folder, "curve.json"), {"curve": curves[method], "wall_s": wall[method],
                                                          "setup": setup})
     result = {"curves": curves, "samples_to_reach_ppo_best": {},

@@ -1,6 +1,7 @@
 """`taichi-quad compare` on a tiny budget: its JSON in the contracted form and its figure."""
 import json
 import os
+import signal
 
 import pytest
 
@@ -74,6 +75,31 @@ def test_a_finished_curve_of_the_same_setup_is_read_not_trained_again(tmp_path):
     messages.clear()
     compare(preset("tiny").replace(seed=1), out_dir=out, methods=("bptt_decay",), progress=messages.append, **kwargs)
     assert not any("reusing" in m for m in messages)
+
+
+@pytest.mark.parametrize("method", ["bptt_decay", "ppo"])
+def test_an_interrupted_comparison_continues_where_it_stopped(tmp_path, method):
+    from policies.bptt.trainer import TrainingInterrupted
+
+    kwargs = dict(budget=4 * 48, eval_every=48, episodes=1, speed=4.0, methods=(method,))
+    reference = compare(preset("tiny"), out_dir=str(tmp_path / "whole"), progress=lambda m: None, **kwargs)
+
+    def stop_at_the_second_evaluation(message):
+        if "samples        48 " in message:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    out = str(tmp_path / "cut")
+    with pytest.raises(TrainingInterrupted, match="SIGTERM"):
+        compare(preset("tiny").replace(checkpoint_every_s=0.0), out_dir=out, progress=stop_at_the_second_evaluation,
+                **kwargs)
+    assert not os.path.exists(os.path.join(out, method, "curve.json"))
+    messages = []
+    resumed = compare(preset("tiny").replace(checkpoint_every_s=0.0), out_dir=out, progress=messages.append, **kwargs)
+    assert any(m.startswith(f"{method}: continuing the interrupted run") for m in messages)
+    samples = [p[0] for p in resumed["curves"][method]]
+    assert samples == [0, 48, 96, 144, 192]
+    if method == "bptt_decay":            # BPTT continues bit for bit; PPO with fresh episodes
+        assert resumed["curves"][method] == reference["curves"][method]
 
 
 def test_ppo_minibatches_that_do_not_divide_the_rollout_fail_before_training(tmp_path):

@@ -30,6 +30,7 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
+    from ..bptt.trainer import TrainingInterrupted
     from ..compare import compare
     from ..evaluation.evaluate import DEFAULT_SPEEDS
 
@@ -53,6 +54,9 @@ def run(args) -> int:
                 ppo = ppo.replace(minibatches=args.ppo_minibatches)
         result = compare(cfg, args.budget, args.out, eval_every, episodes=args.episodes, speed=speed,
                          methods=methods, ppo=ppo)
+    except TrainingInterrupted as exc:
+        print(f"taichi-quad compare: {exc}", file=sys.stderr)
+        return exc.exit_status
     except ValueError as exc:
         print(f"taichi-quad compare: error: {exc}", file=sys.stderr)
         return 2
