@@ -5,8 +5,9 @@ A checkpoint is a dict saved by `torch.save` and read with `weights_only=True` (
 pickled code runs on load): `format`, `config` (the TrainConfig as JSON), `iteration`,
 `model`, `optimizer`, `scheduler` (state dicts; empty for a bare policy), `torch_rng`,
 `extra` (JSON) and `trainer_state` (what a trainer other than BPTT needs to resume, e.g.
-PPO's critic and optimiser; empty otherwise). Writes are atomic: a temporary file in the same folder, then
-`os.replace`; a failed write (full disk) removes the temporary and keeps the old file.
+PPO's critic and optimiser; empty otherwise). Writes are atomic: a temporary file in the
+same folder, then `os.replace`; a failed write (full disk) removes the temporary and
+keeps the old file.
 """
 from __future__ import annotations
 
