@@ -180,3 +180,26 @@ def test_a_sigterm_stops_a_ppo_run_with_a_checkpoint_it_resumes_from(tmp_path):
                  bptt_out, "--no-progress"]) == 2
     assert main(["train", "--algo", "ppo", "--resume", ckpt, "--out", out, "--iters", "2", "--no-progress"]) == 0
     assert [r["iter"] for r in rows(out)] == [0, 1]
+
+
+def test_a_full_disk_stops_a_ppo_run_in_one_line_and_keeps_the_previous_checkpoint(tmp_path, monkeypatch, capsys):
+    import errno
+
+    from policies import checkpoint as C
+    from policies.cli.main import main
+
+    real, calls = C._write_file, {"n": 0}
+
+    def full_disk(path, data):
+        calls["n"] += 1
+        if calls["n"] >= 2:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        real(path, data)
+
+    monkeypatch.setattr(C, "_write_file", full_disk)
+    out = str(tmp_path / "run")
+    assert main(["train", "--algo", "ppo", "--preset", "tiny", "--iters", "3", "--checkpoint-every-s", "0",
+                 "--out", out, "--no-progress"]) == 4
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no space left on device" in err[0] and "previous checkpoint is kept" in err[0]
+    assert C.load_checkpoint(os.path.join(out, "checkpoint.pt"))["iteration"] == 1
