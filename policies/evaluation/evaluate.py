@@ -40,21 +40,25 @@ class EpisodeOutcome:
     peak_speed: torch.Tensor   # [B] max speed until end_step
 
 
+def first_step(event: torch.Tensor) -> torch.Tensor:
+    """[B] index of the first step at which `event` [T, B] holds, T where it never does."""
+    never = torch.full(event.shape[1:], event.shape[0], dtype=torch.long, device=event.device)
+    return torch.where(event.any(0), event.float().argmax(0), never)
+
+
 def classify(traj: Trajectory, drone_radius: float, goal_radius: float) -> EpisodeOutcome:
     """First event decides: a collision (distance < drone_radius) or reaching the goal;
     neither before the last step is a timeout."""
     T = traj.p.shape[0]
     steps = torch.arange(T)[:, None]
-    never = torch.full((traj.p.shape[1],), T, dtype=torch.long)
     hit = traj.distance < drone_radius
     reached = (traj.p - traj.goal[None]).norm(dim=-1) < goal_radius
-    first_hit = torch.where(hit.any(0), hit.float().argmax(0), never)
-    first_goal = torch.where(reached.any(0), reached.float().argmax(0), never)
+    first_hit, first_goal = first_step(hit), first_step(reached)
     success = first_goal < first_hit
     collision = first_hit <= first_goal
     collision &= first_hit < T
     timeout = ~(success | collision)
-    end = torch.minimum(torch.minimum(first_hit, first_goal), torch.full_like(never, T - 1))
+    end = torch.minimum(first_hit, first_goal).clamp(max=T - 1)
     speed = traj.v.norm(dim=-1)
     until = steps <= end[None]
     avg = (speed * until).sum(0) / until.sum(0).clamp(min=1)

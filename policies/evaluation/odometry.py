@@ -147,16 +147,12 @@ def reached_behind(p: torch.Tensor, start: torch.Tensor, goal: torch.Tensor, dis
     offset = p - start[None]
     progress = (offset * axis[None]).sum(-1)                                               # [T, B]
     lateral = (offset - progress[..., None] * axis[None]).norm(dim=-1)
-    T = p.shape[0]
-    never = torch.full((p.shape[1],), T, dtype=torch.long)
+    from .evaluate import first_step
 
-    def first(event):
-        return torch.where(event.any(0), event.float().argmax(0), never)
-
-    behind = first((progress >= length[None]) | ((p - goal[None]).norm(dim=-1) < goal_radius))
-    left_site = first(lateral > site_half_width)
-    hit = first(distance < drone_radius)
-    return (behind < T) & (behind < left_site) & (behind < hit)
+    behind = first_step((progress >= length[None]) | ((p - goal[None]).norm(dim=-1) < goal_radius))
+    left_site = first_step(lateral > site_half_width)
+    hit = first_step(distance < drone_radius)
+    return (behind < p.shape[0]) & (behind < left_site) & (behind < hit)
 
 
 def _rms(x: torch.Tensor, until: torch.Tensor) -> float:

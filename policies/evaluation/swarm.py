@@ -32,7 +32,7 @@ from taichi_quad.swarm import Swarm, pairwise_distances
 from taichi_quad.training_scenes import GROUND_Z, gate_wall_boxes
 
 from ..checkpoint import load_policy
-from .evaluate import evaluate_batch
+from .evaluate import evaluate_batch, first_step
 
 TASKS = ("swap", "swarm-forest")
 SWARM_DRONES = 6
@@ -138,8 +138,7 @@ def classify_swarm(p: torch.Tensor, start: torch.Tensor, goal: torch.Tensor, dt:
     scene_hit = scene_d < drone_radius
     drone_hit = pair < 2 * drone_radius
     arrived = ((p - goal[None]).norm(dim=-1) < goal_radius).reshape(T, R, G).all(-1)                  # [T, R]
-    never = torch.full((R,), T, dtype=torch.long)
-    first_all = torch.where(arrived.any(0), arrived.float().argmax(0), never)
+    first_all = first_step(arrived)
     end = first_all.clamp(max=T - 1)
     until = (torch.arange(T)[:, None] <= end[None]).repeat_interleave(G, dim=1)                       # [T, B]
     scene_collision = (scene_hit & until).any(0).reshape(R, G)
