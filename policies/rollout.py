@@ -82,7 +82,8 @@ def drifting_target(target: torch.Tensor, drift_angle: torch.Tensor) -> torch.Te
 def rollout(policy: CRNNPolicy, env, horizon: int, max_speed: torch.Tensor, margin: torch.Tensor,
             generator: torch.Generator, substeps: int = 10, distance_sampling: str = "chord",
             depth_timing: str = "same", damped_command: bool = True, yaw_drift: torch.Tensor | None = None,
-            batched_stem: bool = False, record_depth: bool = False, done_fn=None, odometry=None) -> Trajectory:
+            batched_stem: bool = False, record_depth: bool = False, done_fn=None, odometry=None,
+            reference=None) -> Trajectory:
     """Fly `policy` for `horizon` steps in `env` (already reset); see the module docstring.
 
     `yaw_drift [B]` (rad per step): the target vector is frozen at goal - p_0 and turned
@@ -95,6 +96,10 @@ def rollout(policy: CRNNPolicy, env, horizon: int, max_speed: torch.Tensor, marg
     With `odometry(p [B, 3], v [B, 3], k) -> (p_fed, v_fed)` (evaluation), the policy is
     fed that position (in its target v_set = goal - p_fed, clipped) and velocity instead
     of the true state x_k (`policies.evaluation.odometry`); None: the true state.
+
+    With `reference(p_fed [B, 3]) -> [B, 3]` (evaluation), the target v_set is towards
+    that point, `goal - p_fed` clipped, instead of towards the goal (the swap task's
+    reference through its gate, `policies.evaluation.swarm`); None: the goal.
 
     With `batched_stem` (training), the CNN stem runs without gradient at each step and
     its features become leaves; after `loss.backward()`, `replay_stem` runs the stem
@@ -146,8 +151,9 @@ def rollout(policy: CRNNPolicy, env, horizon: int, max_speed: torch.Tensor, marg
             v_set = clip_speed(target, max_speed.to(dtype))
             heading = _horizontal_unit(target)
         else:
-            v_set = target_velocity(p_observed, env.goal, max_speed.to(dtype))
-            heading = None if odometry is None else _horizontal_unit(env.goal - p_observed)
+            aim = env.goal if reference is None else reference(p_observed.detach())
+            v_set = target_velocity(p_observed, aim, max_speed.to(dtype))
+            heading = None if odometry is None and reference is None else _horizontal_unit(aim - p_observed)
         frame = yaw_frame(env.R)
         state = policy_state(observed, frame, v_set, margin, policy.use_velocity)
         # 2. The action.

@@ -223,7 +223,7 @@ def scripted_swap(steps_per_leg=20, through_wall=None, meet=False, stop_short=Fa
     `stop_short`: every drone's goal moved 1.5 m back towards its start."""
     from policies.evaluation.swarm import swap_task
 
-    scene, start, goal = swap_task(1, torch.Generator().manual_seed(0), dtype=F64)
+    scene, start, goal, _ = swap_task(1, torch.Generator().manual_seed(0), dtype=F64)
     below = scene.boxes[0, 2]   # the box below the opening
     gate = torch.stack([below[0], below[1], below[2] + below[5] + 0.5])
     target = goal.clone()
@@ -289,10 +289,11 @@ def test_swap_classification_on_scripted_trajectories():
 
 
 def test_swap_gate_side_sets_the_opening_and_keeps_the_draws():
-    from policies.evaluation.swarm import SWAP_GATE_SIDE, task_batch
+    from policies.evaluation.swarm import SWAP_GATE_SIDE, SwapOptions, task_batch
 
-    narrow_scene, narrow_start, _ = task_batch("swap", 3, 2.0, seed=4)
-    wide_scene, wide_start, _ = task_batch("swap", 3, 2.0, seed=4, gate_side=1.5)
+    narrow_scene, narrow_start, _, narrow_gate = task_batch("swap", 3, 2.0, seed=4)
+    wide_scene, wide_start, _, wide_gate = task_batch("swap", 3, 2.0, seed=4, swap=SwapOptions(gate_side=1.5))
+    torch.testing.assert_close(narrow_gate, wide_gate)
     torch.testing.assert_close(narrow_start, wide_start)       # the same draws at every side
     for scene, side in ((narrow_scene, SWAP_GATE_SIDE), (wide_scene, 1.5)):
         boxes = scene.boxes.double()
@@ -302,16 +303,62 @@ def test_swap_gate_side_sets_the_opening_and_keeps_the_draws():
         centre = torch.stack([torch.zeros_like(y), y, z], -1)[:, None]
         clearance = obstacle_distance(scene.to(F64), centre.contiguous())[:, 0]
         torch.testing.assert_close(clearance, torch.full_like(clearance, 0.5 * side))
+        # task_batch's gate centres (one per drone) are that centre.
+        gate = (narrow_gate if side == SWAP_GATE_SIDE else wide_gate).double().reshape(3, 6, 3)
+        torch.testing.assert_close(gate, centre.expand(3, 6, 3), atol=1e-6, rtol=0)
     with pytest.raises(ValueError, match="gate side"):
-        task_batch("swap", 1, 2.0, seed=0, gate_side=0.1)
+        SwapOptions(gate_side=0.1)
+    with pytest.raises(ValueError, match="unknown swap reference"):
+        SwapOptions(reference="wall")
 
 
-def test_eval_gate_side_is_refused_outside_the_swap_task(capsys):
+@pytest.mark.parametrize("flag, value", [("--gate-side", "2"), ("--swap-reference", "gate")])
+def test_eval_swap_options_are_refused_outside_the_swap_task(capsys, flag, value):
     from policies.cli.main import main
 
-    assert main(["eval", "swarm", "--task", "swarm-forest", "--gate-side", "2"]) == 2     # refused before flying
+    assert main(["eval", "swarm", "--task", "swarm-forest", flag, value]) == 2     # refused before flying
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--gate-side applies to --task swap" in err[0]
+    assert len(err) == 1 and f"{flag} applies to --task swap" in err[0]
+
+
+def test_gate_reference_points_at_the_gate_until_across_then_at_the_goal():
+    from policies.evaluation.swarm import gate_reference
+
+    start = torch.tensor([[-4.0, 1.5, 0.0], [4.0, -1.5, 0.0]], dtype=F64)
+    goal = torch.tensor([[4.0, 1.5, 0.0], [-4.0, -1.5, 0.0]], dtype=F64)
+    gate = torch.tensor([[0.0, 0.2, 0.1], [0.0, 0.2, 0.1]], dtype=F64)
+    reference = gate_reference(start, goal, gate)
+    # Both on their start's side: the direction to the gate, at the distance to the goal.
+    p = torch.tensor([[-3.0, 1.0, 0.0], [0.5, 0.0, 0.3]], dtype=F64)
+    aim = reference(p)
+    for b in range(2):
+        to_gate, to_aim = gate[b] - p[b], aim[b] - p[b]
+        torch.testing.assert_close(torch.linalg.cross(to_gate, to_aim), torch.zeros(3, dtype=F64), atol=1e-12, rtol=0)
+        assert float(to_gate @ to_aim) > 0
+        torch.testing.assert_close(to_aim.norm(), (goal[b] - p[b]).norm())
+    # Across the wall (x = 0): the goal itself.
+    across = torch.tensor([[0.1, 1.0, 0.0], [-0.1, 0.0, 0.3]], dtype=F64)
+    torch.testing.assert_close(reference(across), goal)
+
+
+def test_swap_with_the_gate_reference_gives_each_drone_the_gate_as_its_first_target():
+    from policies.checkpoint import load_policy
+    from policies.cli.pretrained import resolve_checkpoint
+    from policies.evaluation.swarm import SwapOptions, fly_task, task_batch
+
+    policy, cfg = load_policy(resolve_checkpoint("swarm"))
+    swap = SwapOptions(reference="gate")
+    _, traj, _, _ = fly_task(policy, cfg, "swap", 1, 2.0, 3, 0.15, 1.2, time_limit=0.5, swap=swap)
+    _, start, goal, gate = task_batch("swap", 1, 2.0, 3, swap)
+    to_gate = torch.nn.functional.normalize((gate - start).double(), dim=1)
+    first = traj.v_set[0].double()
+    torch.testing.assert_close(torch.nn.functional.normalize(first, dim=1), to_gate, atol=1e-5, rtol=0)
+    torch.testing.assert_close(first.norm(dim=1), torch.full((6,), 2.0, dtype=F64), atol=1e-5, rtol=0)
+    # The default reference: straight at the goal.
+    _, traj, _, _ = fly_task(policy, cfg, "swap", 1, 2.0, 3, 0.15, 1.2, time_limit=0.5)
+    to_goal = torch.nn.functional.normalize((goal - start).double(), dim=1)
+    torch.testing.assert_close(torch.nn.functional.normalize(traj.v_set[0].double(), dim=1), to_goal,
+                               atol=1e-5, rtol=0)
 
 
 def test_swap_figure_shows_the_paths_not_the_whole_wall():

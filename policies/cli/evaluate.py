@@ -9,7 +9,7 @@ from taichi_quad import scene_family_names
 
 from ..bptt.config import MAX_SEED
 from ..evaluation.odometry import BIAS_WALK_STD, SCALE_STD, VELOCITY_INPUTS
-from ..evaluation.swarm import SWAP_GATE_SIDE, SWAP_GATE_SIDE_RANGE
+from ..evaluation.swarm import SWAP_GATE_SIDE, SWAP_GATE_SIDE_RANGE, SWAP_REFERENCES, SwapOptions
 from ..evaluation.swarm import TASKS as SWARM_TASKS
 from .checks import float_in_range, float_list, int_in_range, name_list, writable_dir_path, writable_file_path
 from .options import add_command, add_quiet
@@ -96,6 +96,10 @@ def add_parser(sub) -> None:
     p.add_argument("--gate-side", type=float_in_range(low, high), metavar="M",
                    help=f"--task swap: side (m) of the gate's square opening, in [{low:g}, {high:g}] (default "
                         f"{SWAP_GATE_SIDE:g}, the narrowest gate of the training scenes)")
+    p.add_argument("--swap-reference", choices=SWAP_REFERENCES,
+                   help="--task swap: what each drone's target points at: goal (default; a straight line "
+                        "through the wall, the policy must find the gate) or gate (the opening's centre until "
+                        "the drone is across, then its goal; the drones must share the gate)")
     p.add_argument("--velocity-input", choices=VELOCITY_INPUTS, metavar="{" + ",".join(VELOCITY_INPUTS) + "}",
                    help="the state the policy is fed: true (position and velocity), drift (a drifting VIO-like "
                         "estimate of both), none (odometry-free: no velocity, the target frozen at goal - start); "
@@ -148,9 +152,10 @@ def run_evaluation(checkpoint, scenes, scene_files, speeds, episodes, seed, plot
 def run(args) -> int:
     from ..evaluation.evaluate import DEFAULT_SCENES, DEFAULT_SPEEDS, format_table
 
-    if args.gate_side is not None and args.task != "swap":
-        print(f"taichi-quad eval: error: --gate-side applies to --task swap, not {args.task}", file=sys.stderr)
-        return 2
+    for flag, value in (("--gate-side", args.gate_side), ("--swap-reference", args.swap_reference)):
+        if value is not None and args.task != "swap":
+            print(f"taichi-quad eval: error: {flag} applies to --task swap, not {args.task}", file=sys.stderr)
+            return 2
     if args.task != "single":
         if args.velocity_input is not None:
             print(f"taichi-quad eval: error: --velocity-input applies to --task single, not {args.task}",
@@ -200,8 +205,9 @@ def run_swarm(args) -> int:
         return 2
     speeds = args.speeds or list(DEFAULT_SWARM_SPEEDS)
     options = {} if args.goal_radius is None else {"goal_radius": args.goal_radius}
-    if args.gate_side is not None:
-        options["gate_side"] = args.gate_side
+    if args.task == "swap":
+        options["swap"] = SwapOptions(gate_side=SWAP_GATE_SIDE if args.gate_side is None else args.gate_side,
+                                      reference=args.swap_reference or "goal")
     try:
         with RowBar(len(speeds), args.episodes, bool(args.plots), args.quiet, desc=f"eval {args.task}") as bar:
             report = evaluate_swarm(args.checkpoint, args.task, speeds=speeds, episodes=args.episodes,

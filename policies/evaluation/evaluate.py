@@ -77,13 +77,15 @@ def episode_steps(start, goal, speed: float, dt: float, time_limit: float | None
 def evaluate_batch(policy, cfg: TrainConfig, scene, start, goal, speed: float, seed: int,
                    drone_radius: float, goal_radius: float, time_limit: float | None = None,
                    margin: float | None = None, record_depth: bool = False, env_type=QuadEnv, swarm=None,
-                   velocity_input: str | None = None, drift: DriftModel | None = None, odometry=None):
+                   velocity_input: str | None = None, drift: DriftModel | None = None, odometry=None,
+                   reference=None):
     """Fly one batch of episodes until each has collided or reached the goal, or the time
     limit; returns (Trajectory, EpisodeOutcome, env). `env_type`: a QuadEnv subclass
     (the video recorder's, which keeps what the camera saw at each step). `swarm`: the
     environments fly in groups that see each other (`policies.evaluation.swarm`).
     `velocity_input` (`policies.evaluation.odometry`; default the policy's own): the state
-    the policy is fed; with "drift", `odometry` (a `DriftingOdometry`) or one of `drift`."""
+    the policy is fed; with "drift", `odometry` (a `DriftingOdometry`) or one of `drift`.
+    `reference`: the target point as a function of the fed position (`rollout`'s)."""
     B = start.shape[0]
     sim = cfg.sim.replace(batch_size=B)
     generator = torch.Generator().manual_seed(seed)
@@ -106,7 +108,7 @@ def evaluate_batch(policy, cfg: TrainConfig, scene, start, goal, speed: float, s
         traj = rollout(policy, env, T, torch.full((B,), float(speed)), torch.full((B,), margin_value),
                        generator, substeps=cfg.substeps, distance_sampling="chord", depth_timing=cfg.depth_timing,
                        damped_command=cfg.damped_command, record_depth=record_depth, done_fn=done,
-                       yaw_drift=yaw_drift, odometry=odometry)
+                       yaw_drift=yaw_drift, odometry=odometry, reference=reference)
     return traj, classify(traj, drone_radius, goal_radius), env
 
 

@@ -4,7 +4,9 @@ A run is one group of SWARM_DRONES drones flown together in one scene (a `Swarm`
 that group size: each sees the others in its depth image and receives nothing else).
 - `swap`: two sides of three start on opposite sides of a wall across the corridor
   (x = 0) with one narrow square gate (side SWAP_GATE_SIDE), each drone's goal the
-  start of the drone facing it on the other side: all six must pass the gate.
+  start of the drone facing it on the other side: all six must pass the gate. Each
+  drone's target points at its goal, or with `SwapOptions(reference="gate")` at the
+  gate until it is across (`gate_reference`).
 - `swarm-forest`: six drones abreast cross a `forest` evaluation scene in the same
   direction, each to the goal straight ahead of it.
 
@@ -67,15 +69,33 @@ FOREST_LATERAL = (-2.5, -1.5, -0.5, 0.5, 1.5, 2.5)
 SWAP_GATE_SIDE_RANGE = (0.4, 8.0)
 """Allowed gate sides (m) of `--gate-side`. The opening's centre is within 0.2 m of
 z = 0, 1 m above the ground, so from a side of about 1.6 m the ground bounds it below."""
+SWAP_REFERENCES = ("goal", "gate")
+"""What a swap drone's target v_set points at: `goal`, its goal, a straight line through
+the wall for all but the drones facing the gate (the policy must find the opening);
+`gate`, the opening's centre until the drone is across the wall, then its goal (the
+reference directions the paper's motion capture gave; the drones must share the gate)."""
+
+
+@dataclass(frozen=True)
+class SwapOptions:
+    """The swap task's settings (`--gate-side`, `--swap-reference`)."""
+    gate_side: float = SWAP_GATE_SIDE
+    reference: str = "goal"
+
+    def __post_init__(self):
+        low, high = SWAP_GATE_SIDE_RANGE
+        if not low <= self.gate_side <= high:
+            raise ValueError(f"gate side must be in [{low:g}, {high:g}] m, got {self.gate_side:g}")
+        if self.reference not in SWAP_REFERENCES:
+            raise ValueError(f"unknown swap reference {self.reference!r}; known: {', '.join(SWAP_REFERENCES)}")
 
 
 def swap_task(runs: int, generator: torch.Generator, dtype=torch.float32, gate_side: float = SWAP_GATE_SIDE):
-    """`runs` swap scenes and their 6 x runs starts and goals: (scene [runs], start
-    [6 runs, 3], goal [6 runs, 3]); drones 0-2 of a run start at x = -4, 3-5 at x = +4.
+    """`runs` swap scenes and their 6 x runs starts, goals and gate centres: (scene [runs],
+    start [6 runs, 3], goal [6 runs, 3], gate [6 runs, 3] the centre of each drone's run's
+    opening); drones 0-2 of a run start at x = -4, 3-5 at x = +4.
     `gate_side` (m): the opening's side (default the narrowest training gate)."""
-    low, high = SWAP_GATE_SIDE_RANGE
-    if not low <= gate_side <= high:
-        raise ValueError(f"gate side must be in [{low:g}, {high:g}] m, got {gate_side:g}")
+    SwapOptions(gate_side=gate_side)   # checks the side
     hole_y = SWAP_GATE_JITTER[0] * (2 * torch.rand(runs, generator=generator, dtype=torch.float64) - 1)
     hole_z = SWAP_GATE_JITTER[1] * (2 * torch.rand(runs, generator=generator, dtype=torch.float64) - 1)
     side = torch.full((runs,), float(gate_side), dtype=torch.float64)
@@ -92,7 +112,23 @@ def swap_task(runs: int, generator: torch.Generator, dtype=torch.float32, gate_s
     start = torch.tensor(left + right, dtype=torch.float64).repeat(runs, 1)
     goal = torch.tensor(right + left, dtype=torch.float64).repeat(runs, 1)
     start = start + START_JITTER * torch.randn(start.shape, generator=generator, dtype=torch.float64)
-    return scene, start.to(dtype), goal.to(dtype)
+    gate = torch.stack([torch.zeros(runs, dtype=torch.float64), hole_y, hole_z], -1).repeat_interleave(SWARM_DRONES, 0)
+    return scene, start.to(dtype), goal.to(dtype), gate.to(dtype)
+
+
+def gate_reference(start: torch.Tensor, goal: torch.Tensor, gate: torch.Tensor):
+    """The swap's reference through its gate (`SwapOptions.reference` "gate"), for `rollout`'s
+    `reference`: a drone still on its start's side of the wall (x = 0) is given the
+    direction to the gate opening's centre `gate` [B, 3], at the distance to its goal
+    (so at full target speed until near the goal); once across, its goal."""
+    side = torch.sign(start[:, 0])
+
+    def reference(p: torch.Tensor) -> torch.Tensor:
+        before = (p[:, 0] * side > 0)[:, None]
+        to_gate = gate - p
+        direction = to_gate / to_gate.norm(dim=1, keepdim=True).clamp_min(1e-6)
+        return torch.where(before, p + direction * (goal - p).norm(dim=1, keepdim=True), goal)
+    return reference
 
 
 def swarm_forest_task(runs: int, generator: torch.Generator, speed: float, dtype=torch.float32):
@@ -165,15 +201,16 @@ def summarize_swarm(outcome: SwarmOutcome) -> dict:
             "drone_collisions_per_drone": outcome.drone_collision.sum(0).tolist()}
 
 
-def task_batch(task: str, runs: int, speed: float, seed: int, gate_side: float = SWAP_GATE_SIDE):
-    """(scene [runs], start [6 runs, 3], goal [6 runs, 3]) of a task, deterministic in
-    (seed, speed); `gate_side`: the swap gate's (the same draws at every side)."""
+def task_batch(task: str, runs: int, speed: float, seed: int, swap: SwapOptions = SwapOptions()):
+    """(scene [runs], start [6 runs, 3], goal [6 runs, 3], gate [6 runs, 3] or None) of a
+    task, deterministic in (seed, speed); `swap.gate_side`: the swap gate's (the same
+    draws at every side)."""
     if task not in TASKS:
         raise ValueError(f"unknown swarm task {task!r}; known: {', '.join(TASKS)}")
     g = torch.Generator().manual_seed(seed * 7919 + TASKS.index(task) * 104729 + int(round(speed * 1000)))
     if task == "swap":
-        return swap_task(runs, g, gate_side=gate_side)
-    return swarm_forest_task(runs, g, speed)
+        return swap_task(runs, g, gate_side=swap.gate_side)
+    return (*swarm_forest_task(runs, g, speed), None)
 
 
 def task_swarm(cfg) -> Swarm:
@@ -184,13 +221,14 @@ def task_swarm(cfg) -> Swarm:
 
 def fly_task(policy, cfg, task: str, runs: int, speed: float, seed: int, drone_radius: float,
              goal_radius: float, time_limit: float | None = None, env_type=None,
-             gate_side: float = SWAP_GATE_SIDE):
+             swap: SwapOptions = SwapOptions()):
     """Fly `runs` runs of a task; returns (scene, Trajectory, SwarmOutcome, env)."""
-    scene, start, goal = task_batch(task, runs, speed, seed, gate_side)
+    scene, start, goal, gate = task_batch(task, runs, speed, seed, swap)
+    reference = gate_reference(start, goal, gate) if task == "swap" and swap.reference == "gate" else None
     kwargs = {} if env_type is None else {"env_type": env_type}
     traj, _, env = evaluate_batch(policy, cfg, scene, start, goal, speed, seed, drone_radius, goal_radius,
                                   time_limit=time_limit, record_depth=env_type is not None,
-                                  swarm=task_swarm(cfg), **kwargs)
+                                  swarm=task_swarm(cfg), reference=reference, **kwargs)
     outcome = classify_swarm(traj.p.detach(), traj.start, traj.goal, traj.dt, scene, SWARM_DRONES, drone_radius,
                              goal_radius)
     return scene, traj, outcome, env
@@ -204,16 +242,17 @@ def _mean_where(x: torch.Tensor, ok: torch.Tensor) -> float | None:
 def evaluate_swarm(checkpoint: str, task: str, speeds=DEFAULT_SWARM_SPEEDS, episodes: int = 50, seed: int = 0,
                    drone_radius: float = 0.15, goal_radius: float = SWARM_GOAL_RADIUS,
                    time_limit: float | None = None, plots_dir: str | None = None, progress=print,
-                   gate_side: float = SWAP_GATE_SIDE) -> dict:
+                   swap: SwapOptions | None = None) -> dict:
     """The task's rows (one per target speed, `episodes` runs each) in the layout of
-    `evaluate.evaluate`'s report, plus the swarm columns; `gate_side`: swap only."""
-    if task != "swap" and gate_side != SWAP_GATE_SIDE:
-        raise ValueError(f"a gate side applies to the swap task, not {task}")
+    `evaluate.evaluate`'s report, plus the swarm columns; `swap`: swap only."""
+    if task != "swap" and swap is not None:
+        raise ValueError(f"swap options (gate side, reference) apply to the swap task, not {task}")
+    swap = swap or SwapOptions()
     policy, cfg = load_policy(checkpoint)
     results, examples = [], {}
     for speed in speeds:
         scene, traj, outcome, _ = fly_task(policy, cfg, task, episodes, speed, seed, drone_radius, goal_radius,
-                                           time_limit, gate_side=gate_side)
+                                           time_limit, swap=swap)
         speed_b = traj.v.detach().norm(dim=-1)
         ok = outcome.success.repeat_interleave(SWARM_DRONES)
         row = {"scene": task, "target_speed": float(speed), **summarize_swarm(outcome),
@@ -225,15 +264,16 @@ def evaluate_swarm(checkpoint: str, task: str, speeds=DEFAULT_SWARM_SPEEDS, epis
     report = {"results": results, "checkpoint": checkpoint, "seed": seed, "task": task,
               "drones_per_run": SWARM_DRONES, "drone_radius": drone_radius, "goal_radius": goal_radius}
     if task == "swap":
-        report["gate_side"] = float(gate_side)
+        report["gate_side"] = float(swap.gate_side)
+        report["swap_reference"] = swap.reference
     if plots_dir:
         report["plots"] = write_swarm_plots(plots_dir, task, examples, policy, cfg, seed, drone_radius, goal_radius,
-                                            time_limit, gate_side)
+                                            time_limit, swap)
     return report
 
 
 def write_swarm_plots(plots_dir: str, task: str, examples: dict, policy, cfg, seed: int, drone_radius: float,
-                      goal_radius: float, time_limit: float | None, gate_side: float = SWAP_GATE_SIDE) -> list[str]:
+                      goal_radius: float, time_limit: float | None, swap: SwapOptions = SwapOptions()) -> list[str]:
     """Per speed: the top-down trajectories of run 0 coloured by drone and time; for the
     lowest speed an animation (GIF) of one run."""
     from . import figures, video
@@ -251,7 +291,7 @@ def write_swarm_plots(plots_dir: str, task: str, examples: dict, policy, cfg, se
         written.append(path)
     speed = min(examples)
     flight = swarm_flight(policy, cfg, task, speed, seed, drone_radius, goal_radius, time_limit,
-                          gate_side=gate_side)
+                          swap=swap)
     gif = os.path.join(plots_dir, f"{task}_{speed:g}ms.gif")
     written.append(video.write_video(gif, flight, cfg.sim.dt))
     return written
@@ -262,7 +302,7 @@ ANIMATION_FPV = (160, 120)
 
 
 def swarm_flight(policy, cfg, task: str, speed: float, seed: int, drone_radius: float, goal_radius: float,
-                 time_limit: float | None = None, view: int = 0, gate_side: float = SWAP_GATE_SIDE):
+                 time_limit: float | None = None, view: int = 0, swap: SwapOptions = SwapOptions()):
     """One run of a task recorded for `video.write_video` (every drone on the map, drone
     `view`'s first-person view with the other drones in it)."""
     from . import video
@@ -276,7 +316,7 @@ def swarm_flight(policy, cfg, task: str, speed: float, seed: int, drone_radius: 
                 self.record["fpv"][-1] = render_with_swarm(self, width, height)[view]
 
     scene, traj, outcome, env = fly_task(policy, cfg, task, 1, speed, seed, drone_radius, goal_radius,
-                                         time_limit, env_type=SwarmRecordingEnv, gate_side=gate_side)
+                                         time_limit, env_type=SwarmRecordingEnv, swap=swap)
     rec = env.record
     K = traj.p.shape[0]
     stack = lambda xs: torch.stack(xs[:K]).double().numpy()  # noqa: E731
