@@ -225,13 +225,45 @@ def method_setup(method: str, cfg: TrainConfig, ppo, budget: int, eval_every: in
 
 
 def finished_curve(path: str, setup: dict) -> dict | None:
-    """The `curve.json` at `path` if it holds a curve of exactly `setup`, else None."""
+    """The `curve.json` at `path` if it holds a curve of `setup` (`same_setup`), else None."""
     try:
         with open(path) as f:
             saved = json.load(f)
     except (OSError, ValueError):
         return None
-    return saved if isinstance(saved, dict) and saved.get("setup") == setup else None
+    return saved if isinstance(saved, dict) and same_setup(saved.get("setup"), setup) else None
+
+
+_MISSING = object()
+
+
+def same_setup(saved, setup: dict) -> bool:
+    """Does a curve written with `saved` hold one of `setup`? Equal, except for config
+    fields added since it was written (absent from `saved`) that hold their defaults: a
+    new option's default computes what the code computed before it existed, so a
+    comparison spanning an upgrade goes on."""
+    from .ppo.config import PPOConfig
+
+    if not isinstance(saved, dict):
+        return False
+    defaults = json.loads(json.dumps({"config": TrainConfig().to_dict(), "ppo": PPOConfig().to_dict()}))
+    return saved == _drop_new_defaults(setup, saved, defaults)
+
+
+def _drop_new_defaults(current: dict, saved: dict, defaults: dict) -> dict:
+    """`current` without the keys absent from `saved` whose values equal `defaults`' (nested)."""
+    kept = {}
+    for key, value in current.items():
+        default = defaults.get(key, _MISSING) if isinstance(defaults, dict) else _MISSING
+        if key not in saved:
+            if value != default:
+                kept[key] = value
+        elif isinstance(value, dict) and isinstance(saved[key], dict):
+            kept[key] = _drop_new_defaults(value, saved[key], default if isinstance(default, dict) else {})
+        else:
+            kept[key] = value
+    return kept
+
 
 
 def compare(cfg: TrainConfig, budget: int, out_dir: str, eval_every: int, episodes: int = 32,

@@ -137,6 +137,23 @@ def test_total_loss_is_the_weighted_sum_of_the_terms_with_the_config_weights():
     torch.testing.assert_close(without_jerk["loss"], expected - 2.0 * terms["loss_jerk"], rtol=1e-12, atol=0)
 
 
+def test_ground_affinity_is_the_codes_pull_below_z_zero_and_off_by_default():
+    traj = _trajectory(T=3, B=2)
+    traj.p[:, 0, 2] = torch.tensor([-0.5, 0.3, 1.2], dtype=torch.float64)   # 1 m above the ground: z = 0
+    traj.p[:, 1, 2] = torch.tensor([-0.9, -0.1, 0.0], dtype=torch.float64)  # never above z = 0
+    torch.testing.assert_close(L.ground_affinity_loss(traj.p),
+                               torch.tensor([(0.3 ** 2 + 1.2 ** 2) / 3, 0.0], dtype=torch.float64))
+    cfg = TrainConfig(horizon=3)
+    assert cfg.loss_ground_affinity == 0.0          # left out unless asked for
+    off, on = L.loss_terms(cfg, traj), L.loss_terms(cfg.replace(loss_ground_affinity=1.0), traj)
+    torch.testing.assert_close(on["loss"] - off["loss"], torch.tensor((0.3 ** 2 + 1.2 ** 2) / 6, dtype=torch.float64))
+    # Its gradient pulls only the points above z = 0 down.
+    p = traj.p.clone().requires_grad_(True)
+    L.ground_affinity_loss(p).sum().backward()
+    torch.testing.assert_close(p.grad[:, 0, 2], torch.tensor([0.0, 0.6, 2.4], dtype=torch.float64) / 3)
+    assert not bool(p.grad[:, 1].any()) and not bool(p.grad[..., :2].any())
+
+
 def test_approach_speed_is_positive_towards_an_obstacle_and_negative_away():
     traj = _trajectory(T=4, B=2)
     # env 0 closes in at 1.5 m per step, env 1 recedes at 0.75 m per step.

@@ -77,6 +77,23 @@ def test_a_finished_curve_of_the_same_setup_is_read_not_trained_again(tmp_path):
     assert not any("reusing" in m for m in messages)
 
 
+def test_a_curve_written_before_a_new_config_field_matches_when_the_field_holds_its_default():
+    from policies.compare import method_setup, same_setup
+    from policies.ppo.config import PPOConfig
+
+    cfg = preset("tiny")
+    setup = method_setup("ppo", cfg, PPOConfig(), budget=48, eval_every=48, episodes=1, speed=4.0)
+    assert same_setup(setup, setup)
+    older = json.loads(json.dumps(setup))           # as written before these fields existed
+    del older["config"]["loss_ground_affinity"], older["config"]["sim"]["dt_jitter"], older["ppo"]["gamma"]
+    assert same_setup(older, setup)
+    for changed in (cfg.replace(loss_ground_affinity=1.0), cfg.replace(sim=cfg.sim.replace(dt_jitter=0.0))):
+        assert not same_setup(older, method_setup("ppo", changed, PPOConfig(), 48, 48, 1, 4.0))
+    assert not same_setup(older, method_setup("ppo", cfg, PPOConfig(gamma=0.9), 48, 48, 1, 4.0))
+    assert not same_setup(setup, method_setup("ppo", cfg.replace(seed=5), PPOConfig(), 48, 48, 1, 4.0))
+    assert not same_setup(None, setup)
+
+
 @pytest.mark.parametrize("method", ["bptt_decay", "ppo"])
 def test_an_interrupted_comparison_continues_where_it_stopped(tmp_path, method):
     from policies.bptt.trainer import TrainingInterrupted

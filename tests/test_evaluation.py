@@ -48,6 +48,29 @@ def test_straight_flight_in_empty_space_succeeds():
     assert 2.0 < row["avg_speed"] <= 4.6 and row["peak_speed"] >= row["avg_speed"]
 
 
+def test_height_above_line_follows_a_sloped_line_and_the_flight_up_to_its_end():
+    start = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    goal = torch.tensor([[10.0, 0.0, 0.0], [10.0, 0.0, 3.0]], dtype=torch.float64)   # level, rising 0.2 per m
+    x = torch.tensor([-1.0, 2.0, 5.0, 12.0], dtype=torch.float64)
+    p = torch.zeros(4, 2, 3, dtype=torch.float64)
+    p[..., 0] = x[:, None]
+    p[:, 0, 2] = 1.5                                         # 1.5 m above the level line everywhere
+    p[:, 1, 2] = torch.tensor([1.0, 1.4, 2.0, 4.0])          # on, on, on, then 1 m above the segment's end
+    torch.testing.assert_close(E.height_above_line(p, start, goal),
+                               torch.tensor([[1.5, 0.0], [1.5, 0.0], [1.5, 0.0], [1.5, 1.0]], dtype=torch.float64))
+    # In a flight 1 m above a level line, the row's height is 1 m.
+    scene = empty_scene()
+    cfg = TC.preset("tiny")
+    start3 = torch.tensor([[0.0, 0.0, 1.0]]).expand(2, 3).contiguous()
+    goal3 = torch.tensor([[20.0, 0.0, 1.0]]).expand(2, 3).contiguous()
+    traj, outcome, _ = E.evaluate_batch(ScriptedPolicy(), cfg, scene, start3, goal3, 4.0, seed=0, drone_radius=0.15,
+                                        goal_radius=5.0)
+    manual = E.height_above_line(traj.p.double(), traj.start.double(), traj.goal.double())
+    until = torch.arange(traj.p.shape[0])[:, None] <= outcome.end_step[None]
+    torch.testing.assert_close(outcome.height.double(), (manual * until).sum(0) / until.sum(0), rtol=1e-5, atol=1e-6)
+    assert abs(E.summarize(outcome)["height_above_line"]) < 0.3   # the scripted policy holds its height
+
+
 def test_wall_across_the_corridor_is_a_collision():
     wall = Scene.create(boxes=[[8.0, 0.0, 0.0, 0.2, 20.0, 20.0]], ground_z=-5.0)
     _, outcome = fly(wall)

@@ -16,7 +16,7 @@ MAX_SEED = 2**40
 """Largest training seed: iteration seeds are seed * 1 000 003 + iteration."""
 
 LOSS_TERMS = ("loss_velocity", "loss_obstacle", "loss_clearance", "loss_collision", "loss_acceleration",
-              "loss_jerk", "loss_velocity_estimate")
+              "loss_jerk", "loss_velocity_estimate", "loss_ground_affinity")
 """The weighted terms of the objective: each is also the TrainConfig field of its weight."""
 OBSTACLE_LOSSES = ("paper", "code", "chord")
 """Forms of the obstacle-avoidance term (see `policies.bptt.losses.loss_terms`)."""
@@ -126,6 +126,10 @@ class TrainConfig:
     loss_velocity_estimate: float = 2.0
     """Weight of the velocity-estimate MSE against the true velocity (published code: 2,
     with odometry and without)."""
+    loss_ground_affinity: float = 0.0
+    """Weight of the published code's ground-affinity term mean(relu(z)^2), a pull below
+    z = 0 (1 m above the ground plane at z = -1). A `+` typo in the code adds it at weight
+    1 to every published run; 0 leaves it out (README, "Differences")."""
     batched_stem: bool = True
     """Replay the CNN stem on the T*B stored inputs, in chunks, in the backward pass
     (same gradients as per-step autograd, less memory)."""

@@ -104,6 +104,12 @@ def velocity_estimate_loss(v_estimate: torch.Tensor, v: torch.Tensor) -> torch.T
     return ((v_estimate - v.detach()) ** 2).mean(-1).mean(0)
 
 
+# L_g = mean_k relu(z_k)^2: the published code's ground affinity (world z; the ground
+# plane is at z = -1), which its `+` typo adds to every run at weight 1.
+def ground_affinity_loss(p: torch.Tensor) -> torch.Tensor:
+    return (F.relu(p[..., 2]) ** 2).mean(0)
+
+
 CODE_APPROACH_SPEED_MIN = 1.0
 """The "code" avoidance form clamps each sample's v_c below at 1 m/s."""
 
@@ -126,7 +132,7 @@ def _term_inputs(cfg: TrainConfig, traj: Trajectory):
 def loss_terms(cfg: TrainConfig, traj: Trajectory) -> dict[str, torch.Tensor]:
     """Every term of the objective (mean over environments) and under "loss" their sum
     weighted by `cfg.loss_weights()`:
-        L = lambda_v L_v + lambda_c L_c + lambda_a L_a + lambda_j L_j + lambda_vest L_vest
+        L = lambda_v L_v + lambda_c L_c + lambda_a L_a + lambda_j L_j + lambda_vest L_vest + lambda_g L_g
     ("paper"/"chord" avoidance), or with w_cl clearance + w_co collision in place of
     lambda_c L_c ("code" avoidance)."""
     dt = cfg.sim.dt
@@ -139,6 +145,7 @@ def loss_terms(cfg: TrainConfig, traj: Trajectory) -> dict[str, torch.Tensor]:
         "loss_acceleration": acceleration_loss(smooth).mean(),
         "loss_jerk": jerk_loss(smooth, dt).mean(),
         "loss_velocity_estimate": velocity_estimate_loss(traj.v_estimate, traj.v_observed).mean(),
+        "loss_ground_affinity": ground_affinity_loss(traj.p).mean(),
     }
     terms["loss"] = sum(weight * terms[name] for name, weight in cfg.loss_weights().items())
     return terms
@@ -173,6 +180,7 @@ def step_loss_terms(cfg: TrainConfig, traj: Trajectory, horizon: int | None = No
         "loss_acceleration": _per_step(acceleration_loss, smooth),
         "loss_jerk": jerk_loss(pairs.reshape(2, -1, 3), dt).reshape(pairs.shape[1:3]),
         "loss_velocity_estimate": _per_step(velocity_estimate_loss, traj.v_estimate, traj.v_observed),
+        "loss_ground_affinity": _per_step(ground_affinity_loss, traj.p),
     }
 
 

@@ -6,6 +6,8 @@ Protocol (paper, Results D): an episode succeeds when the drone comes within
 target speed) pair flies `episodes` episodes in one batch, without gradients. Speeds
 are reported over successful episodes: `avg_speed` is the mean over them of each
 episode's mean speed until it reached the goal, `peak_speed` the mean of their peaks.
+`height_above_line` is over all episodes: the mean of each episode's mean height above
+its straight start-goal line until its end (a policy's altitude bias).
 """
 from __future__ import annotations
 
@@ -38,6 +40,7 @@ class EpisodeOutcome:
     end_step: torch.Tensor     # [B] step index of the first event (or T - 1)
     avg_speed: torch.Tensor    # [B] mean speed until end_step
     peak_speed: torch.Tensor   # [B] max speed until end_step
+    height: torch.Tensor | None = None   # [B] mean height (m) above the start-goal line until end_step
 
 
 def first_step(event: torch.Tensor) -> torch.Tensor:
@@ -63,7 +66,18 @@ def classify(traj: Trajectory, drone_radius: float, goal_radius: float) -> Episo
     until = steps <= end[None]
     avg = (speed * until).sum(0) / until.sum(0).clamp(min=1)
     peak = torch.where(until, speed, torch.zeros_like(speed)).max(0).values
-    return EpisodeOutcome(success, collision, timeout, end, avg, peak)
+    height = height_above_line(traj.p, traj.start, traj.goal)
+    return EpisodeOutcome(success, collision, timeout, end, avg, peak,
+                          (height * until).sum(0) / until.sum(0).clamp(min=1))
+
+
+def height_above_line(p: torch.Tensor, start: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    """[T, B] z of p [T, B, 3] minus that of the start-goal segment's point at the same
+    horizontal progress along it (clamped to the segment)."""
+    line = (goal - start).to(p.dtype)
+    across = line[:, :2]
+    progress = ((p[..., :2] - start[None, :, :2]) * across[None]).sum(-1) / (across * across).sum(-1).clamp(min=1e-12)
+    return p[..., 2] - (start[None, :, 2] + progress.clamp(0.0, 1.0) * line[None, :, 2])
 
 
 def episode_steps(start, goal, speed: float, dt: float, time_limit: float | None) -> int:
@@ -121,7 +135,8 @@ def summarize(outcome: EpisodeOutcome) -> dict:
             "collision_rate": float(outcome.collision.double().mean()),
             "timeout_rate": float(outcome.timeout.double().mean()),
             "avg_speed": mean(outcome.avg_speed),
-            "peak_speed": mean(outcome.peak_speed)}
+            "peak_speed": mean(outcome.peak_speed),
+            **({} if outcome.height is None else {"height_above_line": float(outcome.height.mean())})}
 
 
 def _scene_batches(scenes, scene_files, episodes: int, speed: float, seed: int):
