@@ -178,8 +178,14 @@ def run_ppo(cfg: TrainConfig, ppo, iters: int, eval_at, evaluate_fn, out_dir: st
             curve.add([samples, *evaluate_fn(actor, ppo_cfg)])
             progress(f"  samples {samples:>9d}  success {curve.points[-1][1]:.2f}  avg speed {curve.points[-1][2]}")
 
+    from .bptt.trainer import TrainingInterrupted
+
     resume = os.path.join(out_dir, "checkpoint.pt") if start else None
-    train_ppo(cfg, ppo, out_dir, progress=False, on_iteration=on_iteration, resume=resume, force=not start)
+    try:
+        train_ppo(cfg, ppo, out_dir, progress=False, on_iteration=on_iteration, resume=resume, force=not start)
+    except TrainingInterrupted as exc:   # its advice (train --resume) is not the comparison's
+        stopped = str(exc).split(";")[0]
+        raise TrainingInterrupted(f"{stopped} in {out_dir}; the same command continues it", exc.signum) from None
     return curve.points
 
 

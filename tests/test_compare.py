@@ -106,9 +106,10 @@ def test_an_interrupted_comparison_continues_where_it_stopped(tmp_path, method):
             os.kill(os.getpid(), signal.SIGTERM)
 
     out = str(tmp_path / "cut")
-    with pytest.raises(TrainingInterrupted, match="SIGTERM"):
+    with pytest.raises(TrainingInterrupted, match="SIGTERM") as stopped:
         compare(preset("tiny").replace(checkpoint_every_s=0.0), out_dir=out, progress=stop_at_the_second_evaluation,
                 **kwargs)
+    assert str(stopped.value).endswith("the same command continues it") and "--resume" not in str(stopped.value)
     assert not os.path.exists(os.path.join(out, method, "curve.json"))
     messages = []
     resumed = compare(preset("tiny").replace(checkpoint_every_s=0.0), out_dir=out, progress=messages.append, **kwargs)
