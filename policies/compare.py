@@ -271,7 +271,6 @@ def _drop_new_defaults(current: dict, saved: dict, defaults: dict) -> dict:
     return kept
 
 
-
 def compare(cfg: TrainConfig, budget: int, out_dir: str, eval_every: int, episodes: int = 32,
             speed: float = DEFAULT_SPEEDS[0], methods=METHODS, ppo=None, progress=print) -> dict:
     """Train every method of `methods` for `budget` samples from `cfg` (its seed, batch,
