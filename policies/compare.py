@@ -173,7 +173,10 @@ def run_ppo(cfg: TrainConfig, ppo, iters: int, eval_at, evaluate_fn, out_dir: st
         curve.add([0, *evaluate_fn(actor_for(ppo_cfg, ppo), ppo_cfg)])   # an untrained actor, as BPTT's first
         progress(f"  samples {0:>9d}  success {curve.points[0][1]:.2f}  avg speed {curve.points[0][2]}")
 
+    finished = [start]   # iterations done, for the message of an interrupted run
+
     def on_iteration(it, samples, actor):
+        finished[0] = it + 1
         if eval_at(it + 1) or it + 1 == iters:
             curve.add([samples, *evaluate_fn(actor, ppo_cfg)])
             progress(f"  samples {samples:>9d}  success {curve.points[-1][1]:.2f}  avg speed {curve.points[-1][2]}")
@@ -184,8 +187,9 @@ def run_ppo(cfg: TrainConfig, ppo, iters: int, eval_at, evaluate_fn, out_dir: st
     try:
         train_ppo(cfg, ppo, out_dir, progress=False, on_iteration=on_iteration, resume=resume, force=not start)
     except TrainingInterrupted as exc:   # its advice (train --resume) is not the comparison's
-        stopped = str(exc).split(";")[0]
-        raise TrainingInterrupted(f"{stopped} in {out_dir}; the same command continues it", exc.signum) from None
+        name = signal.Signals(exc.signum).name
+        raise TrainingInterrupted(f"stopped by {name} after PPO iteration {finished[0] - 1} of {out_dir}; "
+                                  "the same command continues it", exc.signum) from None
     return curve.points
 
 
@@ -260,7 +264,7 @@ def _drop_new_defaults(current: dict, saved: dict, defaults: dict) -> dict:
     """`current` without the keys absent from `saved` whose values equal `defaults`' (nested)."""
     kept = {}
     for key, value in current.items():
-        default = defaults.get(key, _MISSING) if isinstance(defaults, dict) else _MISSING
+        default = defaults.get(key, _MISSING)
         if key not in saved:
             if value != default:
                 kept[key] = value

@@ -98,7 +98,7 @@ def rollout(policy: CRNNPolicy, env, horizon: int, max_speed: torch.Tensor, marg
     of the true state x_k (`policies.evaluation.odometry`); None: the true state.
 
     With `reference(p_fed [B, 3]) -> [B, 3]` (evaluation), the target v_set is towards
-    that point, `goal - p_fed` clipped, instead of towards the goal (the swap task's
+    that point, `point - p_fed` clipped, instead of towards the goal (the swap task's
     reference through its gate, `policies.evaluation.swarm`); None: the goal.
 
     With `batched_stem` (training), the CNN stem runs without gradient at each step and

@@ -49,6 +49,17 @@ def write_error_message(path: str, exc: OSError, kept: str = "") -> str:
     return f"cannot write {path}: {why}" + (f"; {kept}" if kept else "")
 
 
+def append_metrics(path: str, metrics: dict, kept) -> None:
+    """Append one iteration's `metrics` to metrics.jsonl at `path`. A failed write (a full
+    disk) raises OutputWriteError naming the file and `kept()`, what became of the last
+    checkpoint (asked only then)."""
+    try:
+        with open(path, "a") as f:
+            f.write(json.dumps(metrics) + "\n")
+    except OSError as exc:
+        raise OutputWriteError(exc.errno, write_error_message(path, exc, kept())) from None
+
+
 def _pid_alive(pid: int) -> bool:
     if pid <= 0:
         return False

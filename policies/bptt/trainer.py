@@ -32,7 +32,6 @@ from .. import runfolder
 from ..checkpoint import restore_training_state, save_checkpoint
 from ..network import CRNNPolicy, policy_for
 from ..rollout import Trajectory, replay_stem, rollout, yaw_drift_angles
-from ..runfolder import OutputWriteError
 from . import distributed
 from .config import TrainConfig
 from .losses import loss_terms
@@ -323,12 +322,8 @@ def _train_locked(cfg, out_dir, payload, resume, start_iter, end_iter, progress,
                 raise TrainingDiverged(f"{what}; {kept}") from None
             scheduler.step()
             metrics = {"iter": it, **metrics, "lr": scheduler.get_last_lr()[0], "wall_s": time.time() - t0}
-            try:
-                with open(metrics_path, "a") as f:
-                    f.write(json.dumps(metrics) + "\n")
-            except OSError as exc:
-                raise OutputWriteError(exc.errno, runfolder.write_error_message(
-                    metrics_path, exc, _kept_checkpoint(ckpt_path, saved_iter, cfg.checkpoint_every_s))) from None
+            runfolder.append_metrics(metrics_path, metrics,
+                                     lambda: _kept_checkpoint(ckpt_path, saved_iter, cfg.checkpoint_every_s))
             done = it + 1
             for k, v in metrics.items():
                 if k != "iter":

@@ -206,8 +206,8 @@ def run_swarm(args) -> int:
     speeds = args.speeds or list(DEFAULT_SWARM_SPEEDS)
     options = {} if args.goal_radius is None else {"goal_radius": args.goal_radius}
     if args.task == "swap":
-        options["swap"] = SwapOptions(gate_side=SWAP_GATE_SIDE if args.gate_side is None else args.gate_side,
-                                      reference=args.swap_reference or "goal")
+        given = {"gate_side": args.gate_side, "reference": args.swap_reference}
+        options["swap"] = SwapOptions(**{k: v for k, v in given.items() if v is not None})
     try:
         with RowBar(len(speeds), args.episodes, bool(args.plots), args.quiet, desc=f"eval {args.task}") as bar:
             report = evaluate_swarm(args.checkpoint, args.task, speeds=speeds, episodes=args.episodes,

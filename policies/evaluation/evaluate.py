@@ -40,7 +40,7 @@ class EpisodeOutcome:
     end_step: torch.Tensor     # [B] step index of the first event (or T - 1)
     avg_speed: torch.Tensor    # [B] mean speed until end_step
     peak_speed: torch.Tensor   # [B] max speed until end_step
-    height: torch.Tensor | None = None   # [B] mean height (m) above the start-goal line until end_step
+    height: torch.Tensor       # [B] mean height (m) above the start-goal line until end_step
 
 
 def first_step(event: torch.Tensor) -> torch.Tensor:
@@ -136,7 +136,7 @@ def summarize(outcome: EpisodeOutcome) -> dict:
             "timeout_rate": float(outcome.timeout.double().mean()),
             "avg_speed": mean(outcome.avg_speed),
             "peak_speed": mean(outcome.peak_speed),
-            **({} if outcome.height is None else {"height_above_line": float(outcome.height.mean())})}
+            "height_above_line": float(outcome.height.mean())}
 
 
 def _scene_batches(scenes, scene_files, episodes: int, speed: float, seed: int):

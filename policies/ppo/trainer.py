@@ -247,13 +247,8 @@ def _train_ppo_locked(cfg, ppo, out_dir, payload, resume, start_iter, end_iter, 
             model.logger.name_to_value.clear()
             metrics = {"iter": it, "samples": (it + 1) * rollout_steps, **stats.summary(), **train_values,
                        "wall_s": time.time() - t0}
-            try:
-                with open(metrics_path, "a") as f:
-                    f.write(json.dumps(metrics) + "\n")
-            except OSError as exc:   # a full disk: say so, keep the last checkpoint
-                kept = "the last checkpoint is kept" if os.path.exists(ckpt_path) else "no checkpoint was written"
-                raise runfolder.OutputWriteError(exc.errno, runfolder.write_error_message(metrics_path, exc, kept)) \
-                    from None
+            runfolder.append_metrics(metrics_path, metrics, lambda: "the last checkpoint is kept"
+                                     if os.path.exists(ckpt_path) else "no checkpoint was written")
             done = it + 1
             for k, v in metrics.items():
                 if k != "iter":
