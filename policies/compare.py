@@ -29,10 +29,9 @@ import torch
 from taichi_quad import scene_family
 
 from .bptt.config import TrainConfig
-from .bptt.trainer import make_optimizer, train_iteration
+from .bptt.trainer import initial_policy, make_optimizer, train_iteration, warm_start
 from .checkpoint import save_checkpoint
 from .evaluation.evaluate import DEFAULT_SPEEDS, evaluate, evaluate_batch, summarize
-from .network import policy_for
 from .runfolder import atomic_write_text
 
 METHODS = ("bptt_decay", "bptt_no_decay", "ppo")
@@ -115,8 +114,7 @@ def run_bptt(cfg: TrainConfig, iters: int, eval_at, evaluate_fn, out_dir: str, p
     from .checkpoint import load_checkpoint, restore_training_state
 
     cfg = cfg.replace(iters=iters)
-    torch.manual_seed(cfg.seed)
-    policy = policy_for(cfg)
+    policy = initial_policy(cfg, None if start else warm_start(cfg))
     optimizer, scheduler = make_optimizer(cfg, policy)
     samples_per_iter = cfg.batch_size * cfg.horizon
     ckpt_path = os.path.join(out_dir, "checkpoint.pt")

@@ -62,6 +62,45 @@ def test_resume_continues_bit_for_bit(tmp_path):
     assert [r["loss"] for r in read_metrics(tmp_path / "full")] == [r["loss"] for r in read_metrics(tmp_path / "half")]
 
 
+def test_init_from_starts_a_new_run_from_a_checkpoints_weights(tmp_path):
+    """A warm start (the published code's --resume): iteration 0 holds the source's
+    weights, not the seed's, with a fresh optimiser; a resumed run no longer needs it."""
+    source = tmp_path / "source"
+    T.train(tiny(iters=2, seed=5), str(source), progress=False)
+    src = C.load_checkpoint(str(source / "checkpoint.pt"))
+    cfg = tiny(iters=3, init_from=str(source / "checkpoint.pt"))
+    T.train(cfg, str(tmp_path / "warm"), progress=False, stop_at=0)
+    warm = C.load_checkpoint(str(tmp_path / "warm" / "checkpoint.pt"))
+    T.train(tiny(iters=3), str(tmp_path / "cold"), progress=False, stop_at=0)
+    cold = C.load_checkpoint(str(tmp_path / "cold" / "checkpoint.pt"))
+    assert warm["iteration"] == 0 and warm["config"].init_from == cfg.init_from
+    for name, value in src["model"].items():
+        assert torch.equal(warm["model"][name], value), name
+    assert any(not torch.equal(cold["model"][k], v) for k, v in src["model"].items())
+    assert not warm["optimizer"]["state"]            # AdamW starts afresh
+    os.remove(source / "checkpoint.pt")              # a resume reads only its own checkpoint
+    T.train(cfg, str(tmp_path / "warm"), progress=False, resume=str(tmp_path / "warm" / "checkpoint.pt"))
+    assert C.load_checkpoint(str(tmp_path / "warm" / "checkpoint.pt"))["iteration"] == 3
+
+
+def test_init_from_refuses_bad_checkpoints_before_writing_anything(tmp_path):
+    with pytest.raises(ValueError, match="no shipped policy"):
+        T.train(tiny(init_from=str(tmp_path / "missing.pt")), str(tmp_path / "a"), progress=False)
+    odometry_free = tmp_path / "no_odom"
+    T.train(tiny(iters=1, use_velocity=False), str(odometry_free), progress=False)
+    with pytest.raises(ValueError, match="does not match the policy architecture"):
+        T.train(tiny(init_from=str(odometry_free / "checkpoint.pt")), str(tmp_path / "b"), progress=False)
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_init_from_takes_a_shipped_policys_name(tmp_path):
+    from policies.cli.pretrained import shipped_path
+    T.train(tiny(iters=1, init_from="single_agent"), str(tmp_path), progress=False, stop_at=0)
+    warm = C.load_checkpoint(str(tmp_path / "checkpoint.pt"))["model"]
+    for name, value in C.load_checkpoint(shipped_path("single_agent"))["model"].items():
+        assert torch.equal(warm[name], value), name
+
+
 def test_nan_loss_stops_with_message_and_keeps_last_good_checkpoint(tmp_path, monkeypatch, capsys):
     calls = {"n": 0}
     real = L.velocity_loss

@@ -113,6 +113,11 @@ def test_train_algo_ppo_on_the_command_line(tmp_path, capsys):
     # The folder holds a run: a new one needs --resume or --force (one line, exit 2).
     assert main(["train", "--algo", "ppo", "--preset", "tiny", "--out", out, "--no-progress"]) == 2
     assert "already holds a run" in capsys.readouterr().err
+    # A warm start is BPTT's: PPO refuses it (one line, exit 2, nothing written).
+    other = str(tmp_path / "warm")
+    assert main(["train", "--algo", "ppo", "--preset", "tiny", "--init-from", "single_agent", "--out", other,
+                 "--no-progress"]) == 2
+    assert "PPO trains its own actor-critic" in capsys.readouterr().err and not os.path.exists(other)
 
 
 def rows(folder):

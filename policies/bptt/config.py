@@ -137,6 +137,11 @@ class TrainConfig:
     """Write the checkpoint at least every this many seconds of wall time."""
     figure_every: int = 0
     """Write TensorBoard figures every this many iterations (0 = only at the end)."""
+    init_from: str = ""
+    """A checkpoint (file or shipped policy's name) whose policy weights a new run starts
+    from, with a fresh optimiser and schedule at iteration 0 (the published code's
+    `--resume`: a warm start, e.g. a swarm fine-tuned from the single-agent policy);
+    "" = seeded random weights. Read when the run starts, not on resume."""
     sim: SimConfig = field(default_factory=SimConfig)
 
     def __post_init__(self) -> None:

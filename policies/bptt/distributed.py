@@ -20,8 +20,8 @@ finds them through `setup` (torchrun's RANK / WORLD_SIZE / MASTER_ADDR variables
   run `follow`, the same iterations with no output;
 - a SIGINT/SIGTERM seen by any rank stops every rank after the same iteration
   (`Share.agreed_signal`), and rank 0 writes the final checkpoint;
-- `--resume`: rank 0 reads the checkpoint and sends it to the other ranks
-  (`load_for_resume`), so only rank 0's machine needs the file.
+- `--resume` and `--init-from`: rank 0 reads the checkpoint and sends it to the other
+  ranks (`load_shared`), so only rank 0's machine needs the file.
 
 Why an explicit all-reduce and not `DistributedDataParallel`'s hooks: the rollout calls
 the policy once per step (T forward calls before one backward), which DDP's reducer does
@@ -200,17 +200,15 @@ def finish(share: Share | None) -> None:
     _destroy_own_group()
 
 
-def load_for_resume(path: str, share: Share | None) -> dict:
-    """`load_checkpoint(path, for_resume=True)`; with several ranks, rank 0 reads it and
-    sends it (or its error) to the others."""
-    from ..checkpoint import load_checkpoint
-
+def load_shared(load, share: Share | None) -> dict:
+    """`load()` (a checkpoint loader that raises ValueError on a bad file); with several
+    ranks, rank 0 alone calls it and sends the checkpoint (or its error) to the others."""
     if share is None:
-        return load_checkpoint(path, for_resume=True)
+        return load()
     box = [None]
     if share.is_main:
         try:
-            box[0] = load_checkpoint(path, for_resume=True)
+            box[0] = load()
         except ValueError as exc:
             box[0] = str(exc)
     dist.broadcast_object_list(box, src=0)
@@ -219,25 +217,25 @@ def load_for_resume(path: str, share: Share | None) -> dict:
     return box[0]
 
 
-def follow(share: Share, cfg, payload: dict | None, resume: str | None, start_iter: int, end_iter: int) -> dict:
+def follow(share: Share, cfg, payload: dict | None, resume: str | None, start_iter: int, end_iter: int,
+           warm: dict | None = None) -> dict:
     """A rank other than 0: the iterations start_iter .. end_iter - 1 of `train`, in step
     with rank 0 (same policy, optimiser and schedule; no output). Returns the last
     iteration's metrics (averaged over the ranks). Raises TrainingDiverged and
     TrainingInterrupted as `train` does."""
     from ..checkpoint import restore_training_state
-    from ..network import policy_for
     from .trainer import (
         TrainingDiverged,
         TrainingInterrupted,
         _StopSignals,
+        initial_policy,
         make_optimizer,
         state_divergence,
         train_iteration,
         weights_divergence,
     )
 
-    torch.manual_seed(cfg.seed)
-    policy = policy_for(cfg)
+    policy = initial_policy(cfg, warm)
     optimizer, scheduler = make_optimizer(cfg, policy)
     if payload is not None:
         restore_training_state(payload, resume, policy, optimizer, scheduler)

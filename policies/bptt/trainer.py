@@ -29,7 +29,7 @@ from taichi_quad.env import NonFiniteStateError
 from taichi_quad.swarm import draw_swarm
 
 from .. import runfolder
-from ..checkpoint import restore_training_state, save_checkpoint
+from ..checkpoint import load_checkpoint, load_weights, restore_training_state, save_checkpoint
 from ..network import CRNNPolicy, policy_for
 from ..rollout import Trajectory, replay_stem, rollout, yaw_drift_angles
 from . import distributed
@@ -65,6 +65,33 @@ def flight_metrics(traj: Trajectory, collision_radius: float) -> dict[str, float
     return {"success": 1.0 - collided.double().mean().item(),
             "avg_speed": speed.mean().item(),
             "max_speed": speed.max().item()}
+
+
+def initial_policy(cfg: TrainConfig, warm: dict | None = None) -> CRNNPolicy:
+    """The policy a run starts from: seeded random weights, or the `warm` weights of
+    `warm_start` (a run that resumes loads its own checkpoint over either)."""
+    torch.manual_seed(cfg.seed)
+    policy = policy_for(cfg)
+    if warm is not None:
+        policy.load_state_dict(warm)
+    return policy
+
+
+def warm_start(cfg: TrainConfig) -> dict | None:
+    """The weights of the checkpoint `cfg.init_from` names (a file or a shipped policy),
+    checked against `cfg`'s architecture; None without one. ValueError names a missing,
+    corrupt, PPO or mismatched checkpoint."""
+    from ..cli.pretrained import resolve_checkpoint
+
+    if not cfg.init_from:
+        return None
+    path = resolve_checkpoint(cfg.init_from)
+    payload = load_checkpoint(path)
+    if payload["extra"].get("algo") == "ppo":
+        raise ValueError(f"--init-from {cfg.init_from!r} is a PPO actor; a BPTT run starts only from a CRNN "
+                         f"policy's checkpoint")
+    load_weights(policy_for(cfg), payload["model"], path)
+    return payload["model"]
 
 
 def make_optimizer(cfg: TrainConfig, policy: CRNNPolicy):
@@ -245,10 +272,12 @@ def train(cfg: TrainConfig, out_dir: str, resume: str | None = None, progress: b
     written) and OutputWriteError (full disk; the previous checkpoint is kept)."""
     cfg.validate()
     share = distributed.setup(cfg)  # None unless run as one of several ranks (torchrun)
-    start_iter, payload = 0, None
+    start_iter, payload, warm = 0, None, None
     if resume:
-        payload = distributed.load_for_resume(resume, share)
+        payload = distributed.load_shared(lambda: load_checkpoint(resume, for_resume=True), share)
         start_iter = payload["iteration"]
+    elif cfg.init_from:
+        warm = distributed.load_shared(lambda: warm_start(cfg), share)
     end_iter = cfg.iters if stop_at is None else stop_at
     if isinstance(stop_at, bool) or (stop_at is not None and not isinstance(stop_at, int)):
         raise ValueError(f"--stop-at must be an integer, got {stop_at!r}")
@@ -260,22 +289,23 @@ def train(cfg: TrainConfig, out_dir: str, resume: str | None = None, progress: b
                          + (f" (the checkpoint is at iteration {start_iter}; a resumed run never "
                             f"moves backwards)" if stop_at < start_iter else f" (--iters is {cfg.iters})"))
     if share is not None and not share.is_main:  # data-parallel: rank 0 alone writes to out_dir
-        metrics = distributed.follow(share, cfg, payload, resume, start_iter, end_iter)
+        metrics = distributed.follow(share, cfg, payload, resume, start_iter, end_iter, warm)
     else:
         with runfolder.prepare(out_dir, resume, force), _StopSignals() as signals:
-            metrics = _train_locked(cfg, out_dir, payload, resume, start_iter, end_iter, progress, signals, share)
+            metrics = _train_locked(cfg, out_dir, payload, resume, start_iter, end_iter, progress, signals, share,
+                                    warm)
     distributed.finish(share)
     return metrics
 
 
-def _train_locked(cfg, out_dir, payload, resume, start_iter, end_iter, progress, signals, share=None) -> dict:
+def _train_locked(cfg, out_dir, payload, resume, start_iter, end_iter, progress, signals, share=None,
+                  warm=None) -> dict:
     from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
 
     from ..evaluation.figures import trajectory_figures
 
-    torch.manual_seed(cfg.seed)
-    policy = policy_for(cfg)
+    policy = initial_policy(cfg, warm)
     optimizer, scheduler = make_optimizer(cfg, policy)
     ckpt_path = os.path.join(out_dir, "checkpoint.pt")
     metrics_path = os.path.join(out_dir, "metrics.jsonl")

@@ -181,6 +181,9 @@ def train_ppo(cfg: TrainConfig, ppo: PPOConfig, out_dir: str, progress: bool = T
     cfg = ppo_train_config(cfg)
     cfg.validate()
     ppo.validate()
+    if cfg.init_from:
+        raise ValueError("--init-from starts a BPTT run from a CRNN policy; PPO trains its own actor-critic "
+                         "from scratch")
     rollout_steps = cfg.batch_size * cfg.horizon
     iters = math.ceil(ppo.total_steps / rollout_steps)
     start_iter, payload = 0, None
