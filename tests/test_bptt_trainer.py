@@ -86,11 +86,30 @@ def test_init_from_starts_a_new_run_from_a_checkpoints_weights(tmp_path):
 def test_init_from_refuses_bad_checkpoints_before_writing_anything(tmp_path):
     with pytest.raises(ValueError, match="no shipped policy"):
         T.train(tiny(init_from=str(tmp_path / "missing.pt")), str(tmp_path / "a"), progress=False)
-    odometry_free = tmp_path / "no_odom"
-    T.train(tiny(iters=1, use_velocity=False), str(odometry_free), progress=False)
+    stride_one = tmp_path / "stride_one"
+    T.train(tiny(iters=1, first_stride=1), str(stride_one), progress=False)
     with pytest.raises(ValueError, match="does not match the policy architecture"):
-        T.train(tiny(init_from=str(odometry_free / "checkpoint.pt")), str(tmp_path / "b"), progress=False)
+        T.train(tiny(init_from=str(stride_one / "checkpoint.pt")), str(tmp_path / "b"), progress=False)
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_init_from_crosses_the_velocity_input():
+    """The odometry-free state is the first 7 inputs of the state with velocity: a warm
+    start drops the velocity columns of the state projection, or adds them at zero."""
+    from policies.observation import policy_state, yaw_frame
+    from taichi_quad import QuadEnv, SimConfig
+
+    env = QuadEnv(SimConfig(batch_size=3))
+    env.reset(start=torch.randn(3, 3), goal=torch.randn(3, 3) + 5, velocity=torch.randn(3, 3), scene=None)
+    frame, v_set, margin = yaw_frame(env.R), torch.randn(3, 3), torch.rand(3)
+    with_velocity = policy_state(env, frame, v_set, margin, use_velocity=True)
+    assert torch.equal(policy_state(env, frame, v_set, margin, use_velocity=False), with_velocity[:, :7])
+    source = C.load_checkpoint(C.__file__.replace("checkpoint.py", "pretrained/single_agent.pt"))["model"]
+    odometry_free = T.warm_start(tiny(use_velocity=False, init_from="single_agent"))
+    assert torch.equal(odometry_free["state_proj.weight"], source["state_proj.weight"][:, :7])
+    assert all(torch.equal(odometry_free[k], v) for k, v in source.items() if k != "state_proj.weight")
+    back = T.warm_start(tiny(init_from="no_odom"))["state_proj.weight"]
+    assert back.shape == (192, 10) and not back[:, 7:].any()
 
 
 def test_init_from_takes_a_shipped_policys_name(tmp_path):

@@ -141,7 +141,8 @@ class TrainConfig:
     """A checkpoint (file or shipped policy's name) whose policy weights a new run starts
     from, with a fresh optimiser and schedule at iteration 0 (the published code's
     `--resume`: a warm start, e.g. a swarm fine-tuned from the single-agent policy);
-    "" = seeded random weights. Read when the run starts, not on resume."""
+    "" = seeded random weights. Read when the run starts, not on resume. A policy with
+    velocity input may start an odometry-free run (its velocity inputs are dropped)."""
     sim: SimConfig = field(default_factory=SimConfig)
 
     def __post_init__(self) -> None:

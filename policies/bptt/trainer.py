@@ -31,6 +31,7 @@ from taichi_quad.swarm import draw_swarm
 from .. import runfolder
 from ..checkpoint import load_checkpoint, load_weights, restore_training_state, save_checkpoint
 from ..network import CRNNPolicy, policy_for
+from ..observation import state_dim
 from ..rollout import Trajectory, replay_stem, rollout, yaw_drift_angles
 from . import distributed
 from .config import TrainConfig
@@ -79,8 +80,11 @@ def initial_policy(cfg: TrainConfig, warm: dict | None = None) -> CRNNPolicy:
 
 def warm_start(cfg: TrainConfig) -> dict | None:
     """The weights of the checkpoint `cfg.init_from` names (a file or a shipped policy),
-    checked against `cfg`'s architecture; None without one. ValueError names a missing,
-    corrupt, PPO or mismatched checkpoint."""
+    checked against `cfg`'s architecture; None without one. Across the velocity input
+    (`use_velocity`) the state projection is adapted: the odometry-free state is the
+    first `state_dim(False)` inputs of the state with velocity, so an odometry-free run
+    drops the velocity columns and a run with velocity gives them zero weight. ValueError
+    names a missing, corrupt, PPO or otherwise mismatched checkpoint."""
     from ..cli.pretrained import resolve_checkpoint
 
     if not cfg.init_from:
@@ -90,8 +94,17 @@ def warm_start(cfg: TrainConfig) -> dict | None:
     if payload["extra"].get("algo") == "ppo":
         raise ValueError(f"--init-from {cfg.init_from!r} is a PPO actor; a BPTT run starts only from a CRNN "
                          f"policy's checkpoint")
-    load_weights(policy_for(cfg), payload["model"], path)
-    return payload["model"]
+    weights = dict(payload["model"])
+    projection = weights.get("state_proj.weight")
+    without, with_velocity = state_dim(False), state_dim(True)
+    if projection is not None and projection.dim() == 2:
+        if projection.shape[1] == with_velocity and not cfg.use_velocity:
+            weights["state_proj.weight"] = projection[:, :without].clone()
+        elif projection.shape[1] == without and cfg.use_velocity:
+            weights["state_proj.weight"] = torch.cat(
+                [projection, projection.new_zeros(projection.shape[0], with_velocity - without)], dim=1)
+    load_weights(policy_for(cfg), weights, path)
+    return weights
 
 
 def make_optimizer(cfg: TrainConfig, policy: CRNNPolicy):
