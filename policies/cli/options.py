@@ -232,6 +232,10 @@ def field_type(name: str, cls, default):
     return check
 
 
+FIELD_METAVARS = {"init_from": "CKPT"}
+"""Placeholders of options whose value is not a plain number or text."""
+
+
 def _metavar(default, choices) -> str | None:
     if choices:
         return None
@@ -278,7 +282,8 @@ def add_config_options(parser: argparse.ArgumentParser) -> None:
         choices = _choices(cls, name, default)
         groups[cls].add_argument(option_name(name), dest="cfg_" + name, default=None,
                                  type=field_type(name, cls, default), choices=choices,
-                                 metavar=_metavar(default, choices), help=field_help(name, cls, default))
+                                 metavar=FIELD_METAVARS.get(name) or _metavar(default, choices),
+                                 help=field_help(name, cls, default))
     _add_retired_options(groups[TrainConfig], set(flag_names(parser)))
 
 
