@@ -35,6 +35,11 @@ def deterministic_config():
     return cfg
 
 
+def warm_config(folder) -> TC.TrainConfig:
+    """`deterministic_config` warm-started from the two ranks' full run."""
+    return deterministic_config().replace(init_from=os.path.join(str(folder), "full", "checkpoint.pt"))
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -59,6 +64,7 @@ def _rank_main(rank: int, port: int, folder: str) -> None:
         T.train(cfg, os.path.join(folder, "half"), progress=False, stop_at=2)
         T.train(cfg, os.path.join(folder, "half"), progress=False,
                 resume=os.path.join(folder, "half", "checkpoint.pt"))
+        T.train(warm_config(folder), os.path.join(folder, "warm"), progress=False, stop_at=1)
     finally:
         dist.destroy_process_group()
 
@@ -131,7 +137,19 @@ def test_distributed_run_resumes_bit_for_bit_and_rank0_alone_writes(two_ranks):
     assert [r["iter"] for r in rows] == list(range(ITERS))
     resumed = [json.loads(line) for line in open(two_ranks / "half" / "metrics.jsonl")]
     assert [r["loss"] for r in resumed] == [r["loss"] for r in rows]
-    assert sorted(os.listdir(two_ranks)) == ["full", "half", "step_rank0.pt", "step_rank1.pt"]
+    assert sorted(os.listdir(two_ranks)) == ["full", "half", "step_rank0.pt", "step_rank1.pt", "warm"]
+
+
+def test_a_warm_start_reaches_every_rank(two_ranks, tmp_path):
+    """Rank 0 reads --init-from and sends it: the two ranks' first iteration (each flying
+    half the batch) has the loss of one process flying the whole batch from those weights,
+    which a rank left at random weights would not give."""
+    T.train(warm_config(two_ranks), str(tmp_path), progress=False, stop_at=1)
+    one = json.loads(open(tmp_path / "metrics.jsonl").readline())
+    two = json.loads(open(two_ranks / "warm" / "metrics.jsonl").readline())
+    cold = json.loads(open(two_ranks / "full" / "metrics.jsonl").readline())
+    assert two["loss"] == pytest.approx(one["loss"], rel=1e-4)
+    assert abs(cold["loss"] - one["loss"]) > 1e-3 * abs(one["loss"])
 
 
 def test_uneven_shares_cover_the_batch_once_in_whole_groups():
