@@ -122,7 +122,7 @@ def load_checkpoint(path: str, for_resume: bool = False) -> dict:
         raise ValueError(f"checkpoint {path!r} holds non-finite weights ({', '.join(bad[:3])}); "
                          f"it is from a diverged run")
     if for_resume:
-        if payload["extra"].get("algo") == "ppo":
+        if is_ppo(payload):
             raise ValueError(f"checkpoint {path!r} is a PPO run's: resume it with --algo ppo")
         missing = [k for k in ("optimizer", "scheduler", "torch_rng")
                    if not isinstance(payload.get(k), (dict, torch.Tensor)) or len(payload.get(k)) == 0]
@@ -130,6 +130,12 @@ def load_checkpoint(path: str, for_resume: bool = False) -> dict:
             raise ValueError(f"checkpoint {path!r} cannot be resumed: it holds no {', '.join(missing)} "
                              f"state (a bare policy); start a new run instead")
     return payload
+
+
+def is_ppo(payload: dict) -> bool:
+    """Whether a loaded checkpoint is the PPO baseline's (`policies.ppo`: an actor-critic,
+    not a CRNN policy of the BPTT trainer)."""
+    return payload["extra"].get("algo") == "ppo"
 
 
 def restore_training_state(payload: dict, path: str, policy, optimizer, scheduler) -> None:
@@ -164,7 +170,7 @@ def load_policy(path: str) -> tuple[CRNNPolicy, TrainConfig]:
     """The policy of a checkpoint, in eval mode, with the config it was trained with."""
     payload = load_checkpoint(path)
     cfg = payload["config"]
-    if payload["extra"].get("algo") == "ppo":  # the PPO baseline's exported actor (policies.ppo)
+    if is_ppo(payload):  # the PPO baseline's exported actor (policies.ppo)
         from .ppo.config import PPOConfig
         from .ppo.network import actor_for
         policy = actor_for(cfg, PPOConfig.from_dict(payload["extra"]["ppo"]))

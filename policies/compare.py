@@ -29,7 +29,7 @@ import torch
 from taichi_quad import scene_family
 
 from .bptt.config import TrainConfig
-from .bptt.trainer import initial_policy, make_optimizer, train_iteration, warm_start
+from .bptt.trainer import initial_policy, make_optimizer, train_iteration
 from .checkpoint import save_checkpoint
 from .evaluation.evaluate import DEFAULT_SPEEDS, evaluate, evaluate_batch, summarize
 from .runfolder import atomic_write_text
@@ -114,7 +114,7 @@ def run_bptt(cfg: TrainConfig, iters: int, eval_at, evaluate_fn, out_dir: str, p
     from .checkpoint import load_checkpoint, restore_training_state
 
     cfg = cfg.replace(iters=iters)
-    policy = initial_policy(cfg, None if start else warm_start(cfg))
+    policy = initial_policy(cfg)
     optimizer, scheduler = make_optimizer(cfg, policy)
     samples_per_iter = cfg.batch_size * cfg.horizon
     ckpt_path = os.path.join(out_dir, "checkpoint.pt")
@@ -291,6 +291,9 @@ def compare(cfg: TrainConfig, budget: int, out_dir: str, eval_every: int, episod
         raise ValueError(f"eval_every {eval_every} is below one iteration ({samples_per_iter} samples)")
     if cfg.sim.decay_alpha <= 0:
         raise ValueError("the decay run needs decay_alpha > 0 (bptt_no_decay is the alpha = 0 run)")
+    if cfg.init_from:
+        raise ValueError("every method of a comparison starts from its seed's random weights; "
+                         f"init_from {cfg.init_from!r} is not allowed here")
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     unknown = set(methods) - set(METHODS)

@@ -113,7 +113,7 @@ def test_init_from_crosses_the_velocity_input():
 
 
 def test_init_from_takes_a_shipped_policys_name(tmp_path):
-    from policies.cli.pretrained import shipped_path
+    from policies.shipped import shipped_path
     T.train(tiny(iters=1, init_from="single_agent"), str(tmp_path), progress=False, stop_at=0)
     warm = C.load_checkpoint(str(tmp_path / "checkpoint.pt"))["model"]
     for name, value in C.load_checkpoint(shipped_path("single_agent"))["model"].items():

@@ -12,7 +12,8 @@ import pytest
 from policies.bptt.config import TrainConfig, preset
 from policies.cli.main import build_parser
 from policies.cli.options import apply_config_options, field_docs, flag_names
-from policies.cli.pretrained import evaluation_of, headline, shipped_names, shipped_path
+from policies.cli.pretrained import evaluation_of, headline
+from policies.shipped import shipped_names, shipped_path
 
 # Every long flag each command accepted before its options were generated from the
 # docstrings (`taichi-quad CMD --help` of taichi-quad 0.1.0): all must still parse.

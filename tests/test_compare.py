@@ -55,6 +55,12 @@ def test_bad_arguments_raise_before_training(tmp_path, kwargs, message):
         compare(preset("tiny"), out_dir=str(tmp_path), **kwargs)
 
 
+def test_a_comparison_refuses_a_warm_start(tmp_path):
+    with pytest.raises(ValueError, match="init_from"):
+        compare(preset("tiny").replace(init_from="single_agent"), budget=96, eval_every=48, out_dir=str(tmp_path))
+    assert not os.listdir(tmp_path)
+
+
 def test_cli_reports_bad_budget_in_one_line(tmp_path, capsys):
     assert main(["compare", "--budget", "1", "--preset", "tiny", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()

@@ -343,8 +343,8 @@ def test_gate_reference_points_at_the_gate_until_across_then_at_the_goal():
 
 def test_swap_with_the_gate_reference_gives_each_drone_the_gate_as_its_first_target():
     from policies.checkpoint import load_policy
-    from policies.cli.pretrained import resolve_checkpoint
     from policies.evaluation.swarm import SwapOptions, fly_task, task_batch
+    from policies.shipped import resolve_checkpoint
 
     policy, cfg = load_policy(resolve_checkpoint("swarm"))
     swap = SwapOptions(reference="gate")

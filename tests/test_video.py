@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from policies.checkpoint import load_policy
-from policies.cli.pretrained import shipped_path
 from policies.cli.render import episode_starts
 from policies.evaluation import video
+from policies.shipped import shipped_path
 from taichi_quad import QuadEnv, render_depth
 
 TIME_LIMIT = 1.0

@@ -29,10 +29,11 @@ from taichi_quad.env import NonFiniteStateError
 from taichi_quad.swarm import draw_swarm
 
 from .. import runfolder
-from ..checkpoint import load_checkpoint, load_weights, restore_training_state, save_checkpoint
+from ..checkpoint import is_ppo, load_checkpoint, load_weights, restore_training_state, save_checkpoint
 from ..network import CRNNPolicy, policy_for
 from ..observation import state_dim
 from ..rollout import Trajectory, replay_stem, rollout, yaw_drift_angles
+from ..shipped import resolve_checkpoint
 from . import distributed
 from .config import TrainConfig
 from .losses import loss_terms
@@ -85,13 +86,11 @@ def warm_start(cfg: TrainConfig) -> dict | None:
     first `state_dim(False)` inputs of the state with velocity, so an odometry-free run
     drops the velocity columns and a run with velocity gives them zero weight. ValueError
     names a missing, corrupt, PPO or otherwise mismatched checkpoint."""
-    from ..cli.pretrained import resolve_checkpoint
-
     if not cfg.init_from:
         return None
     path = resolve_checkpoint(cfg.init_from)
     payload = load_checkpoint(path)
-    if payload["extra"].get("algo") == "ppo":
+    if is_ppo(payload):
         raise ValueError(f"--init-from {cfg.init_from!r} is a PPO actor; a BPTT run starts only from a CRNN "
                          f"policy's checkpoint")
     weights = dict(payload["model"])

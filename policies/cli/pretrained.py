@@ -1,54 +1,15 @@
-"""The shipped policies by name, and `taichi-quad list-pretrained`.
-
-A shipped policy is a `NAME.pt` in the package folder `policies/pretrained/` (package
-data, so found through `importlib.resources` from any directory after a plain
-`pip install`). Its evaluation is the `NAME.eval.json` beside it or, failing that, the
-folder's `eval.json` when that file's `checkpoint` names `NAME.pt`. Names are
-discovered, never listed here: a `swarm.pt` dropped into the folder is shipped too.
+"""`taichi-quad list-pretrained` and the CKPT argument of the commands: a checkpoint
+file or a shipped policy's name (found by `policies.shipped`). A shipped policy's
+evaluation is the `NAME.eval.json` beside it or, failing that, the folder's `eval.json`
+when that file's `checkpoint` names `NAME.pt`.
 """
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
-from importlib import resources
 
-PACKAGE = "policies"
-FOLDER = "pretrained"
-
-
-def pretrained_dir():
-    """The shipped policies' folder (a Traversable; a real folder for a normal install)."""
-    return resources.files(PACKAGE).joinpath(FOLDER)
-
-
-def shipped_names() -> list[str]:
-    """Names of the shipped policies (`NAME.pt` files), sorted."""
-    folder = pretrained_dir()
-    with contextlib.suppress(FileNotFoundError, NotADirectoryError):
-        return sorted(e.name[:-3] for e in folder.iterdir() if e.name.endswith(".pt") and e.is_file())
-    return []
-
-
-def shipped_path(name: str) -> str:
-    """File path of a shipped policy; ValueError naming the shipped ones otherwise."""
-    name = name[:-3] if name.endswith(".pt") else name
-    if name not in shipped_names():
-        raise ValueError(f"no shipped policy {name!r}; shipped: {', '.join(shipped_names()) or 'none'}")
-    return os.fspath(pretrained_dir().joinpath(f"{name}.pt"))
-
-
-def resolve_checkpoint(text: str) -> str:
-    """A checkpoint path as given, or the path of the shipped policy of that name."""
-    if os.path.isfile(text):
-        return text
-    if os.sep not in text and "/" not in text and text[:-3 if text.endswith(".pt") else None] in shipped_names():
-        return shipped_path(text)
-    if os.path.exists(text):
-        raise ValueError(f"{text} is not a file")
-    raise ValueError(f"no file {text!r} and no shipped policy of that name "
-                     f"(shipped: {', '.join(shipped_names()) or 'none'}; `taichi-quad list-pretrained`)")
+from ..shipped import pretrained_dir, resolve_checkpoint, shipped_names, shipped_path
 
 
 def checkpoint_argument(text: str) -> str:

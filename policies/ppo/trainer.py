@@ -153,10 +153,10 @@ def restore_ppo_training_state(model, state: dict, path: str) -> None:
 def load_ppo_checkpoint(path: str) -> tuple[dict, PPOConfig]:
     """(checkpoint payload, its PPOConfig) of a PPO run's checkpoint that can be resumed;
     ValueError (one line, naming the file) otherwise."""
-    from ..checkpoint import load_checkpoint
+    from ..checkpoint import is_ppo, load_checkpoint
 
     payload = load_checkpoint(path)
-    if payload["extra"].get("algo") != "ppo":
+    if not is_ppo(payload):
         raise ValueError(f"checkpoint {path!r} is not a PPO run's (resume a BPTT run without --algo ppo)")
     if not payload.get("trainer_state"):
         raise ValueError(f"checkpoint {path!r} cannot be resumed: it holds the actor alone, not PPO's "
