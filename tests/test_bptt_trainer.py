@@ -182,6 +182,31 @@ def test_gate_probability_adds_gate_walls_to_an_iterations_scenes():
     assert with_gates.boxes.shape[1] == without.boxes.shape[1] + 4
 
 
+def test_extra_family_replaces_an_iterations_scenes_by_an_evaluation_family():
+    cfg = tiny(extra_family="urban", extra_family_probability=1.0)
+    scene, start, goal, max_speed, _ = T.draw_episodes(cfg, T.iteration_generator(0, 0))
+    assert scene.name == "urban" and scene.boxes.shape[1] == 12
+    assert max_speed.min() >= 0.75 * cfg.speed_multiplier and max_speed.max() <= 3.25 * cfg.speed_multiplier
+    # Probability 0 draws nothing extra: the iteration is the one without the option.
+    plain = T.draw_episodes(tiny(), T.iteration_generator(0, 0))
+    off = T.draw_episodes(tiny(extra_family="urban", extra_family_probability=0.0), T.iteration_generator(0, 0))
+    assert off[0].name == plain[0].name != "urban" and torch.equal(off[1], plain[1])
+    mixed = [T.draw_episodes(tiny(extra_family="urban", extra_family_probability=0.5),
+                             T.iteration_generator(0, i))[0].name == "urban" for i in range(40)]
+    assert 8 <= sum(mixed) <= 32
+
+
+@pytest.mark.parametrize("changes, field", [
+    ({"extra_family_probability": 0.5}, "extra_family_probability"),
+    ({"extra_family": "random", "extra_family_probability": 0.5}, "extra_family"),
+    ({"extra_family": "urban", "extra_family_probability": 1.5}, "extra_family_probability"),
+    ({"extra_family": "urban", "group_sizes": (2, 2)}, "extra_family"),
+])
+def test_extra_family_refuses_what_it_cannot_draw(changes, field):
+    with pytest.raises(ValueError, match=field):
+        tiny(**changes).validate()
+
+
 def test_variant_presets():
     assert TC.preset("odometry-free").use_velocity is False
     assert TC.preset("odometry-free").loss_velocity_estimate == 2.0

@@ -10,6 +10,7 @@ import dataclasses
 from dataclasses import dataclass, field
 
 from taichi_quad import SimConfig
+from taichi_quad.eval_scenes import scene_family_names
 from taichi_quad.swarm import DRONE_HEIGHT_RATIO, DRONE_RADIUS_RANGE, GROUP_SIZES, MAX_GROUP_SIZE
 
 MAX_SEED = 2**40
@@ -24,6 +25,8 @@ VELOCITY_WINDOWS = ("forward", "trailing")
 SMOOTHNESS_TARGETS = ("command", "acceleration")
 DEPTH_TIMINGS = ("previous", "same")
 SCENE_DISTRIBUTIONS = ("code", "legacy")
+EXTRA_FAMILIES = tuple(name for name in scene_family_names() if name != "random")
+"""Evaluation families a run may mix into its training scenes (`extra_family`)."""
 RETIRED_FIELDS = ("split_obstacle_loss", "obstacle_split_weights")
 """Fields of checkpoints written by taichi-quad 0.1.0 that no longer exist (ignored on load)."""
 
@@ -52,6 +55,12 @@ class TrainConfig:
     gate_probability: float = 0.0
     """Probability that an iteration's scenes each get a gate wall (`random_scenes(gates=True)`:
     a wall across the corridor with a square opening); 0 = the published default."""
+    extra_family: str = ""
+    """An evaluation scene family (urban, forest, dynamic or gate; `taichi_quad.eval_scenes`)
+    that some iterations fly instead of the training distribution; "" = none (published)."""
+    extra_family_probability: float = 0.0
+    """Probability that an iteration's scenes are all `extra_family`'s (drawn at the
+    iteration's speeds; gate walls, ground voxels and scene yaw do not apply to them)."""
     margin_min: float = 0.1
     """Lower end of r_q, the drone's radius/margin in the avoidance loss, drawn from U(min, max) (m)."""
     margin_max: float = 0.3
@@ -221,6 +230,14 @@ class TrainConfig:
             raise bad("speed_multiplier", "must be > 0 and <= 20")
         if not 0 <= self.gate_probability <= 1:
             raise bad("gate_probability", "must be a probability in [0, 1]")
+        if not 0 <= self.extra_family_probability <= 1:
+            raise bad("extra_family_probability", "must be a probability in [0, 1]")
+        if self.extra_family not in ("", *EXTRA_FAMILIES):
+            raise bad("extra_family", f"must be one of {', '.join(EXTRA_FAMILIES)} (or empty)")
+        if self.extra_family_probability > 0 and not self.extra_family:
+            raise bad("extra_family_probability", "needs extra_family")
+        if self.extra_family and tuple(self.group_sizes) != (1, 1):
+            raise bad("extra_family", "the evaluation families have no swarm scenes; needs group_sizes (1, 1)")
         if not 0 < self.margin_min <= self.margin_max:
             raise bad("margin_min", "need 0 < margin_min <= margin_max")
         if self.margin_max > 10:

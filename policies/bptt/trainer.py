@@ -26,6 +26,7 @@ import torch
 
 from taichi_quad import QuadEnv, random_scenes
 from taichi_quad.env import NonFiniteStateError
+from taichi_quad.eval_scenes import scene_family
 from taichi_quad.swarm import draw_swarm
 
 from .. import runfolder
@@ -49,13 +50,20 @@ def iteration_generator(seed: int, iteration: int) -> torch.Generator:
 
 def draw_episodes(cfg: TrainConfig, generator: torch.Generator, swarm=None):
     """Random training scenes with start, goal, maximum speed and margin per env (with a
-    `swarm` of groups of G: one scene per group, `taichi_quad.swarm.group_scenes`)."""
+    `swarm` of groups of G: one scene per group, `taichi_quad.swarm.group_scenes`); in a
+    share `extra_family_probability` of the iterations, evaluation scenes of `extra_family`."""
     gates = cfg.gate_probability > 0 and bool(torch.rand(1, generator=generator) < cfg.gate_probability)
+    extra = cfg.extra_family_probability > 0 and bool(
+        torch.rand(1, generator=generator) < cfg.extra_family_probability)
     options = {"ground_voxels": cfg.ground_voxels, "scaffold": cfg.scaffold} if cfg.scene_distribution == "code" else {}
-    scene, start, goal, max_speed = (random_scenes if swarm is None else swarm.scenes)(
-        cfg.batch_size, generator, speed_multiplier=cfg.speed_multiplier, gates=gates,
-        distribution=cfg.scene_distribution, yaw_rotation=cfg.scene_yaw_rotation, ground_bumps=cfg.ground_bumps,
-        **options)
+    if extra:
+        scene, start, goal, max_speed = scene_family(cfg.extra_family, cfg.batch_size, generator,
+                                                     speed_multiplier=cfg.speed_multiplier)
+    else:
+        scene, start, goal, max_speed = (random_scenes if swarm is None else swarm.scenes)(
+            cfg.batch_size, generator, speed_multiplier=cfg.speed_multiplier, gates=gates,
+            distribution=cfg.scene_distribution, yaw_rotation=cfg.scene_yaw_rotation,
+            ground_bumps=cfg.ground_bumps, **options)
     margin = cfg.margin_min + (cfg.margin_max - cfg.margin_min) * torch.rand(
         cfg.batch_size, generator=generator, dtype=torch.float64)
     return scene, start.float(), goal.float(), max_speed.float(), margin.float()

@@ -168,7 +168,8 @@ def field_help(name: str, cls, default) -> str:
 # -- parsing one field -----------------------------------------------------------------------
 
 COUPLED = frozenset({"batch_size", "dt", "dt_jitter", "drag_linear", "drag_linear_spread", "margin_min",
-                     "margin_max", "depth_width", "depth_height", "first_stride"})
+                     "margin_max", "depth_width", "depth_height", "first_stride", "extra_family",
+                     "extra_family_probability"})
 """Fields whose allowed range depends on another field: checked once the configuration
 is assembled (`apply_config_options`), the others as soon as they are parsed."""
 
