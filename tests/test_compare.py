@@ -55,9 +55,12 @@ def test_bad_arguments_raise_before_training(tmp_path, kwargs, message):
         compare(preset("tiny"), out_dir=str(tmp_path), **kwargs)
 
 
-def test_a_comparison_refuses_a_warm_start(tmp_path):
-    with pytest.raises(ValueError, match="init_from"):
-        compare(preset("tiny").replace(init_from="single_agent"), budget=96, eval_every=48, out_dir=str(tmp_path))
+@pytest.mark.parametrize("changes, field", [({"init_from": "single_agent"}, "init_from"),
+                                            ({"extra_family": "urban", "extra_family_probability": 0.5},
+                                             "extra_family")])
+def test_a_comparison_refuses_a_warm_start_or_an_extra_family(tmp_path, changes, field):
+    with pytest.raises(ValueError, match=field):
+        compare(preset("tiny").replace(**changes), budget=96, eval_every=48, out_dir=str(tmp_path))
     assert not os.listdir(tmp_path)
 
 

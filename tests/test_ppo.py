@@ -118,6 +118,10 @@ def test_train_algo_ppo_on_the_command_line(tmp_path, capsys):
     assert main(["train", "--algo", "ppo", "--preset", "tiny", "--init-from", "single_agent", "--out", other,
                  "--no-progress"]) == 2
     assert "PPO trains its own actor-critic" in capsys.readouterr().err and not os.path.exists(other)
+    # So is a mix of evaluation scenes: PPO's environment draws the training distribution only.
+    assert main(["train", "--algo", "ppo", "--preset", "tiny", "--extra-family", "urban",
+                 "--extra-family-probability", "0.5", "--out", other, "--no-progress"]) == 2
+    assert "PPO's environment" in capsys.readouterr().err and not os.path.exists(other)
 
 
 def rows(folder):

@@ -184,6 +184,9 @@ def train_ppo(cfg: TrainConfig, ppo: PPOConfig, out_dir: str, progress: bool = T
     if cfg.init_from:
         raise ValueError("--init-from starts a BPTT run from a CRNN policy; PPO trains its own actor-critic "
                          "from scratch")
+    if cfg.extra_family:
+        raise ValueError("--extra-family mixes evaluation scenes into BPTT training; PPO's environment "
+                         "(taichi_quad.gym) draws the training distribution only")
     rollout_steps = cfg.batch_size * cfg.horizon
     iters = math.ceil(ppo.total_steps / rollout_steps)
     start_iter, payload = 0, None
