@@ -236,8 +236,8 @@ class TrainConfig:
             raise bad("extra_family", f"must be one of {', '.join(EXTRA_FAMILIES)} (or empty)")
         if self.extra_family_probability > 0 and not self.extra_family:
             raise bad("extra_family_probability", "needs extra_family")
-        if self.extra_family and tuple(self.group_sizes) != (1, 1):
-            raise bad("extra_family", "the evaluation families have no swarm scenes; needs group_sizes (1, 1)")
+        if self.extra_family and any(size != 1 for size in self.group_sizes):
+            raise bad("extra_family", "the evaluation families have no swarm scenes; needs groups of 1")
         if not 0 < self.margin_min <= self.margin_max:
             raise bad("margin_min", "need 0 < margin_min <= margin_max")
         if self.margin_max > 10:
