@@ -228,7 +228,9 @@ def method_setup(method: str, cfg: TrainConfig, ppo, budget: int, eval_every: in
     setup = {"method": method, "budget": budget, "eval_every": eval_every, "episodes": episodes,
              "speed": speed, "config": cfg.to_dict()}
     if method == "ppo":
+        from .ppo.task import ppo_scene_options
         setup["ppo"] = ppo.to_dict()
+        setup["ppo_scenes"] = ppo_scene_options(cfg)   # the scenes its environment draws
     return json.loads(json.dumps(setup))   # as read back from curve.json (tuples as lists)
 
 
@@ -307,6 +309,9 @@ def compare(cfg: TrainConfig, budget: int, out_dir: str, eval_every: int, episod
         ppo = PPOConfig()
     if ppo is not None:
         ppo.validate(samples_per_iter)
+    if "ppo" in methods:
+        from .ppo.task import ppo_scene_options
+        ppo_scene_options(cfg)   # before any method trains: what PPO's environment cannot draw
     iters = math.ceil(budget / samples_per_iter)
     every = eval_every // samples_per_iter
     eval_at = lambda it: it % every == 0

@@ -1,7 +1,8 @@
 """A Gymnasium vector environment over `QuadEnv` (the optional extra `[gym]`).
 
 `QuadVectorEnv` flies B drones as one batched `QuadEnv`, without gradients, one episode
-per environment over fresh training scenes (`random_scenes`):
+per environment over fresh training scenes (`random_scenes`, with the keywords
+`scene_options`: distribution, ground voxels, scene yaw, gates, ...):
 
 - observation: a `Dict` of `depth`, the policy's depth input `Box(H/4, W/4)` (12 x 16 for
   the default camera: `QuadEnv.depth_input`), and `state`, a vector of the task's size;
@@ -31,6 +32,7 @@ speed limit) and `margin [B]` (the drone's radius r_q, drawn per episode from
 from __future__ import annotations
 
 import dataclasses
+import inspect
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -56,6 +58,9 @@ VECTOR_FIELDS = ("p_observed", "v_observed", "p", "v", "a", "action")
 state the command was chosen in, position, velocity and acceleration after the step, the
 thrust sent to the simulator. Besides them: `sample_distance [T, B, S]` (obstacle distance
 at the step's S samples) and `dt [T, B]`."""
+SCENE_OPTIONS = frozenset(inspect.signature(random_scenes).parameters) - {
+    "batch_size", "generator", "max_speed", "speed_multiplier", "dtype"}
+"""The `random_scenes` keywords that `scene_options` may set."""
 DISTANCE_SAMPLINGS = ("chord", "velocity")
 """Where a step's S distance samples lie: "chord", on the flown segment p_{k-1} -> p_k
 (fractions 1/S .. 1); "velocity", at p_k + v_k tau, tau evenly in [0, dt]."""
@@ -120,6 +125,7 @@ class QuadVectorEnv(VectorEnv):
                  sim: SimConfig | None = None, task: FlightTask | None = None, substeps: int = 1,
                  distance_sampling: str = "chord",
                  speed_multiplier: float = 1.0, margin_range: tuple[float, float] = (0.0, 0.0),
+                 scene_options: dict | None = None,
                  autoreset_mode: AutoresetMode | str = AutoresetMode.SAME_STEP):
         if not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
@@ -133,6 +139,14 @@ class QuadVectorEnv(VectorEnv):
             raise ValueError(f"distance_sampling must be one of {DISTANCE_SAMPLINGS}, got {distance_sampling!r}")
         if not 0 <= margin_range[0] <= margin_range[1]:
             raise ValueError(f"margin_range must be (low, high) with 0 <= low <= high, got {margin_range}")
+        scene_options = dict(scene_options or {})
+        unknown = sorted(set(scene_options) - SCENE_OPTIONS)
+        if unknown:
+            raise ValueError(f"scene_options: unknown random_scenes keyword(s) {unknown}; "
+                             f"known: {sorted(SCENE_OPTIONS)}")
+        if scene_options.get("scaffold"):
+            raise ValueError("scene_options: scaffold is drawn in half of the draws and changes the number of "
+                             "obstacles between them, which one batched environment cannot hold")
         self.num_envs = num_envs
         self.max_steps = max_steps
         self.collision_radius = float(collision_radius)
@@ -145,6 +159,7 @@ class QuadVectorEnv(VectorEnv):
         self.sample_dt = self.sim.dt / max(substeps - 1, 1)
         self.speed_multiplier = speed_multiplier
         self.margin_range = tuple(float(x) for x in margin_range)
+        self.scene_options = scene_options
         self.autoreset_mode = AutoresetMode(autoreset_mode)
         self.metadata = {**type(self).metadata, "autoreset_mode": self.autoreset_mode}
         h, w = self.sim.depth_height // POLICY_POOL, self.sim.depth_width // POLICY_POOL
@@ -166,10 +181,12 @@ class QuadVectorEnv(VectorEnv):
         """n fresh episodes: a reset QuadEnv of batch n, its max speeds and margins."""
         g = self.generator
         if n == self.num_envs:
-            scene, start, goal, max_speed = random_scenes(n, g, speed_multiplier=self.speed_multiplier)
+            scene, start, goal, max_speed = random_scenes(n, g, speed_multiplier=self.speed_multiplier,
+                                                          **self.scene_options)
         else:
             m = START_GOAL_PATTERNS * -(-n // START_GOAL_PATTERNS)
-            scene, start, goal, max_speed = random_scenes(m, g, speed_multiplier=self.speed_multiplier)
+            scene, start, goal, max_speed = random_scenes(m, g, speed_multiplier=self.speed_multiplier,
+                                                          **self.scene_options)
             pick = torch.randperm(m, generator=g)[:n]
             scene = dataclasses.replace(scene, **{f.name: _rows(getattr(scene, f.name), pick)
                                                   for f in dataclasses.fields(scene) if f.name != "name"})

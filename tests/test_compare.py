@@ -57,7 +57,8 @@ def test_bad_arguments_raise_before_training(tmp_path, kwargs, message):
 
 @pytest.mark.parametrize("changes, field", [({"init_from": "single_agent"}, "init_from"),
                                             ({"extra_family": "urban", "extra_family_probability": 0.5},
-                                             "extra_family")])
+                                             "extra_family"),
+                                            ({"gate_probability": 0.5}, "gate_probability")])
 def test_a_comparison_refuses_a_warm_start_or_an_extra_family(tmp_path, changes, field):
     with pytest.raises(ValueError, match=field):
         compare(preset("tiny").replace(**changes), budget=96, eval_every=48, out_dir=str(tmp_path))

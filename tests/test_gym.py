@@ -107,3 +107,33 @@ def test_bad_arguments_raise_one_line_errors():
     venv.reset(seed=0)
     with pytest.raises(ValueError, match="shape"):
         venv.step(np.zeros((3, 3), np.float32))
+
+
+def test_scene_options_draw_random_scenes_with_those_keywords():
+    import torch
+    from gymnasium.utils import seeding
+
+    from taichi_quad import random_scenes
+
+    options = {"ground_voxels": True, "yaw_rotation": True, "gates": True}
+    venv = QuadVectorEnv(8, 10, speed_multiplier=2.0, scene_options=options, **RADII)
+    venv.reset(seed=5)
+    rng, _ = seeding.np_random(5)
+    g = torch.Generator().manual_seed(int(rng.integers(0, 2**62)))
+    expected, start, _, _ = random_scenes(8, g, speed_multiplier=2.0, **options)
+    torch.testing.assert_close(venv.env.scene.boxes, expected.boxes.to(venv.env.scene.boxes.dtype))
+    torch.testing.assert_close(venv.env.p, start.float())
+    # Not what the defaults draw: ground voxels add 10 boxes and a gate 4.
+    default = QuadVectorEnv(8, 10, speed_multiplier=2.0, **RADII)
+    default.reset(seed=5)
+    assert default.env.scene.boxes.shape[1] + 14 == venv.env.scene.boxes.shape[1]
+    # An environment reset on its own keeps the batch's obstacle count.
+    venv.reset(options={"reset_mask": np.array([True] + [False] * 7)})
+    assert venv.env.scene.boxes.shape == expected.boxes.shape
+
+
+def test_scene_options_refuse_unknown_keywords_and_the_scaffold():
+    with pytest.raises(ValueError, match="unknown random_scenes keyword.*'groud_voxels'"):
+        QuadVectorEnv(2, 10, scene_options={"groud_voxels": True}, **RADII)
+    with pytest.raises(ValueError, match="scaffold"):
+        QuadVectorEnv(2, 10, scene_options={"scaffold": True}, **RADII)

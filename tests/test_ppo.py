@@ -22,7 +22,7 @@ from policies.evaluation.evaluate import evaluate_batch  # noqa: E402
 from policies.network import policy_for  # noqa: E402
 from policies.ppo.config import PPOConfig  # noqa: E402
 from policies.ppo.network import PPOActor  # noqa: E402
-from policies.ppo.task import history_trajectory, make_vector_env, ppo_train_config  # noqa: E402
+from policies.ppo.task import history_trajectory, make_vector_env, ppo_scene_options, ppo_train_config  # noqa: E402
 from policies.ppo.trainer import (  # noqa: E402
     export_actor,
     make_model,
@@ -212,3 +212,22 @@ def test_a_full_disk_stops_a_ppo_run_in_one_line_and_keeps_the_previous_checkpoi
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no space left on device" in err[0] and "previous checkpoint is kept" in err[0]
     assert C.load_checkpoint(os.path.join(out, "checkpoint.pt"))["iteration"] == 1
+
+
+def test_ppo_trains_on_the_configs_scenes_as_bptt_does():
+    cfg = ppo_train_config(preset("single-agent").replace(batch_size=4, horizon=8))
+    venv = make_vector_env(cfg, PPOConfig())
+    assert venv.scene_options == {"distribution": "code", "yaw_rotation": True, "ground_bumps": 0,
+                                  "ground_voxels": True, "scaffold": False, "gates": False}
+    venv.reset(seed=0)
+    assert (venv.env.scene.spheres[:, :2, 3] >= 8.0).all()   # ground voxels: two huge half-buried spheres
+    assert ppo_scene_options(preset("swarm-cpu"))["gates"] is True   # gate_probability 1: a gate in every scene
+
+
+@pytest.mark.parametrize("changes, word", [({"gate_probability": 0.5}, "gate_probability"),
+                                           ({"scaffold": True}, "scaffold")])
+def test_ppo_refuses_scenes_its_environment_cannot_draw_before_writing(tmp_path, changes, word):
+    out = tmp_path / "run"
+    with pytest.raises(ValueError, match=word):
+        train_ppo(preset("tiny").replace(**changes), PPOConfig(total_steps=96), str(out), progress=False)
+    assert not out.exists()

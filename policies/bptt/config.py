@@ -167,6 +167,16 @@ class TrainConfig:
             weights["loss_clearance"] = weights["loss_collision"] = 0.0
         return weights
 
+    def scene_options(self) -> dict:
+        """The keyword arguments of `random_scenes` that draw this run's training scenes
+        (all but `gates`, which `gate_probability` decides per draw): one definition for
+        the BPTT trainer and the PPO baseline's environment."""
+        options = {"distribution": self.scene_distribution, "yaw_rotation": self.scene_yaw_rotation,
+                   "ground_bumps": self.ground_bumps}
+        if self.scene_distribution == "code":
+            options.update(ground_voxels=self.ground_voxels, scaffold=self.scaffold)
+        return options
+
     def replace(self, **changes) -> TrainConfig:
         return dataclasses.replace(self, **changes)
 

@@ -55,15 +55,12 @@ def draw_episodes(cfg: TrainConfig, generator: torch.Generator, swarm=None):
     gates = cfg.gate_probability > 0 and bool(torch.rand(1, generator=generator) < cfg.gate_probability)
     extra = cfg.extra_family_probability > 0 and bool(
         torch.rand(1, generator=generator) < cfg.extra_family_probability)
-    options = {"ground_voxels": cfg.ground_voxels, "scaffold": cfg.scaffold} if cfg.scene_distribution == "code" else {}
     if extra:
         scene, start, goal, max_speed = scene_family(cfg.extra_family, cfg.batch_size, generator,
                                                      speed_multiplier=cfg.speed_multiplier)
     else:
         scene, start, goal, max_speed = (random_scenes if swarm is None else swarm.scenes)(
-            cfg.batch_size, generator, speed_multiplier=cfg.speed_multiplier, gates=gates,
-            distribution=cfg.scene_distribution, yaw_rotation=cfg.scene_yaw_rotation,
-            ground_bumps=cfg.ground_bumps, **options)
+            cfg.batch_size, generator, speed_multiplier=cfg.speed_multiplier, gates=gates, **cfg.scene_options())
     margin = cfg.margin_min + (cfg.margin_max - cfg.margin_min) * torch.rand(
         cfg.batch_size, generator=generator, dtype=torch.float64)
     return scene, start.float(), goal.float(), max_speed.float(), margin.float()

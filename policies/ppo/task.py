@@ -74,10 +74,27 @@ def contract_task(cfg: TrainConfig) -> FlightTask:
                       command_to_thrust=command_to_thrust, reward=reward)
 
 
+def ppo_scene_options(cfg: TrainConfig) -> dict:
+    """The `random_scenes` keywords of `cfg`'s training scenes (`TrainConfig.scene_options`,
+    as the BPTT trainer draws them); gates in every scene or none. ValueError for what one
+    batched environment cannot hold: gates in a share of the scenes, or a scaffold (both
+    change the number of obstacles between draws)."""
+    if cfg.gate_probability not in (0.0, 1.0):
+        raise ValueError(f"gate_probability {cfg.gate_probability}: PPO's environment draws gates in every "
+                         "scene (1) or none (0); a share in between changes the number of obstacles between "
+                         "the episodes one batched environment holds")
+    if cfg.scaffold:
+        raise ValueError("scaffold: PPO's environment cannot draw it (it is in half of the draws and changes "
+                         "the number of obstacles between the episodes one batched environment holds)")
+    return {**cfg.scene_options(), "gates": cfg.gate_probability == 1.0}
+
+
 def make_vector_env(cfg: TrainConfig, ppo: PPOConfig, **kwargs) -> QuadVectorEnv:
-    """`cfg.batch_size` environments, episodes of `cfg.horizon` steps, the contract task."""
+    """`cfg.batch_size` environments, episodes of `cfg.horizon` steps, the contract task,
+    the training scenes of `cfg` (`ppo_scene_options`)."""
     return QuadVectorEnv(cfg.batch_size, cfg.horizon, collision_radius=cfg.collision_radius,
                          goal_radius=ppo.goal_radius, sim=cfg.sim, task=contract_task(cfg),
                          substeps=cfg.substeps, speed_multiplier=cfg.speed_multiplier,
                          distance_sampling="chord" if cfg.obstacle_loss == "chord" else "velocity",
-                         margin_range=(cfg.margin_min, cfg.margin_max), **kwargs)
+                         margin_range=(cfg.margin_min, cfg.margin_max), scene_options=ppo_scene_options(cfg),
+                         **kwargs)

@@ -28,7 +28,7 @@ from ..checkpoint import save_checkpoint
 from ..network import FEATURE_DIM
 from .config import PPOConfig
 from .network import HEAD_ACTIVATION, CRNNFeatures, PPOActor, actor_for
-from .task import make_vector_env, ppo_train_config
+from .task import make_vector_env, ppo_scene_options, ppo_train_config
 from .vec_env import SB3VecEnv
 
 
@@ -187,6 +187,7 @@ def train_ppo(cfg: TrainConfig, ppo: PPOConfig, out_dir: str, progress: bool = T
     if cfg.extra_family:
         raise ValueError("--extra-family mixes evaluation scenes into BPTT training; PPO's environment "
                          "(taichi_quad.gym) draws the training distribution only")
+    ppo_scene_options(cfg)   # ValueError for gates in a share of the scenes, or a scaffold
     rollout_steps = cfg.batch_size * cfg.horizon
     iters = math.ceil(ppo.total_steps / rollout_steps)
     start_iter, payload = 0, None
