@@ -83,6 +83,27 @@ def test_unreachable_time_limit_is_a_timeout():
     assert outcome.timeout.all() and not outcome.success.any() and not outcome.collision.any()
 
 
+class BrakingPolicy(ScriptedPolicy):
+    """Brakes to a hover wherever it is: a policy stuck in front of an obstacle."""
+
+    def recurrent_step(self, feature, state, hidden):
+        return -3.0 * state[:, 7:10], state[:, 7:10], hidden
+
+
+def test_a_hovering_timeout_is_a_stall_and_a_slow_flight_is_not():
+    _, flying = fly(empty_scene(), goal_x=200.0, time_limit=8.0)
+    cfg = TC.preset("tiny")
+    start, goal = torch.zeros(2, 3), torch.tensor([[20.0, 0.0, 0.0]]).expand(2, 3).contiguous()
+    traj, hovering, _ = E.evaluate_batch(BrakingPolicy(), cfg, empty_scene(), start, goal, 4.0, seed=0,
+                                         drone_radius=0.15, goal_radius=5.0, time_limit=8.0)
+    assert flying.timeout.all() and not flying.stalled.any()
+    assert hovering.timeout.all() and hovering.stalled.all()
+    assert traj.v[-10:].norm(dim=-1).max() < E.STALL_SPEED
+    assert E.summarize(hovering)["stall_rate"] == 1.0 and E.summarize(flying)["stall_rate"] == 0.0
+    _, done = fly(empty_scene())
+    assert done.success.all() and not done.stalled.any()   # only a timeout can be a stall
+
+
 @pytest.fixture(scope="module")
 def tiny_checkpoint(tmp_path_factory):
     out = tmp_path_factory.mktemp("tiny_run")
@@ -104,7 +125,8 @@ def test_eval_json_schema_and_determinism(tiny_checkpoint, tmp_path):
         ("random", 2.0), ("gate", 2.0), ("random", 4.0), ("gate", 4.0)]
     for r in a["results"]:
         assert set(r) >= {"scene", "target_speed", "episodes", "success_rate", "collision_rate",
-                          "timeout_rate", "avg_speed", "peak_speed"}
+                          "timeout_rate", "stall_rate", "avg_speed", "peak_speed"}
+        assert 0.0 <= r["stall_rate"] <= r["timeout_rate"]
         assert r["episodes"] == 3
         assert abs(r["success_rate"] + r["collision_rate"] + r["timeout_rate"] - 1) < 1e-9
 

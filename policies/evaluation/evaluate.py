@@ -7,7 +7,9 @@ target speed) pair flies `episodes` episodes in one batch, without gradients. Sp
 are reported over successful episodes: `avg_speed` is the mean over them of each
 episode's mean speed until it reached the goal, `peak_speed` the mean of their peaks.
 `height_above_line` is over all episodes: the mean of each episode's mean height above
-its straight start-goal line until its end (a policy's altitude bias).
+its straight start-goal line until its end (a policy's altitude bias). `stall_rate`: the
+share of episodes that timed out hovering, their mean speed over the last STALL_WINDOW_S
+below STALL_SPEED (a policy stuck in front of an obstacle, against one still flying).
 """
 from __future__ import annotations
 
@@ -30,6 +32,10 @@ from .odometry import DriftModel, observer_for, resolve_velocity_input
 DEFAULT_SCENES = scene_family_names()
 """Every evaluation family of the registry."""
 DEFAULT_SPEEDS = (4.0, 7.0, 10.0, 13.0)
+STALL_WINDOW_S = 5.0
+STALL_SPEED = 0.5
+"""A timeout is a stall when the mean speed (m/s) over the last STALL_WINDOW_S seconds of
+the episode is below STALL_SPEED."""
 
 
 @dataclass
@@ -41,6 +47,7 @@ class EpisodeOutcome:
     avg_speed: torch.Tensor    # [B] mean speed until end_step
     peak_speed: torch.Tensor   # [B] max speed until end_step
     height: torch.Tensor       # [B] mean height (m) above the start-goal line until end_step
+    stalled: torch.Tensor      # [B] bool: a timeout hovering over the last STALL_WINDOW_S
 
 
 def first_step(event: torch.Tensor) -> torch.Tensor:
@@ -67,8 +74,11 @@ def classify(traj: Trajectory, drone_radius: float, goal_radius: float) -> Episo
     avg = (speed * until).sum(0) / until.sum(0).clamp(min=1)
     peak = torch.where(until, speed, torch.zeros_like(speed)).max(0).values
     height = height_above_line(traj.p, traj.start, traj.goal)
+    time_left = traj.dt.flip(0).cumsum(0).flip(0)           # [T, B] from each step's start to the end
+    last = time_left <= STALL_WINDOW_S + 1e-6
+    stalled = timeout & ((speed * last).sum(0) / last.sum(0).clamp(min=1) < STALL_SPEED)
     return EpisodeOutcome(success, collision, timeout, end, avg, peak,
-                          (height * until).sum(0) / until.sum(0).clamp(min=1))
+                          (height * until).sum(0) / until.sum(0).clamp(min=1), stalled)
 
 
 def height_above_line(p: torch.Tensor, start: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
@@ -134,6 +144,7 @@ def summarize(outcome: EpisodeOutcome) -> dict:
             "success_rate": float(ok.double().mean()),
             "collision_rate": float(outcome.collision.double().mean()),
             "timeout_rate": float(outcome.timeout.double().mean()),
+            "stall_rate": float(outcome.stalled.double().mean()),
             "avg_speed": mean(outcome.avg_speed),
             "peak_speed": mean(outcome.peak_speed),
             "height_above_line": float(outcome.height.mean())}
@@ -227,13 +238,14 @@ def write_plots(plots_dir: str, report: dict, examples: dict, policy, cfg, seed:
 
 
 HEADER = (f"{'scene':>10s} {'speed':>6s} {'episodes':>8s} {'success':>8s} {'collision':>9s} "
-          f"{'timeout':>8s} {'avg_v':>7s} {'peak_v':>7s}")
+          f"{'timeout':>8s} {'stalled':>8s} {'avg_v':>7s} {'peak_v':>7s}")
 
 
 def format_row(r: dict) -> str:
     speed = lambda x: f"{x:7.2f}" if x is not None else f"{'-':>7s}"
     return (f"{r['scene']:>10s} {r['target_speed']:6.1f} {r['episodes']:8d} {r['success_rate']:8.2f} "
-            f"{r['collision_rate']:9.2f} {r['timeout_rate']:8.2f} {speed(r['avg_speed'])} {speed(r['peak_speed'])}")
+            f"{r['collision_rate']:9.2f} {r['timeout_rate']:8.2f} {r.get('stall_rate', math.nan):8.2f} "
+            f"{speed(r['avg_speed'])} {speed(r['peak_speed'])}")
 
 
 def format_table(report: dict) -> str:
