@@ -256,7 +256,10 @@ def same_setup(saved, setup: dict) -> bool:
 
     if not isinstance(saved, dict):
         return False
-    defaults = json.loads(json.dumps({"config": TrainConfig().to_dict(), "ppo": PPOConfig().to_dict()}))
+    # A PPO curve written before `ppo_scenes` was recorded drew random_scenes' defaults:
+    # the paper config's scenes without gates.
+    defaults = json.loads(json.dumps({"config": TrainConfig().to_dict(), "ppo": PPOConfig().to_dict(),
+                                      "ppo_scenes": {**TrainConfig().scene_options(), "gates": False}}))
     return saved == _drop_new_defaults(setup, saved, defaults)
 
 
@@ -309,9 +312,10 @@ def compare(cfg: TrainConfig, budget: int, out_dir: str, eval_every: int, episod
         ppo = PPOConfig()
     if ppo is not None:
         ppo.validate(samples_per_iter)
+    ppo_scenes = None
     if "ppo" in methods:
         from .ppo.task import ppo_scene_options
-        ppo_scene_options(cfg)   # before any method trains: what PPO's environment cannot draw
+        ppo_scenes = ppo_scene_options(cfg)   # before any method trains: what PPO's environment cannot draw
     iters = math.ceil(budget / samples_per_iter)
     every = eval_every // samples_per_iter
     eval_at = lambda it: it % every == 0
@@ -353,7 +357,7 @@ def compare(cfg: TrainConfig, budget: int, out_dir: str, eval_every: int, episod
     atomic_json(os.path.join(out_dir, "compare_setup.json"),
                 {"budget": budget, "eval_every": eval_every, "episodes": episodes, "speed": speed,
                  "samples_per_iteration": samples_per_iter, "wall_s": wall, "config": cfg.to_dict(),
-                 **({"ppo": ppo.to_dict()} if "ppo" in curves else {})})
+                 **({"ppo": ppo.to_dict(), "ppo_scenes": ppo_scenes} if "ppo" in curves else {})})
     figure(result, os.path.join(out_dir, "compare.png"), speed, rewards)
     return result
 

@@ -31,6 +31,8 @@ def test_compare_on_a_tiny_budget_writes_its_json_and_figure(tmp_path):
     best = max(p[1] for p in result["curves"]["ppo"])
     assert result["samples_to_reach_ppo_best"]["ppo"] == samples_to_reach(result["curves"]["ppo"], best)
     assert os.path.getsize(os.path.join(out, "compare.png")) > 10_000
+    with open(os.path.join(out, "compare_setup.json")) as f:
+        assert json.load(f)["ppo_scenes"] == {**preset("tiny").scene_options(), "gates": False}
     for method in METHODS:
         assert os.path.exists(os.path.join(out, method, "curve.json"))
         # every method's final policy is a checkpoint that eval flies
@@ -102,6 +104,19 @@ def test_a_curve_written_before_a_new_config_field_matches_when_the_field_holds_
     assert not same_setup(older, method_setup("ppo", cfg, PPOConfig(gamma=0.9), 48, 48, 1, 4.0))
     assert not same_setup(setup, method_setup("ppo", cfg.replace(seed=5), PPOConfig(), 48, 48, 1, 4.0))
     assert not same_setup(None, setup)
+
+
+def test_a_ppo_curve_from_before_ppo_drew_the_configs_scenes_matches_only_where_they_are_the_defaults():
+    from policies.compare import method_setup, same_setup
+    from policies.ppo.config import PPOConfig
+
+    for name, matches in (("quick", True), ("single-agent", False)):
+        setup = method_setup("ppo", preset(name), PPOConfig(), budget=48, eval_every=48, episodes=1, speed=4.0)
+        older = {k: v for k, v in setup.items() if k != "ppo_scenes"}
+        assert same_setup(older, setup) is matches, name
+    gates = method_setup("ppo", preset("quick").replace(gate_probability=1.0), PPOConfig(), 48, 48, 1, 4.0)
+    assert gates["ppo_scenes"]["gates"] is True
+    assert not same_setup({k: v for k, v in gates.items() if k != "ppo_scenes"}, gates)
 
 
 @pytest.mark.parametrize("method", ["bptt_decay", "ppo"])
