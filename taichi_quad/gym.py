@@ -61,6 +61,22 @@ at the step's S samples) and `dt [T, B]`."""
 SCENE_OPTIONS = frozenset(inspect.signature(random_scenes).parameters) - {
     "batch_size", "generator", "max_speed", "speed_multiplier", "dtype"}
 """The `random_scenes` keywords that `scene_options` may set."""
+
+
+def check_scene_options(scene_options: dict | None) -> dict:
+    """`scene_options` as a dict, or ValueError for an unknown `random_scenes` keyword or
+    the scaffold (drawn in half of the draws, it changes the number of obstacles between
+    the episodes one batched environment holds)."""
+    scene_options = dict(scene_options or {})
+    unknown = sorted(set(scene_options) - SCENE_OPTIONS)
+    if unknown:
+        raise ValueError(f"scene_options: unknown random_scenes keyword(s) {unknown}; known: {sorted(SCENE_OPTIONS)}")
+    if scene_options.get("scaffold"):
+        raise ValueError("scene_options: scaffold is drawn in half of the draws and changes the number of "
+                         "obstacles between them, which one batched environment cannot hold")
+    return scene_options
+
+
 DISTANCE_SAMPLINGS = ("chord", "velocity")
 """Where a step's S distance samples lie: "chord", on the flown segment p_{k-1} -> p_k
 (fractions 1/S .. 1); "velocity", at p_k + v_k tau, tau evenly in [0, dt]."""
@@ -139,14 +155,7 @@ class QuadVectorEnv(VectorEnv):
             raise ValueError(f"distance_sampling must be one of {DISTANCE_SAMPLINGS}, got {distance_sampling!r}")
         if not 0 <= margin_range[0] <= margin_range[1]:
             raise ValueError(f"margin_range must be (low, high) with 0 <= low <= high, got {margin_range}")
-        scene_options = dict(scene_options or {})
-        unknown = sorted(set(scene_options) - SCENE_OPTIONS)
-        if unknown:
-            raise ValueError(f"scene_options: unknown random_scenes keyword(s) {unknown}; "
-                             f"known: {sorted(SCENE_OPTIONS)}")
-        if scene_options.get("scaffold"):
-            raise ValueError("scene_options: scaffold is drawn in half of the draws and changes the number of "
-                             "obstacles between them, which one batched environment cannot hold")
+        scene_options = check_scene_options(scene_options)
         self.num_envs = num_envs
         self.max_steps = max_steps
         self.collision_radius = float(collision_radius)

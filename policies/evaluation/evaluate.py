@@ -244,7 +244,7 @@ HEADER = (f"{'scene':>10s} {'speed':>6s} {'episodes':>8s} {'success':>8s} {'coll
 def format_row(r: dict) -> str:
     speed = lambda x: f"{x:7.2f}" if x is not None else f"{'-':>7s}"
     return (f"{r['scene']:>10s} {r['target_speed']:6.1f} {r['episodes']:8d} {r['success_rate']:8.2f} "
-            f"{r['collision_rate']:9.2f} {r['timeout_rate']:8.2f} {r.get('stall_rate', math.nan):8.2f} "
+            f"{r['collision_rate']:9.2f} {r['timeout_rate']:8.2f} {r['stall_rate']:8.2f} "
             f"{speed(r['avg_speed'])} {speed(r['peak_speed'])}")
 
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import torch
 
-from taichi_quad.gym import FlightTask, QuadVectorEnv
+from taichi_quad.gym import FlightTask, QuadVectorEnv, check_scene_options
 
 from ..bptt.config import TrainConfig
 from ..bptt.losses import step_loss
@@ -77,16 +77,13 @@ def contract_task(cfg: TrainConfig) -> FlightTask:
 def ppo_scene_options(cfg: TrainConfig) -> dict:
     """The `random_scenes` keywords of `cfg`'s training scenes (`TrainConfig.scene_options`,
     as the BPTT trainer draws them); gates in every scene or none. ValueError for what one
-    batched environment cannot hold: gates in a share of the scenes, or a scaffold (both
-    change the number of obstacles between draws)."""
+    batched environment cannot hold: gates in a share of the scenes, or a scaffold
+    (`taichi_quad.gym.check_scene_options`); both change the number of obstacles between draws."""
     if cfg.gate_probability not in (0.0, 1.0):
         raise ValueError(f"gate_probability {cfg.gate_probability}: PPO's environment draws gates in every "
                          "scene (1) or none (0); a share in between changes the number of obstacles between "
                          "the episodes one batched environment holds")
-    if cfg.scaffold:
-        raise ValueError("scaffold: PPO's environment cannot draw it (it is in half of the draws and changes "
-                         "the number of obstacles between the episodes one batched environment holds)")
-    return {**cfg.scene_options(), "gates": cfg.gate_probability == 1.0}
+    return check_scene_options({**cfg.scene_options(), "gates": cfg.gate_probability == 1.0})
 
 
 def make_vector_env(cfg: TrainConfig, ppo: PPOConfig, **kwargs) -> QuadVectorEnv:
