@@ -201,23 +201,29 @@ these success rates (a fixed level is less at the mercy of one lucky evaluation 
 best)."""
 PLATEAU_FRACTION = 0.1
 """PPO's training reward has flattened when the last tenth of its iterations gained less
-than this fraction of the whole run's gain over the tenth before it."""
+than this fraction of the run's gain over the best tenth before it."""
 
 
 def reward_plateau(rewards: list) -> dict:
-    """Has a training reward curve flattened? Mean reward per step of the first, the
-    second-to-last and the last tenth of the iterations; `last_tenth_gain` (last minus
-    second-to-last) against `total_gain` (last minus first); `flattened` when
-    last_tenth_gain < PLATEAU_FRACTION x total_gain, or when the run gained nothing."""
+    """Has a training reward curve stopped gaining? The mean reward per step of each tenth
+    of the iterations (`tenths`); `total_gain` (the best tenth minus the first) and
+    `last_tenth_gain` (the last tenth minus the best tenth before it, `best_earlier_tenth`,
+    number `best_earlier_index` from 0); `flattened` when last_tenth_gain <
+    PLATEAU_FRACTION x total_gain, or when the run gained nothing. On a rising curve the
+    best earlier tenth is the second-to-last; on one that peaked and fell it is the peak,
+    so that a partial recovery in the last tenth is not taken for a rise."""
     n = len(rewards)
     if n < 20:
         raise ValueError(f"a plateau needs at least 20 iterations, got {n}")
     tenth = n // 10
-    mean = lambda part: sum(part) / len(part)
-    first, before_last, last = mean(rewards[:tenth]), mean(rewards[-2 * tenth:-tenth]), mean(rewards[-tenth:])
-    total_gain, last_gain = last - first, last - before_last
-    return {"first_tenth": first, "second_to_last_tenth": before_last, "last_tenth": last,
-            "total_gain": total_gain, "last_tenth_gain": last_gain,
+    bounds = [(k * tenth, (k + 1) * tenth) for k in range(9)] + [(n - tenth, n)]
+    tenths = [sum(rewards[lo:hi]) / (hi - lo) for lo, hi in bounds]
+    best_index = max(range(9), key=lambda k: tenths[k])
+    first, best_earlier, last = tenths[0], tenths[best_index], tenths[-1]
+    total_gain, last_gain = max(tenths) - first, last - best_earlier
+    return {"tenths": tenths, "first_tenth": first, "best_earlier_tenth": best_earlier,
+            "best_earlier_index": best_index, "last_tenth": last, "total_gain": total_gain,
+            "last_tenth_gain": last_gain,
             "flattened": bool(total_gain <= 0 or last_gain < PLATEAU_FRACTION * total_gain)}
 
 
@@ -380,7 +386,7 @@ def figure(result: dict, path: str, speed: float, ppo_rewards: list | None = Non
     PPO's best as a dashed line, dotted lines where BPTT with decay and PPO first reach
     it, the average speed of the successful episodes written at about 8 points per
     curve. Right, when `ppo_rewards` (per iteration) and the plateau are there: PPO's
-    training reward per step and the means of the tenths that judge its plateau."""
+    training reward per step and the means of its tenths, thick where they judge its plateau."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -416,13 +422,15 @@ def figure(result: dict, path: str, speed: float, ppo_rewards: list | None = Non
         x = [(k + 1) * per_iter for k in range(n)]
         ax.plot(x, ppo_rewards, color="C2", lw=0.6, alpha=0.5, label="PPO, per iteration")
         tenth = n // 10
-        for (lo, hi), key in (((0, tenth), "first_tenth"), ((n - 2 * tenth, n - tenth), "second_to_last_tenth"),
-                              ((n - tenth, n), "last_tenth")):
-            ax.plot([x[lo], x[hi - 1]], [plateau[key]] * 2, color="k", lw=2)
+        for k, mean in enumerate(plateau["tenths"]):
+            lo, hi = (k * tenth, (k + 1) * tenth) if k < 9 else (n - tenth, n)
+            judged = k in (0, plateau["best_earlier_index"], 9)
+            ax.plot([x[lo], x[hi - 1]], [mean] * 2, color="k", lw=2.5 if judged else 1,
+                    label="tenth means (thick: those judged)" if k == 0 else None)
         verdict = "flattened" if plateau["flattened"] else "still rising"
         ax.set(xlabel="simulated environment steps", ylabel="training reward per step (-loss)",
-               title=f"PPO's training reward: {verdict} (last tenth gained "
-                     f"{plateau['last_tenth_gain']:.3f} of {plateau['total_gain']:.3f})")
+               title=f"PPO's training reward: {verdict} (last tenth {plateau['last_tenth_gain']:+.3f} "
+                     f"over the best earlier one; the run gained {plateau['total_gain']:.3f})")
         ax.title.set_fontsize(8)
         ax.legend(fontsize=8, loc="lower right")
     fig.tight_layout()

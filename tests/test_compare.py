@@ -159,6 +159,16 @@ def test_reward_plateau_tells_a_flat_tail_from_a_rising_one():
     plateau = reward_plateau(saturating)
     assert plateau["flattened"] and 0 < plateau["last_tenth_gain"] < 0.01 * plateau["total_gain"]
     assert reward_plateau([-1.0] * 50)["flattened"]               # no gain at all
+    # Peaked in the 7th tenth, dipped, partly recovered in the last: below its peak, so
+    # it no longer gains, although the last tenth is well above the one before it.
+    peaked = [0.0] * 10 + [6.0] * 50 + [7.0] * 10 + [5.0] * 10 + [3.0] * 10 + [5.5] * 10
+    plateau = reward_plateau(peaked)
+    assert plateau["tenths"] == [0, 6, 6, 6, 6, 6, 7, 5, 3, 5.5]
+    assert plateau["best_earlier_index"] == 6 and plateau["total_gain"] == 7.0
+    assert plateau["last_tenth_gain"] == -1.5 and plateau["flattened"]
+    still_rising = peaked[:-10] + [9.0] * 10                      # a new high in the last tenth
+    assert not reward_plateau(still_rising)["flattened"]
+    assert reward_plateau(still_rising)["total_gain"] == 9.0
     with pytest.raises(ValueError, match="20 iterations"):
         reward_plateau([0.0] * 10)
 
