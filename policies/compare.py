@@ -200,8 +200,15 @@ SUCCESS_LEVELS = (0.5, 0.8, 0.9)
 these success rates (a fixed level is less at the mercy of one lucky evaluation than PPO's
 best)."""
 PLATEAU_FRACTION = 0.1
-"""PPO's training reward has flattened when the last tenth of its iterations gained less
-than this fraction of the run's gain over the best tenth before it."""
+"""PPO's training reward has flattened when the last tenth of its iterations is above the
+best tenth before it by less than this fraction of the run's gain."""
+
+
+def tenth_bounds(n: int) -> list:
+    """[lo, hi) of the ten tenths of n iterations: nine of n // 10 from the start, the last
+    n // 10 at the end (iterations left over by the division fall between them)."""
+    tenth = n // 10
+    return [(k * tenth, (k + 1) * tenth) for k in range(9)] + [(n - tenth, n)]
 
 
 def reward_plateau(rewards: list) -> dict:
@@ -215,9 +222,7 @@ def reward_plateau(rewards: list) -> dict:
     n = len(rewards)
     if n < 20:
         raise ValueError(f"a plateau needs at least 20 iterations, got {n}")
-    tenth = n // 10
-    bounds = [(k * tenth, (k + 1) * tenth) for k in range(9)] + [(n - tenth, n)]
-    tenths = [sum(rewards[lo:hi]) / (hi - lo) for lo, hi in bounds]
+    tenths = [sum(rewards[lo:hi]) / (hi - lo) for lo, hi in tenth_bounds(n)]
     best_index = max(range(9), key=lambda k: tenths[k])
     first, best_earlier, last = tenths[0], tenths[best_index], tenths[-1]
     total_gain, last_gain = max(tenths) - first, last - best_earlier
@@ -421,9 +426,7 @@ def figure(result: dict, path: str, speed: float, ppo_rewards: list | None = Non
         per_iter = result["curves"]["ppo"][-1][0] / n
         x = [(k + 1) * per_iter for k in range(n)]
         ax.plot(x, ppo_rewards, color="C2", lw=0.6, alpha=0.5, label="PPO, per iteration")
-        tenth = n // 10
-        for k, mean in enumerate(plateau["tenths"]):
-            lo, hi = (k * tenth, (k + 1) * tenth) if k < 9 else (n - tenth, n)
+        for k, (mean, (lo, hi)) in enumerate(zip(plateau["tenths"], tenth_bounds(n), strict=True)):
             judged = k in (0, plateau["best_earlier_index"], 9)
             ax.plot([x[lo], x[hi - 1]], [mean] * 2, color="k", lw=2.5 if judged else 1,
                     label="tenth means (thick: those judged)" if k == 0 else None)
