@@ -200,7 +200,8 @@ def simulate(log: FlightLog, theta: torch.Tensor, sim: SimConfig | None = None) 
     constant_head = torch.stack([lam, scale, quad, lin, lin * sim.drag_linear_up_scale], dim=1)
     zeros6 = torch.zeros(N, 6, dtype=f64)       # wind and disturbance
     tail = torch.cat([torch.full((N, 1), sim.yaw_rate, dtype=f64),
-                      torch.tensor([0.0, 0.0, -sim.gravity], dtype=f64).expand(N, 3)], dim=1)
+                      torch.tensor([0.0, 0.0, -sim.gravity], dtype=f64).expand(N, 3),
+                      torch.full((N, 1), sim.yaw_inertia, dtype=f64)], dim=1)
     velocities = [state[:, dyn.V:dyn.V + 3]]
     for k in range(T - 1):
         forward = log.R[k, :, 0].clone()

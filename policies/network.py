@@ -12,6 +12,9 @@ LEAKY_SLOPE = 0.05
 HEAD_INIT_SCALE = 0.01
 """The published code scales the head's initial weights by 0.01: the first commands
 are close to hover."""
+STATE_PROJ_INIT_SCALE = 0.5
+"""The published code's state projection (`v_proj`, with a bias) has its initial weights
+scaled by 0.5."""
 ACTION_DIM = 3
 VELOCITY_ESTIMATE_DIM = 3
 
@@ -41,9 +44,10 @@ class DepthStem(nn.Module):
 
 
 class CRNNPolicy(nn.Module):
-    """Depth stem + state projection, summed, into a GRU cell; a linear head gives the
-    net acceleration command (3) and a velocity estimate (3), both in the yaw-aligned
-    frame. `policies.rollout` turns them into the environment's world-frame action."""
+    """Depth stem + state projection (with a bias, weights x 0.5 at init, as the code's
+    `v_proj`), summed, into a GRU cell; a linear head gives the net acceleration command
+    (3) and a velocity estimate (3), both in the yaw-aligned frame. `policies.rollout`
+    turns them into the environment's world-frame action."""
 
     def __init__(self, use_velocity: bool = True, first_stride: int = 2, input_hw: tuple[int, int] = (12, 16)):
         super().__init__()
@@ -51,12 +55,14 @@ class CRNNPolicy(nn.Module):
         self.first_stride = first_stride
         self.input_hw = tuple(input_hw)
         self.stem = DepthStem(first_stride, self.input_hw)
-        self.state_proj = nn.Linear(state_dim(use_velocity), FEATURE_DIM, bias=False)
+        self.state_proj = nn.Linear(state_dim(use_velocity), FEATURE_DIM)
         self.gru = nn.GRUCell(FEATURE_DIM, FEATURE_DIM)
         self.head = nn.Linear(FEATURE_DIM, ACTION_DIM + VELOCITY_ESTIMATE_DIM, bias=False)
         with torch.no_grad():
+            self.state_proj.weight.mul_(STATE_PROJ_INIT_SCALE)
             self.head.weight.mul_(HEAD_INIT_SCALE)
         self.activation = nn.LeakyReLU(LEAKY_SLOPE)
+        self.register_load_state_dict_pre_hook(_zero_state_proj_bias_if_missing)
 
     def initial_hidden(self, batch_size: int) -> torch.Tensor:
         return torch.zeros(batch_size, FEATURE_DIM)
@@ -75,6 +81,14 @@ class CRNNPolicy(nn.Module):
 
     def forward(self, depth_input, state, hidden):
         return self.recurrent_step(self.encode_depth(depth_input), state, hidden)
+
+
+def _zero_state_proj_bias_if_missing(module, state_dict, prefix, *args) -> None:
+    """Checkpoints written before the state projection had its bias (taichi-quad 0.1)
+    load with a zero bias: the same policy."""
+    weight, bias = prefix + "state_proj.weight", prefix + "state_proj.bias"
+    if weight in state_dict and bias not in state_dict:
+        state_dict[bias] = state_dict[weight].new_zeros(state_dict[weight].shape[0])
 
 
 def policy_for(cfg) -> CRNNPolicy:

@@ -87,8 +87,9 @@ def rollout(policy: CRNNPolicy, env, horizon: int, max_speed: torch.Tensor, marg
     """Fly `policy` for `horizon` steps in `env` (already reset); see the module docstring.
 
     `yaw_drift [B]` (rad per step): the target vector is frozen at goal - p_0 and turned
-    by this angle every step, and the forward axis turns towards it: the policy never
-    sees its position. None: v_set = (goal - p_k) clipped to the maximum speed.
+    by this angle every step, and the forward axis turns towards it (the heading target
+    t of the dynamics, as in the published code): the policy never sees its position.
+    None: v_set = (goal - p_k) clipped to the maximum speed.
 
     With `done_fn(p [B, 3], distance [B]) -> [B] bool` (evaluation), stop early once
     every environment has been done at some step.
@@ -149,11 +150,11 @@ def rollout(policy: CRNNPolicy, env, horizon: int, max_speed: torch.Tensor, marg
         if target is not None:
             target = drifting_target(target, yaw_drift)
             v_set = clip_speed(target, max_speed.to(dtype))
-            heading = _horizontal_unit(target)
+            heading = target.contiguous()
         else:
             aim = env.goal if reference is None else reference(p_observed.detach())
             v_set = target_velocity(p_observed, aim, max_speed.to(dtype))
-            heading = None if odometry is None and reference is None else _horizontal_unit(aim - p_observed)
+            heading = None if odometry is None and reference is None else (aim - p_observed).detach().contiguous()
         frame = yaw_frame(env.R)
         state = policy_state(observed, frame, v_set, margin, policy.use_velocity)
         # 2. The action.
@@ -184,14 +185,6 @@ def rollout(policy: CRNNPolicy, env, horizon: int, max_speed: torch.Tensor, marg
     return Trajectory(goal=env.goal, max_speed=max_speed, margin=margin, start=start,
                       distance=stacked["sample_distance"].min(dim=2).values, sample_dt=sample_dt,
                       **stacked, **traj_extra)
-
-
-def _horizontal_unit(x: torch.Tensor) -> torch.Tensor:
-    h = x.clone()
-    h[:, 2] = 0
-    n = h.norm(dim=1, keepdim=True)
-    fallback = torch.tensor([1.0, 0.0, 0.0], dtype=h.dtype).expand_as(h)
-    return torch.where(n > 1e-6, h / n.clamp(min=1e-6), fallback).contiguous()
 
 
 def yaw_drift_angles(batch_size: int, rate_std_deg_per_s: float, dt: float, generator: torch.Generator,

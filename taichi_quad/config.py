@@ -5,9 +5,10 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
-DECAY_MODES = ("state", "position_velocity")
+DECAY_MODES = ("state", "position_velocity", "code")
 DISTURBANCE_PROCESSES = ("code", "ou")
 CAMERA_FOV_DRAWS = ("environment", "batch")
+DT_DRAWS = ("batch", "environment")
 GRAVITY = 9.80665
 MAX_BATCH_SIZE = 1 << 20
 MAX_DEPTH_SIZE = 4096
@@ -59,14 +60,20 @@ class SimConfig:
     dt: float = 1.0 / 15.0
     """Delta t, the control period in seconds (15 Hz)."""
     dt_jitter: float = 0.1 / 15.0
-    """Std of the per-step, per-environment time step: dt_k ~ N(dt, dt_jitter^2). 0 = off."""
+    """Std of the per-step time step: dt_k ~ N(dt, dt_jitter^2). 0 = off."""
+    dt_draw: str = "batch"
+    """"batch": one dt_k per step for the whole batch, as the published code draws it;
+    "environment": one per environment and step (the drones of a swarm group share
+    theirs)."""
     decay_alpha: float = 0.92
     """alpha (1/s), temporal gradient decay: state gradients scaled by e^{-alpha dt} per
     step in the backward pass. 0 = plain backpropagation through time."""
     decay_mode: str = "state"
     """"state": the paper's formula, every state-to-state Jacobian dx_{k+1}/dx_k is scaled;
-    "position_velocity": the published code's variant, only the gradients carried into
-    position and velocity are scaled."""
+    "code": the published code's `g_decay`, only the identity paths dp_{k+1}/dp_k and
+    dv_{k+1}/dv_k are scaled (the gradient that v_k gets through p_{k+1} and through the
+    drag is not); "position_velocity": the whole gradients of p_k and v_k are scaled, the
+    rest of the state's not."""
     latency_lambda: float = 12.0
     """lambda (1/s), rate of the flight controller's exponential response
     eta(t) = lambda e^{-lambda (t - tau)}; tau is one control step."""
@@ -98,10 +105,18 @@ class SimConfig:
     thrust_error_std: float = 0.01
     """Thrust-estimation error: the applied command is scaled by (1 + N(0, std^2))."""
     yaw_rate: float = 6.0
-    """Rate (1/s) at which the forward axis turns towards the desired heading:
-    f <- f + (1 - e^{-yaw_rate dt}) (h - f), then made orthogonal to the up axis."""
+    """Rate r (1/s) at which the forward axis f turns towards the heading
+    h = n(yaw_inertia f + t), t the target vector: f <- f + (1 - e^{-r dt}) (h - f), then
+    made orthogonal to the up axis (the published code's `update_state_vec`)."""
     yaw_rate_std: float = 0.6
     """Std of the yaw rate across environments (code: N(6, 0.6^2))."""
+    yaw_inertia: float = 5.0
+    """c, the weight of the current forward axis in the heading h = n(c f + t) (published
+    code: 5): far from the goal (|t| >> c) h points at it, near it the heading holds.
+    0: h = n(t)."""
+    initial_heading_std: float = 0.2
+    """Std of the noise N(0, std^2) per world axis added to the unit direction to the goal
+    from which the initial forward axis is built (published code: 0.2)."""
     gravity: float = GRAVITY
     """|g| (m/s^2); gravity is (0, 0, -gravity) in the world frame (z up)."""
     camera_pitch_deg: float = 10.0
@@ -157,6 +172,8 @@ class SimConfig:
             raise bad("dt", "must be > 0 and <= 1 s")
         if self.dt_jitter < 0 or self.dt_jitter > 0.3 * self.dt:
             raise bad("dt_jitter", "must be in [0, 0.3 dt] so every step keeps dt > 0")
+        if self.dt_draw not in DT_DRAWS:
+            raise bad("dt_draw", f"must be one of {DT_DRAWS}")
         if not 0 <= self.decay_alpha <= 1e3:
             raise bad("decay_alpha", "must be >= 0 (0 = plain BPTT) and <= 1000")
         if self.decay_mode not in DECAY_MODES:
@@ -165,7 +182,8 @@ class SimConfig:
             raise bad("latency_lambda", "must be > 0 (it is a rate, 1/s) and <= 10000")
         for name in ("latency_lambda_std", "drag_quadratic", "drag_quadratic_spread",
                      "drag_linear", "drag_linear_spread", "drag_linear_up_scale",
-                     "disturbance_std", "thrust_error_std", "yaw_rate", "yaw_rate_std",
+                     "disturbance_std", "thrust_error_std", "yaw_rate", "yaw_rate_std", "yaw_inertia",
+                     "initial_heading_std",
                      "camera_pitch_std_deg", "initial_velocity_std", "initial_command_std"):
             if getattr(self, name) < 0:
                 raise bad(name, "must be >= 0")

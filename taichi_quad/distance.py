@@ -182,7 +182,8 @@ class ObstacleDistance(torch.autograd.Function):
         d/dc = -d/dp = -(+-) sign(s_j) n_j:
     the backward adds the opposite of point (b, k)'s gradient to point (i, k), and the
     avoidance loss pushes both drones apart. `tests/test_swarm.py` checks it by finite
-    differences in both positions."""
+    differences in both positions. With `Swarm.other_drone_gradient` False (the
+    published code) the other drone's centre is held fixed: point (i, k) gets nothing."""
 
     @staticmethod
     def forward(ctx, pos, scene, signed, swarm=None):
@@ -194,6 +195,7 @@ class ObstacleDistance(torch.autograd.Function):
         if signed:
             direction = direction * torch.where(s < 0, -1.0, 1.0).to(n.dtype)[..., None]
         ctx.save_for_backward(direction.reshape(pos.shape), out[..., OUT_DRONE].reshape(pos.shape[:-1]))
+        ctx.other_drone_gradient = swarm is None or swarm.other_drone_gradient
         value = s if signed else s.abs()
         return value.reshape(pos.shape[:-1])
 
@@ -201,7 +203,7 @@ class ObstacleDistance(torch.autograd.Function):
     def backward(ctx, grad):
         direction, drone = ctx.saved_tensors
         grad_pos = grad[..., None] * direction
-        if bool((drone >= 0).any()):
+        if ctx.other_drone_gradient and bool((drone >= 0).any()):
             # Point (b, k) nearest to drone i's spheroid: point (i, k) gets the opposite.
             shape = grad_pos.shape
             own = grad_pos.reshape(shape[0], -1, 3)

@@ -11,7 +11,7 @@ state  [B, 24]: p(0:3) v(3:6) a(6:9) u_hat(9:12) u_delayed(12:15) R(15:24, row-m
                 columns are the body's forward, left and up axes in world coordinates)
 action [B, 3]:  desired thrust acceleration u_k (world frame, m/s^2, gravity NOT
                 included: hovering is u = (0, 0, +g))
-params [B, 19]: exogenous per-step inputs, without gradient: see `PARAM_*` below.
+params [B, 20]: exogenous per-step inputs, without gradient: see `PARAM_*` below.
 
 One step k -> k+1, with e_lambda = e^{-lambda dt} (paper: delay tau = one step, then
 the impulse response lambda e^{-lambda (t - tau)}):
@@ -21,7 +21,8 @@ the impulse response lambda e^{-lambda (t - tau)}):
     a_{k+1}     = u_hat_{k+1} + g + d_{k+1} + a_drag_k
     v_{k+1}     = v_k + (a_k + a_{k+1}) / 2 dt
     p_{k+1}     = p_k + v_k dt + a_k dt^2 / 2
-    R_{k+1}     = attitude(u_hat_{k+1}, forward(R_k), heading_k)
+    R_{k+1}     = attitude(u_hat_{k+1}, forward(R_k), t_k)   (the published code's
+                  `update_state_vec`: see `attitude`)
     u_delayed_{k+1} = u_k
 """
 
@@ -44,17 +45,20 @@ PARAM_DRAG_LIN = 4       # theta_2 (forward, left)
 PARAM_DRAG_LIN_UP = 5    # theta_2 * s_up (up axis)
 PARAM_WIND = 6           # 3: wind velocity (m/s)
 PARAM_DISTURBANCE = 9    # 3: disturbance acceleration d_{k+1} (m/s^2)
-PARAM_HEADING = 12       # 3: desired forward direction h_k (unit, horizontal)
-PARAM_YAW_RATE = 15      # yaw rate (1/s)
+PARAM_HEADING = 12       # 3: heading target t_k, the raw target vector (goal - p; any length)
+PARAM_YAW_RATE = 15      # yaw rate r (1/s)
 PARAM_GRAVITY = 16       # 3: gravity vector g (m/s^2)
-PARAM_DIM = 19
+PARAM_YAW_INERTIA = 19   # yaw inertia c (published code: 5)
+PARAM_DIM = 20
 
 IN_ACTION = STATE_DIM               # offsets in the packed kernel input [state | action | params]
 IN_PARAMS = STATE_DIM + 3
 
 DECAY_MODE_STATE = 0
 DECAY_MODE_POSITION_VELOCITY = 1
-DECAY_MODE_IDS = {"state": DECAY_MODE_STATE, "position_velocity": DECAY_MODE_POSITION_VELOCITY}
+DECAY_MODE_CODE = 2
+DECAY_MODE_IDS = {"state": DECAY_MODE_STATE, "position_velocity": DECAY_MODE_POSITION_VELOCITY,
+                  "code": DECAY_MODE_CODE}
 
 SERIAL_BELOW = 2048
 """Batches smaller than this run the step (and its gradient kernel) on one thread: well
@@ -123,14 +127,28 @@ def drag_acc(v_rel, e0, e1, e2, quad, lin, lin_up):
             - lin_up * e2.dot(v_rel) * e2)
 
 
-# Attitude from the thrust direction, yaw following the desired heading h:
-#   z = n(u_hat); f_b = f + w (h - f), w = 1 - e^{-yaw_rate dt};
-#   x = n(f_b - (f_b . z) z); y = z x x.
+MIN_UP_Z = 1e-3
+"""Below this vertical component of the up axis (thrust near horizontal or pointing
+down) the forward axis is made orthogonal to up by projection instead of the code's
+vertical correction, whose division by z_z would blow up."""
+
+
+# Attitude (published code, `update_state_vec`): up along the thrust, the heading turned
+# towards the target with yaw inertia c and rate r:
+#   z = n(u_hat);  h = n(c f + t);  f_b = f + w (h - f),  w = 1 - e^{-r dt};
+#   x = n(f_b with its vertical part replaced so that x . z = 0):
+#       x' = (f_b,x, f_b,y, -(f_b,x z_x + f_b,y z_y) / z_z);   y = z x x.
+# f is the current forward axis, t the raw target vector (goal - p).
 @ti.func
-def attitude(u_hat, forward, heading, w):
+def attitude(u_hat, forward, target, yaw_inertia, w):
     z = normalize(u_hat)
-    f_blend = forward + w * (heading - forward)
-    x = normalize(f_blend - f_blend.dot(z) * z)
+    h = normalize(yaw_inertia * forward + target)
+    f_blend = forward + w * (h - forward)
+    upright = z[2] > MIN_UP_Z
+    z_z = ti.select(upright, z[2], 1.0)
+    corrected = vec3(f_blend[0], f_blend[1], -(f_blend[0] * z[0] + f_blend[1] * z[1]) / z_z)
+    projected = f_blend - f_blend.dot(z) * z
+    x = normalize(ti.select(upright, corrected, projected))
     y = z.cross(x)
     return x, y, z
 
@@ -182,7 +200,8 @@ def step_kernel(inputs: ti.types.ndarray(needs_grad=True), out: ti.types.ndarray
                   + load3(inputs, b, IN_PARAMS + PARAM_DISTURBANCE) + a_drag)
         v_next = v + 0.5 * (a + a_next) * dt
         p_next = p + v * dt + 0.5 * a * dt * dt
-        x, y, z = attitude(u_hat_next, e0, load3(inputs, b, IN_PARAMS + PARAM_HEADING), w_yaw)
+        x, y, z = attitude(u_hat_next, e0, load3(inputs, b, IN_PARAMS + PARAM_HEADING),
+                           param(inputs, b, PARAM_YAW_INERTIA), w_yaw)
 
         store3(out, b, P, p_next)
         store3(out, b, V, v_next)
@@ -196,14 +215,22 @@ def step_kernel(inputs: ti.types.ndarray(needs_grad=True), out: ti.types.ndarray
 
 # Temporal gradient decay (paper): the gradient carried back through one transition is
 # scaled, dL/dx_k <- e^{-alpha dt_k} (dx_{k+1}/dx_k)^T dL/dx_{k+1}; the action's is not.
-# decay_mode "state" scales the whole state gradient, "position_velocity" (published
-# code) only p and v.
-def decay_state_gradient(grad_state: torch.Tensor, dt: torch.Tensor, decay_alpha: float, decay_mode: int) -> None:
-    """Scale `grad_state [B, 24]` in place by e^{-alpha dt} (`dt [B, 1]`)."""
+# decay_mode "state" scales the whole state gradient; "position_velocity" only the
+# gradients of p_k and v_k (every path into them); "code" (the published code's
+# `g_decay` of p and v) only the identity paths dp_{k+1}/dp_k = I and the I of
+# dv_{k+1}/dv_k:  dL/dp_k <- dL/dp_k - (1 - e^{-alpha dt}) dL/dp_{k+1}, and the same for v.
+def decay_state_gradient(grad_state: torch.Tensor, grad_out: torch.Tensor, dt: torch.Tensor,
+                         decay_alpha: float, decay_mode: int) -> None:
+    """Scale `grad_state [B, 24]` in place by e^{-alpha dt} (`dt [B, 1]`) as `decay_mode`
+    says; `grad_out [B, 24]` is the next state's gradient it was computed from."""
     if decay_alpha == 0.0:
         return
+    decay = torch.exp(-decay_alpha * dt)
+    if decay_mode == DECAY_MODE_CODE:
+        grad_state[:, P:V + 3].sub_((1.0 - decay) * grad_out[:, P:V + 3])
+        return
     decayed = grad_state if decay_mode == DECAY_MODE_STATE else grad_state[:, P:V + 3]
-    decayed.mul_(torch.exp(-decay_alpha * dt))
+    decayed.mul_(decay)
 
 
 def step_vjp(inputs: torch.Tensor, grad_out: torch.Tensor, decay_alpha: float, decay_mode: int):
@@ -226,7 +253,8 @@ def step_vjp(inputs: torch.Tensor, grad_out: torch.Tensor, decay_alpha: float, d
     step_kernel.grad(primal_in, primal_out, serial_loop(B))
     grad_in = primal_in.grad
     grad_state = grad_in[:, :STATE_DIM]
-    decay_state_gradient(grad_state, inputs[:, IN_PARAMS + PARAM_DT:IN_PARAMS + PARAM_DT + 1], decay_alpha, decay_mode)
+    decay_state_gradient(grad_state, grad_out, inputs[:, IN_PARAMS + PARAM_DT:IN_PARAMS + PARAM_DT + 1],
+                         decay_alpha, decay_mode)
     return grad_state, grad_in[:, IN_ACTION:IN_PARAMS]
 
 
@@ -258,23 +286,24 @@ def dynamics_step(state: torch.Tensor, action: torch.Tensor, params: torch.Tenso
 
 PARAM_FIELDS = (("dt", 1), ("latency_lambda", 1), ("thrust_scale", 1), ("drag_quadratic", 1), ("drag_linear", 1),
                 ("drag_linear_up", 1), ("wind", 3), ("disturbance", 3), ("heading", 3), ("yaw_rate", 1),
-                ("gravity", 3))
+                ("gravity", 3), ("yaw_inertia", 1))
 """(name, width) of the columns of `params`, in the order of PARAM_*."""
 
 
 def pack_params(*, dt, latency_lambda, thrust_scale, drag_quadratic, drag_linear, drag_linear_up,
-                wind, disturbance, heading, yaw_rate, gravity,
+                wind, disturbance, heading, yaw_rate, gravity, yaw_inertia=5.0,
                 batch_size: int | None = None, dtype: torch.dtype = torch.float64) -> torch.Tensor:
-    """The per-step parameter block `params [B, 19]` of `dynamics_step` (layout `PARAM_*`).
+    """The per-step parameter block `params [B, 20]` of `dynamics_step` (layout `PARAM_*`).
 
     Scalars (dt s, latency_lambda 1/s, thrust_scale = 1 + eps_thrust, drag_quadratic
     theta_1, drag_linear theta_2 on the forward and left axes, drag_linear_up on the up
-    axis, yaw_rate 1/s) are numbers or tensors [B]; 3-vectors (wind m/s, disturbance
-    m/s^2, heading unit horizontal, gravity g m/s^2, which the action excludes) are
+    axis, yaw_rate 1/s, yaw_inertia) are numbers or tensors [B]; 3-vectors (wind m/s,
+    disturbance m/s^2, heading the raw target vector t, gravity g m/s^2, which the
+    action excludes) are
     [3] or [B, 3]. B is the largest batch among them, or `batch_size` if none has one.
     No gradient flows into the block."""
     values = (dt, latency_lambda, thrust_scale, drag_quadratic, drag_linear, drag_linear_up,
-              wind, disturbance, heading, yaw_rate, gravity)
+              wind, disturbance, heading, yaw_rate, gravity, yaw_inertia)
     B = batch_size or 1
     for value, (_, width) in zip(values, PARAM_FIELDS, strict=True):
         if isinstance(value, torch.Tensor):

@@ -27,6 +27,18 @@ def check_tensor(name: str, x, shape: tuple, dtype: torch.dtype) -> torch.Tensor
     return x
 
 
+def orthogonal_forward(f: torch.Tensor, up: torch.Tensor) -> torch.Tensor:
+    """The unit forward axis from `f [B, 3]` made orthogonal to the unit `up [B, 3]` as the
+    dynamics does it (`dynamics.attitude`): f's vertical part replaced by
+    -(f_x up_x + f_y up_y) / up_z, or a projection where up_z <= MIN_UP_Z."""
+    upright = up[:, 2:3] > dyn.MIN_UP_Z
+    z_z = torch.where(upright, up[:, 2:3], torch.ones_like(up[:, 2:3]))
+    corrected = torch.cat([f[:, :2], -(f[:, :2] * up[:, :2]).sum(dim=1, keepdim=True) / z_z], dim=1)
+    projected = f - (f * up).sum(dim=1, keepdim=True) * up
+    x = torch.where(upright, corrected, projected)
+    return x / x.norm(dim=1, keepdim=True).clamp(min=1e-12)
+
+
 class NonFiniteStateError(ValueError):
     """An environment's action or simulated state is NaN or inf (the message names the
     environment, the step and the input)."""
@@ -93,7 +105,8 @@ class QuadEnv:
             drag_quadratic=self.drag_quadratic, drag_linear=self.drag_linear,
             drag_linear_up=self.drag_linear * c.drag_linear_up_scale, wind=self.wind,
             disturbance=self.disturbance, heading=(1.0, 0.0, 0.0), yaw_rate=self.yaw_rate,
-            gravity=(0.0, 0.0, -c.gravity), batch_size=B, dtype=self.dtype).to(self.device)
+            gravity=(0.0, 0.0, -c.gravity), yaw_inertia=c.yaw_inertia, batch_size=B,
+            dtype=self.dtype).to(self.device)
 
     # -- episode --------------------------------------------------------------------------
     def reset(self, start: torch.Tensor | None = None, goal: torch.Tensor | None = None,
@@ -113,7 +126,8 @@ class QuadEnv:
         `camera_fov_x_half_tan [B]`; the initial velocity N(0, initial_velocity_std^2)
         per axis unless `velocity [B, 3]` is given; the initial command
         u_hat = u_delayed = hover + n, n ~ N(0, initial_command_std^2) per axis, with
-        a = n and the up axis along u_hat (forward: towards the goal, made orthogonal)."""
+        a = n and the up axis along u_hat; the forward axis n(goal - start) plus
+        N(0, initial_heading_std^2) per axis, made orthogonal to up (`orthogonal_forward`)."""
         B, dt = self.batch_size, self.dtype
         self.max_speed = None
         if isinstance(scene, str):
@@ -148,13 +162,15 @@ class QuadEnv:
         velocity = drawn_velocity if velocity is None else velocity
         command_noise = (on * c.initial_command_std * self._randn(B, 3)).to(self.device, dt)
         self.goal = goal.detach().clone()
+        heading_noise = (on * c.initial_heading_std * self._randn(B, 3)).to(self.device, dt)
         u_hat = torch.tensor([0.0, 0.0, c.gravity], dtype=dt, device=self.device) + command_noise
-        # Attitude as the dynamics sets it: up along the thrust, forward the heading
-        # made orthogonal to up, left = up x forward.
+        # Attitude as the dynamics sets it (published code: `update_state_vec` from a zero
+        # forward axis): up along the thrust; forward n(n(goal - start) + noise) with its
+        # vertical part corrected so that it is orthogonal to up; left = up x forward.
         up = u_hat / u_hat.norm(dim=1, keepdim=True)
-        heading = self.heading_to_goal(start)
-        forward = heading - (heading * up).sum(dim=1, keepdim=True) * up
-        forward = forward / forward.norm(dim=1, keepdim=True)
+        to_goal = goal - start
+        heading = to_goal / to_goal.norm(dim=1, keepdim=True).clamp(min=1e-9) + heading_noise
+        forward = orthogonal_forward(heading, up)
         rotation = torch.stack([forward, torch.cross(up, forward, dim=1), up], dim=2)
         self.state = torch.cat([
             start, velocity, command_noise, u_hat, u_hat,
@@ -165,15 +181,13 @@ class QuadEnv:
         return self
 
     def heading_to_goal(self, p: torch.Tensor) -> torch.Tensor:
-        """Unit horizontal direction from `p` to the goal (no gradient)."""
-        d = (self.goal - p.detach()).clone()
-        d[:, 2] = 0
-        n = d.norm(dim=1, keepdim=True)
-        fallback = torch.tensor([1.0, 0.0, 0.0], dtype=d.dtype, device=d.device).expand_as(d)
-        return torch.where(n > 1e-6, d / n.clamp(min=1e-6), fallback)
+        """The heading target t = goal - p, the raw target vector (no gradient)."""
+        return (self.goal - p.detach()).contiguous()
 
     def _draw_dt(self) -> torch.Tensor:
         c = self.config
+        if c.dt_draw == "batch":
+            return (c.dt + c.dt_jitter * self._randn(1)).expand(self.batch_size).clone()
         dt = c.dt + c.dt_jitter * self._randn(self.batch_size)
         if self.swarm is not None:  # one clock per group: the draw of its first drone
             dt = dt[::self.swarm.group_size].repeat_interleave(self.swarm.group_size)
@@ -197,8 +211,8 @@ class QuadEnv:
 
     def step(self, action: torch.Tensor, heading: torch.Tensor | None = None) -> QuadEnv:
         """Advance every environment one control step with thrust command `action [B, 3]`.
-        `heading [B, 3]` (unit, horizontal; default: towards the goal) is where the
-        forward axis turns to."""
+        `heading [B, 3]` is the target vector t the forward axis turns towards (any
+        length: the heading is n(yaw_inertia f + t); default goal - p)."""
         if self.state is None:
             raise RuntimeError("call reset() before step()")
         B = self.batch_size

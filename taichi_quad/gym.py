@@ -59,7 +59,7 @@ state the command was chosen in, position, velocity and acceleration after the s
 thrust sent to the simulator. Besides them: `sample_distance [T, B, S]` (obstacle distance
 at the step's S samples) and `dt [T, B]`."""
 SCENE_OPTIONS = frozenset(inspect.signature(random_scenes).parameters) - {
-    "batch_size", "generator", "max_speed", "speed_multiplier", "dtype"}
+    "batch_size", "generator", "max_speed", "speed_multiplier", "dtype", "group_size"}
 """The `random_scenes` keywords that `scene_options` may set."""
 
 

@@ -10,7 +10,8 @@ centred on each drone's position,
     ((x - c_x)^2 + (y - c_y)^2) / r^2 + (z - c_z)^2 / (h r)^2 = 1,   semi-axes (r, r, h r),
 
 in its depth image (`render_depth(..., swarm=)`) and in its obstacle distance
-(`obstacle_distance(..., swarm=)`, with the gradient to both drones' positions). The
+(`obstacle_distance(..., swarm=)`, with the gradient to both drones' positions, or, with
+`other_drone_gradient=False` as in the published code, to the drone's own only). The
 published code draws G in {4, 8} and r ~ U(0.1, 0.15) once per iteration; its ray and
 distance kernels use the quadric x^2 + y^2 + 4 z^2 = r^2, i.e. h = 1/2 ("squashed 4x"
 is the factor on z^2), with r fixed at 0.15 (the drawn r is passed but unused there).
@@ -28,8 +29,6 @@ from dataclasses import dataclass
 
 import torch
 
-from .scene import Scene
-
 DRONE_RADIUS_RANGE = (0.1, 0.15)
 """r of a drone seen by the others, drawn per iteration from U(low, high) (m; published code)."""
 DRONE_HEIGHT_RATIO = 0.5
@@ -45,10 +44,14 @@ MAX_GROUP_SIZE = 64
 class Swarm:
     """How the environments of a batch form groups: `group_size` G consecutive
     environments share a scene and see each other as spheroids of radius `radius` (m)
-    and vertical semi-axis `height_ratio` x radius."""
+    and vertical semi-axis `height_ratio` x radius. `other_drone_gradient`: the distance
+    from drone b to drone i's spheroid is differentiated in both positions (exact; an
+    avoidance loss pushes both apart); False: in b's own position only, i's is held
+    fixed (the published code)."""
     group_size: int = 1
     radius: float = DRONE_RADIUS_RANGE[1]
     height_ratio: float = DRONE_HEIGHT_RATIO
+    other_drone_gradient: bool = True
 
     def __post_init__(self) -> None:
         if isinstance(self.group_size, bool) or not isinstance(self.group_size, int):
@@ -61,6 +64,8 @@ class Swarm:
                 raise ValueError(f"Swarm.{name} must be a finite number, got {value!r}")
             if not 0 < value <= high:
                 raise ValueError(f"Swarm.{name} = {value}: must be in (0, {high:g}]")
+        if not isinstance(self.other_drone_gradient, bool):
+            raise ValueError(f"Swarm.other_drone_gradient must be a bool, got {self.other_drone_gradient!r}")
 
     def check_batch(self, batch_size: int, scene_batch: int | None = None) -> None:
         """ValueError unless B is a multiple of G and the scene batch is 1, B / G or (for
@@ -88,7 +93,7 @@ SINGLE = Swarm()
 
 
 def draw_swarm(group_sizes: tuple, radius_range: tuple, height_ratio: float,
-               generator: torch.Generator) -> Swarm | None:
+               generator: torch.Generator, other_drone_gradient: bool = True) -> Swarm | None:
     """One iteration's swarm: G drawn with equal probability from `group_sizes` (a pair;
     (1, 1) or any pair of ones: the single-agent case, None, drawing nothing), r ~
     U(radius_range)."""
@@ -97,46 +102,22 @@ def draw_swarm(group_sizes: tuple, radius_range: tuple, height_ratio: float,
     pick = int(torch.randint(0, len(group_sizes), (1,), generator=generator))
     low, high = radius_range
     radius = low + (high - low) * float(torch.rand(1, generator=generator, dtype=torch.float64))
-    return Swarm(group_size=int(group_sizes[pick]), radius=radius, height_ratio=float(height_ratio))
+    return Swarm(group_size=int(group_sizes[pick]), radius=radius, height_ratio=float(height_ratio),
+                 other_drone_gradient=bool(other_drone_gradient))
 
 
 def group_scenes(num_groups: int, group_size: int, generator: torch.Generator, dtype=torch.float32,
                  **scene_options):
     """Training episodes of num_groups x group_size drones: B / G scenes of
-    `random_scenes` (its options `scene_options`), each shared by a group, with one
-    maximum speed per group; drone b's start and goal are pattern b mod 8 of the code's
-    patterns (CODE_START_GOAL_PATTERNS) scaled like its group's scene, its own jitter and
-    height. Obstacles within CODE_START_GOAL_CLEARANCE of any start or goal of the group
-    are emptied. Returns (scene [B / G], start [B, 3], goal [B, 3], max_speed [B])."""
-    from . import training_scenes as ts
+    `random_scenes(group_size=G)` (its options `scene_options`), each shared by a group
+    with one maximum speed, lateral factor and yaw; drone b's start and goal are
+    pattern b mod 8 of the code's patterns (`training_scenes.code_start_goal`), with its
+    own height and jitter. Obstacles within CODE_START_GOAL_CLEARANCE of any start or goal
+    of the group are emptied. Returns (scene [B / G], start [B, 3], goal [B, 3],
+    max_speed [B])."""
+    from .training_scenes import random_scenes
 
-    G, B = int(group_size), int(num_groups) * int(group_size)
-    max_speed = scene_options.pop("max_speed", None)
-    if max_speed is None:
-        max_speed = ts._draw_max_speed(num_groups, generator, None, scene_options.pop("speed_multiplier", 1.0))
-    scene, _, _, v_max = ts.random_scenes(num_groups, generator, max_speed=max_speed, dtype=torch.float64,
-                                          **scene_options)
-    v_drone = v_max.repeat_interleave(G)
-    s, w = ts.code_x_scale(v_drone), ts.code_y_stretch(v_drone)
-    f64 = torch.float64
-    pattern = torch.tensor(ts.CODE_START_GOAL_PATTERNS, dtype=f64)[torch.arange(B) % len(ts.CODE_START_GOAL_PATTERNS)]
-    z = ts._uniform(generator, (B,), *ts.CODE_START_GOAL_Z)
-    start = torch.stack([pattern[:, 0] * s, pattern[:, 1] * w, z], -1)
-    goal = torch.stack([pattern[:, 2] * s, pattern[:, 3] * w, z], -1)
-    start = start + ts.CODE_START_GOAL_JITTER * torch.randn(B, 3, generator=generator, dtype=f64)
-    goal = goal + ts.CODE_START_GOAL_JITTER * torch.randn(B, 3, generator=generator, dtype=f64)
-    ground = scene.ground_z.repeat_interleave(G)
-    ceiling = scene.ceiling_z.repeat_interleave(G)
-    for point in (start, goal):
-        point[:, 2] = torch.minimum(torch.maximum(point[:, 2], ground + ts.CODE_START_GOAL_CLEARANCE),
-                                    ceiling - ts.CODE_START_GOAL_CLEARANCE)
-    parts = {k: getattr(scene, k) for k in ("spheres", "cylinders", "cylinders_h", "boxes")}
-    for j in range(G):
-        for point in (start[j::G], goal[j::G]):
-            parts = ts._empty_near(parts, point, ts.CODE_START_GOAL_CLEARANCE)
-    shared = Scene.create(**parts, ground_z=scene.ground_z, ceiling_z=scene.ceiling_z, name="random",
-                          batch_size=num_groups, dtype=dtype)
-    return shared, start.to(dtype), goal.to(dtype), v_drone.to(dtype)
+    return random_scenes(int(num_groups), generator, dtype=dtype, group_size=int(group_size), **scene_options)
 
 
 def group_of(batch_size: int, swarm: Swarm | None) -> torch.Tensor:

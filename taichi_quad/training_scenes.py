@@ -122,8 +122,9 @@ def random_scenes(batch_size: int, generator: torch.Generator | None = None,
                   roof_probability: float = ROOF_PROBABILITY,
                   num_spheres: int = NUM_SPHERES, num_boxes: int = NUM_BOXES,
                   num_cylinders: int = NUM_CYLINDERS, num_cylinders_h: int = NUM_CYLINDERS_H,
-                  dtype: torch.dtype = torch.float32):
-    """B scenes of the training distribution.
+                  dtype: torch.dtype = torch.float32, group_size: int = 1):
+    """B scenes of the training distribution (with `group_size` G > 1, the code
+    distribution only: each scene shared by a swarm group of G drones, see below).
 
     Common to both distributions: per scene `num_spheres` spheres, `num_boxes`
     axis-aligned boxes, `num_cylinders` vertical and `num_cylinders_h` horizontal
@@ -141,11 +142,14 @@ def random_scenes(batch_size: int, generator: torch.Generator | None = None,
       the first 15 spheres and 15 boxes moved onto vertical cylinders (spheres onto
       cylinders 0-14, boxes onto 15-29), raised 2.5 m and enlarged by 1.5 m (radius and
       half extents): tree canopies;
-    - start and goal: one of the 8 patterns CODE_START_GOAL_PATTERNS (environment b
-      takes pattern b mod 8): x scaled by s, y by w, both at a height z ~ U(-0.5, 0.5),
-      each coordinate jittered by N(0, 0.1^2); z then kept 0.5 m from ground and roof.
-      Four patterns fly +x, four -x;
-    - obstacles with a surface within CODE_START_GOAL_CLEARANCE (0.5 m) of the start or
+    - start and goal: the code's (`code_start_goal`): patterns CODE_STARTS and
+      CODE_GOALS (drone b takes pattern b mod 8; four fly +x, four -x), x scaled by s,
+      y by one U(0.5, 1.5) per scene (NOT by the obstacles' stretch w), both at a height
+      z ~ U(-0.5, 0.5), each coordinate jittered by N(0, 0.1^2); z then kept 0.5 m from
+      ground and roof (ours: the code does not clamp). With `group_size` G the B G drones
+      of the B scenes (drone b in scene b // G) each get their own pattern, height and
+      jitter and share their scene's lateral factor, maximum speed and yaw;
+    - obstacles with a surface within CODE_START_GOAL_CLEARANCE (0.5 m) of a start or
       goal are emptied (the code does not do this; a start inside an obstacle would be
       a collision at step 0).
     Options: `ground_voxels`: spheres 0 and 1 become 2 huge half-buried spheres (r 8-14,
@@ -177,13 +181,18 @@ def random_scenes(batch_size: int, generator: torch.Generator | None = None,
     Both: `ground_bumps` adds that many half-sunk spheres (r ~ U(0.5, 1.5), centre
     0.7 r below the ground) over the corridor to the sphere list.
 
-    Returns (scene, start [B, 3], goal [B, 3], max_speed [B]), all in `dtype`; the
-    scene also carries start and goal. Deterministic given the generator's state.
+    Returns (scene, start [B G, 3], goal [B G, 3], max_speed [B G]), all in `dtype`;
+    the scene also carries start and goal (with G > 1, those of each group's first
+    drone). Deterministic given the generator's state.
     """
     if distribution not in DISTRIBUTIONS:
         raise ValueError(f"unknown scene distribution {distribution!r}; known: {list(DISTRIBUTIONS)}")
     if distribution == "legacy" and (ground_voxels or scaffold):
         raise ValueError("ground_voxels and scaffold exist only in distribution='code'")
+    if isinstance(group_size, bool) or not isinstance(group_size, int) or group_size < 1:
+        raise ValueError(f"group_size must be a positive integer, got {group_size!r}")
+    if distribution == "legacy" and group_size > 1:
+        raise ValueError("swarm groups (group_size > 1) exist only in distribution='code'")
     g = generator if generator is not None else torch.Generator().manual_seed(0)
     B = batch_size
     v_max = _draw_max_speed(B, g, max_speed, speed_multiplier)
@@ -193,10 +202,11 @@ def random_scenes(batch_size: int, generator: torch.Generator | None = None,
             B, g, v_max, gates, ground_bumps, yaw_rotation, roof_probability, *counts)
     else:
         parts, ground, ceiling, start, goal = _code_scenes(
-            B, g, v_max, gates, ground_bumps, yaw_rotation, ground_voxels, scaffold, roof_probability, *counts)
-    scene = Scene.create(**parts, ground_z=ground, ceiling_z=ceiling, start=start, goal=goal,
-                         name="random", batch_size=B, dtype=dtype)
-    return scene, start.to(dtype), goal.to(dtype), v_max.to(dtype)
+            B, g, v_max, gates, ground_bumps, yaw_rotation, ground_voxels, scaffold, roof_probability, *counts,
+            group_size=group_size)
+    scene = Scene.create(**parts, ground_z=ground, ceiling_z=ceiling, start=start[::group_size],
+                         goal=goal[::group_size], name="random", batch_size=B, dtype=dtype)
+    return scene, start.to(dtype), goal.to(dtype), v_max.repeat_interleave(group_size).to(dtype)
 
 
 def _legacy_scenes(B, g, v_max, gates, ground_bumps, yaw_rotation, roof_probability,
@@ -267,17 +277,18 @@ CODE_CANOPY_RAISE = 2.5
 """A canopy's centre is raised by this (m)."""
 CODE_CANOPY_GROWTH = 1.5
 """A canopy's radius (sphere) or half extents (box) grow by this (m)."""
-CODE_START_GOAL_PATTERNS = ((-1.0, -3.0, 8.0, 3.0), (9.0, 3.0, 0.0, -3.0),
-                            (-1.0, 3.0, 8.0, -3.0), (9.0, -3.0, 0.0, 3.0),
-                            (-1.0, -1.0, 8.0, 1.0), (9.0, 1.0, 0.0, -1.0),
-                            (-1.0, 0.0, 8.0, 0.0), (9.0, 0.0, 0.0, 0.0))
-"""(start x, start y, goal x, goal y) before the x scaling and y stretch; environment b
-takes pattern b mod 8. Starts lie 1 m (x s) outside an end of the obstacle range
-[0, 8], goals on its far end: four patterns fly +x, four -x, crossing the corridor
-laterally by 6, 2 or 0 m (x w). The published code uses 8 such fixed patterns; these
-are this project's choice."""
+CODE_STARTS = ((-1.5, -3.0), (9.5, -3.0), (-0.5, 1.0), (8.5, 1.0), (0.0, 3.0), (8.0, 3.0), (-1.0, -1.0),
+               (9.0, -1.0))
+CODE_GOALS = ((8.0, 3.0), (0.0, 3.0), (8.0, -1.0), (0.0, -1.0), (8.0, -3.0), (0.0, -3.0), (8.0, 1.0),
+              (0.0, 1.0))
+"""The published code's start (`p_init`) and goal (`p_end`) patterns (x, y), before the
+x scale s and the lateral factor; environment b takes pattern b mod 8. Four fly +x,
+four -x; each crosses the corridor laterally by 6 or 2 m (times the lateral factor)."""
+CODE_START_GOAL_LATERAL = (0.5, 1.5)
+"""The patterns' y is multiplied by one U(0.5, 1.5) per scene (shared by a swarm group)."""
 CODE_START_GOAL_Z = (-0.5, 0.5)
-"""Start and goal share a height ~ U(-0.5, 0.5) before the jitter."""
+"""Start and goal share a height ~ U(-0.5, 0.5) (the code: the patterns' z = 1 times
+U(0, 1) - 0.5), per drone, before the jitter."""
 CODE_START_GOAL_JITTER = 0.1
 """Std (m) of the Gaussian jitter added to each start and goal coordinate."""
 CODE_START_GOAL_CLEARANCE = 0.5
@@ -359,11 +370,12 @@ def _empty_near(parts: dict, point: torch.Tensor, clearance: float) -> dict:
 
 
 def _code_scenes(B, g, v_max, gates, ground_bumps, yaw_rotation, ground_voxels, scaffold,
-                 roof_probability, num_spheres, num_boxes, num_cylinders, num_cylinders_h):
+                 roof_probability, num_spheres, num_boxes, num_cylinders, num_cylinders_h, group_size=1):
     """distribution="code" (see `random_scenes`). Returns (parts, ground [B],
-    ceiling [B], start [B, 3], goal [B, 3]) in float64."""
+    ceiling [B], start [B G, 3], goal [B G, 3]) in float64."""
     f64 = torch.float64
     s, w = code_x_scale(v_max), code_y_stretch(v_max)
+    s_drone = s.repeat_interleave(group_size)
     spheres = _uniform_rows(g, B, num_spheres, CODE_SPHERE_LOW, CODE_SPHERE_HIGH)
     boxes = _uniform_rows(g, B, num_boxes, CODE_BOX_LOW, CODE_BOX_HIGH)
     cylinders = _uniform_rows(g, B, num_cylinders, CODE_CYLINDER_LOW, CODE_CYLINDER_HIGH)
@@ -436,30 +448,47 @@ def _code_scenes(B, g, v_max, gates, ground_bumps, yaw_rotation, ground_voxels, 
         wall = torch.stack([torch.cat([centre + torch.stack(d, -1), size], -1) for d in panel_centres], dim=1)
         parts["boxes"] = torch.cat([parts["boxes"], wall], dim=1)
 
-    # Start and goal: pattern b mod 8, x s, y w, a shared height, jitter.
-    pattern = torch.tensor(CODE_START_GOAL_PATTERNS, dtype=f64)[torch.arange(B) % len(CODE_START_GOAL_PATTERNS)]
-    z = _uniform(g, (B,), *CODE_START_GOAL_Z)
-    start = torch.stack([pattern[:, 0] * s, pattern[:, 1] * w, z], -1)
-    goal = torch.stack([pattern[:, 2] * s, pattern[:, 3] * w, z], -1)
-    start = start + CODE_START_GOAL_JITTER * torch.randn(B, 3, generator=g, dtype=f64)
-    goal = goal + CODE_START_GOAL_JITTER * torch.randn(B, 3, generator=g, dtype=f64)
-    z_lo = ground + CODE_START_GOAL_CLEARANCE
-    z_hi = ceiling - CODE_START_GOAL_CLEARANCE
+    start, goal = code_start_goal(s_drone, group_size, g)
+    drone_ground, drone_ceiling = ground.repeat_interleave(group_size), ceiling.repeat_interleave(group_size)
     for point in (start, goal):
-        point[:, 2] = torch.minimum(torch.maximum(point[:, 2], z_lo), z_hi)
+        point[:, 2] = torch.minimum(torch.maximum(point[:, 2], drone_ground + CODE_START_GOAL_CLEARANCE),
+                                    drone_ceiling - CODE_START_GOAL_CLEARANCE)
 
     scaffold_on = scaffold and bool(torch.rand(1, generator=g) < CODE_SCAFFOLD_PROBABILITY)
     if scaffold_on:
         bars = _code_scaffold(g, B, v_max)
     if yaw_rotation:   # drawn last: the rest of the scene is the same with or without it
         yaw = _uniform(g, (B,), -CODE_YAW, CODE_YAW)
-        parts, start, goal = _rotate_about_origin(parts, start, goal, yaw)
+        parts, start, goal = _rotate_about_origin(parts, start, goal, yaw, group_size)
     if scaffold_on:
         parts["cylinders"] = torch.cat([parts["cylinders"], bars[0]], dim=1)
         parts["cylinders_h"] = torch.cat([parts["cylinders_h"], bars[1]], dim=1)
-    for point in (start, goal):
-        parts = _empty_near(parts, point, CODE_START_GOAL_CLEARANCE)
+    for j in range(group_size):  # the starts and goals of every drone of the scene's group
+        for point in (start[j::group_size], goal[j::group_size]):
+            parts = _empty_near(parts, point, CODE_START_GOAL_CLEARANCE)
     return parts, ground, ceiling, start, goal
+
+
+def code_start_goal(x_scale: torch.Tensor, group_size: int, generator: torch.Generator):
+    """The published code's start and goal of B = len(x_scale) drones in groups of G:
+        start = (x0 s, y0 l, z) + N(0, 0.1^2 I),   goal = (x1 s, y1 l, z) + N(0, 0.1^2 I),
+    (x0, y0) = CODE_STARTS[b mod 8], (x1, y1) = CODE_GOALS[b mod 8], s the x scale [B],
+    l ~ U(0.5, 1.5) one per group, z ~ U(-0.5, 0.5) per drone (`env_cuda.py`, `reset`:
+    `p_init * scale + randn * 0.1`). The obstacles' lateral stretch (v_max + 4) / s does
+    not apply. Draws, in this order: l [B / G], z [B], the start's jitter [B, 3], the
+    goal's [B, 3]. Returns (start [B, 3], goal [B, 3]) in float64."""
+    f64 = torch.float64
+    B, G = x_scale.shape[0], int(group_size)
+    index = torch.arange(B) % len(CODE_STARTS)
+    lateral = _uniform(generator, (B // G,), *CODE_START_GOAL_LATERAL).repeat_interleave(G)
+    z = _uniform(generator, (B,), *CODE_START_GOAL_Z)
+    factor = torch.stack([x_scale.to(f64), lateral, z], -1)
+    one = torch.ones(B, 1, dtype=f64)
+    start = torch.cat([torch.tensor(CODE_STARTS, dtype=f64)[index], one], -1) * factor
+    goal = torch.cat([torch.tensor(CODE_GOALS, dtype=f64)[index], one], -1) * factor
+    start = start + CODE_START_GOAL_JITTER * torch.randn(B, 3, generator=generator, dtype=f64)
+    goal = goal + CODE_START_GOAL_JITTER * torch.randn(B, 3, generator=generator, dtype=f64)
+    return start, goal
 
 
 def _code_scaffold(g, B, v_max):
@@ -480,23 +509,26 @@ def _code_scaffold(g, B, v_max):
     return vertical, horizontal
 
 
-def _rotate_about_origin(parts, start, goal, yaw):
-    """Spheres, box centres, vertical cylinders, start and goal turned by yaw [B] about
-    the world z axis; horizontal cylinders unchanged (their axis stays along y)."""
-    c, s = torch.cos(yaw)[:, None], torch.sin(yaw)[:, None]
+def _rotate_about_origin(parts, start, goal, yaw, group_size=1):
+    """Spheres, box centres, vertical cylinders (scene b) and the starts and goals of
+    scene b's G drones turned by yaw [B] about the world z axis; horizontal cylinders
+    unchanged (their axis stays along y)."""
     parts = dict(parts)
     for key in ("spheres", "cylinders", "boxes"):
         rows = parts[key].clone()
-        x, y = rows[..., 0].clone(), rows[..., 1].clone()
-        rows[..., 0], rows[..., 1] = c * x - s * y, s * x + c * y
+        rows[..., 0], rows[..., 1] = _turn(rows[..., 0], rows[..., 1], yaw[:, None])
         parts[key] = rows
     points = []
     for p in (start, goal):
         p = p.clone()
-        x, y = p[:, 0:1].clone(), p[:, 1:2].clone()
-        p[:, 0:1], p[:, 1:2] = c * x - s * y, s * x + c * y
+        p[:, 0], p[:, 1] = _turn(p[:, 0], p[:, 1], yaw.repeat_interleave(group_size))
         points.append(p)
     return parts, points[0], points[1]
+
+
+def _turn(x, y, yaw):
+    c, s = torch.cos(yaw), torch.sin(yaw)
+    return c * x - s * y, s * x + c * y
 
 
 def _clear_around(centre, radius, spheres, boxes, cylinders, cylinders_h):

@@ -28,14 +28,13 @@ def random_state_and_params(B, seed=0, dtype=torch.float64):
                        rn(B, 3) * 3 + torch.tensor([0, 0, 9.8], dtype=torch.float64),
                        rn(B, 3) * 3 + torch.tensor([0, 0, 9.8], dtype=torch.float64),
                        R.reshape(B, 9)], dim=1)
-    heading = rn(B, 3)
-    heading[:, 2] = 0
-    heading = heading / heading.norm(dim=1, keepdim=True)
+    heading = rn(B, 3) * 6  # the raw target vector t: any length, any direction
     rand = lambda *s: torch.rand(*s, generator=g, dtype=torch.float64)
     params = dyn.pack_params(
         dt=1 / 15 + 0.007 * rn(B), latency_lambda=12 + 1.2 * rn(B), thrust_scale=1 + 0.01 * rn(B),
         drag_quadratic=0.01 + 0.005 * rand(B), drag_linear=0.3 + 0.15 * rand(B), drag_linear_up=0.2 + 0.2 * rand(B),
-        wind=rn(B, 3), disturbance=0.2 * rn(B, 3), heading=heading, yaw_rate=6.0, gravity=(0.0, 0.0, -9.80665))
+        wind=rn(B, 3), disturbance=0.2 * rn(B, 3), heading=heading, yaw_rate=6.0, gravity=(0.0, 0.0, -9.80665),
+        yaw_inertia=5.0 * rand(B))
     action = rn(B, 3) * 3 + torch.tensor([0, 0, 9.8], dtype=torch.float64)
     return state.to(dtype).contiguous(), action.to(dtype).contiguous(), params.to(dtype).contiguous()
 

@@ -88,7 +88,7 @@ def test_train_help_lists_docstrings_defaults_and_choices(capsys):
                  "Delta t, the control period in seconds", "theta_1 (1/m), quadratic drag"):
         assert text in out
     assert "--decay-alpha FLOAT" in out and "[default: 0.92 (paper," in out and "; bptt 0]" in out
-    assert "--decay-mode {state,position_velocity}" in out
+    assert "--decay-mode {state,position_velocity,code}" in out
     assert "--preset {" in out and all(p in out for p in ("paper", "quick", "odometry-free", "bptt", "tiny"))
     assert "--iters INT" in out and "quick 300" in out
     assert "--config FILE.json" in out

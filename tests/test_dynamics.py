@@ -33,7 +33,7 @@ def test_forward_matches_twin_over_150_random_steps():
 
 
 @pytest.mark.parametrize("decay_alpha, decay_mode", [(0.0, "state"), (0.92, "state"),
-                                                     (0.92, "position_velocity")])
+                                                     (0.92, "position_velocity"), (0.92, "code")])
 def test_backward_matches_twin_autograd_over_rollout(decay_alpha, decay_mode):
     state, _, params = random_state_and_params(6, seed=4)
     g = torch.Generator().manual_seed(5)
@@ -55,7 +55,7 @@ def test_backward_matches_twin_autograd_over_rollout(decay_alpha, decay_mode):
 
 @pytest.mark.parametrize("batch", [64, dyn.SERIAL_BELOW])  # the serial and the parallel loop
 @pytest.mark.parametrize("decay_alpha, decay_mode", [(0.0, "state"), (0.92, "state"),
-                                                     (0.92, "position_velocity")])
+                                                     (0.92, "position_velocity"), (0.92, "code")])
 def test_step_gradient_equals_twin_autograd_to_1e_12(batch, decay_alpha, decay_mode):
     """One step's backward (Taichi autodiff, then the decay) against torch autograd of
     the twin, both float64, over every state and action component."""
@@ -144,9 +144,9 @@ def test_decayed_gradient_scales_by_exp_alpha_dt_per_transition():
     assert checked >= steps - 3
 
 
-def test_position_velocity_decay_follows_published_rule():
-    """Published code: only gradients carried into p and v are scaled by e^{-alpha dt};
-    checked against the twin with exactly that rule, and shown to differ from "state"."""
+def test_position_velocity_decay_scales_only_the_p_and_v_gradients():
+    """Only the gradients carried into p and v are scaled by e^{-alpha dt}: checked
+    against the twin with exactly that rule above, and shown to differ from "state"."""
     pv, _ = _final_position_grads(0.92, "position_velocity")
     st, _ = _final_position_grads(0.92, "state")
     plain, _ = _final_position_grads(0.0, "state")
@@ -155,6 +155,37 @@ def test_position_velocity_decay_follows_published_rule():
     # Earlier actions are scaled less than in "state" mode (u_hat and a carry gradient undecayed).
     assert (pv[:-3].abs() >= st[:-3].abs() - 1e-12).all()
     assert (pv[:-3].abs() <= plain[:-3].abs() + 1e-12).all()
+
+
+def test_code_decay_scales_only_the_identity_paths_of_p_and_v():
+    """The published code's g_decay: d p_N / d p_0 = e^{-alpha sum dt} I (p feeds only
+    p), while v's gradient through p (the v dt term) is not decayed, so d p_N / d v_0
+    lies between the "state" mode's and the undecayed one."""
+    cfg = SimConfig(batch_size=2, dt_jitter=0.0, decay_alpha=0.92, decay_mode="code")
+    steps = 20
+    env = QuadEnv(cfg, seed=8, dtype=torch.float64).reset(scene=None)
+    start = env.state.detach().clone().requires_grad_(True)
+    env.state = start
+    for _ in range(steps):
+        env.step(torch.tensor([[0.5, 0.0, 9.8], [0.0, -0.3, 9.9]], dtype=torch.float64))
+    env.p[:, 0].sum().backward()
+    factor = math.exp(-0.92 * cfg.dt * steps)
+    torch.testing.assert_close(start.grad[:, dyn.P], torch.full((2,), factor, dtype=torch.float64),
+                               rtol=DECAY_LAW, atol=0)
+    plain = torch.autograd.functional.jacobian(
+        lambda s: _fly_from(s, SimConfig(batch_size=2, dt_jitter=0.0, decay_alpha=0.0), steps), start.detach())
+    state_mode = torch.autograd.functional.jacobian(
+        lambda s: _fly_from(s, SimConfig(batch_size=2, dt_jitter=0.0, decay_alpha=0.92), steps), start.detach())
+    code_dv = start.grad[:, dyn.V]
+    assert (code_dv > state_mode[:, dyn.V] + 1e-9).all() and (code_dv < plain[:, dyn.V] + 1e-12).all()
+
+
+def _fly_from(state, cfg, steps):
+    env = QuadEnv(cfg, seed=8, dtype=torch.float64).reset(scene=None)
+    env.state = state
+    for _ in range(steps):
+        env.step(torch.tensor([[0.5, 0.0, 9.8], [0.0, -0.3, 9.9]], dtype=torch.float64))
+    return env.p[:, 0].sum()
 
 
 def test_forward_is_unchanged_by_decay():
@@ -172,7 +203,8 @@ def test_pack_params_places_each_quantity_at_its_param_column():
     columns = {"dt": dyn.PARAM_DT, "latency_lambda": dyn.PARAM_LAMBDA, "thrust_scale": dyn.PARAM_THRUST_SCALE,
                "drag_quadratic": dyn.PARAM_DRAG_QUAD, "drag_linear": dyn.PARAM_DRAG_LIN,
                "drag_linear_up": dyn.PARAM_DRAG_LIN_UP, "wind": dyn.PARAM_WIND, "disturbance": dyn.PARAM_DISTURBANCE,
-               "heading": dyn.PARAM_HEADING, "yaw_rate": dyn.PARAM_YAW_RATE, "gravity": dyn.PARAM_GRAVITY}
+               "heading": dyn.PARAM_HEADING, "yaw_rate": dyn.PARAM_YAW_RATE, "gravity": dyn.PARAM_GRAVITY,
+               "yaw_inertia": dyn.PARAM_YAW_INERTIA}
     assert params.shape == (B, dyn.PARAM_DIM) and set(columns) == set(per_env)
     for name, value in per_env.items():
         torch.testing.assert_close(params[:, columns[name]:columns[name] + value.reshape(B, -1).shape[1]],

@@ -55,10 +55,12 @@ def test_reset_draws_initial_velocity_and_command_noise_around_hover():
     # attitude as the dynamics sets it: up along the thrust, forward towards the goal
     torch.testing.assert_close(env.R[:, :, 2], env.u_hat / env.u_hat.norm(dim=1, keepdim=True))
     torch.testing.assert_close(env.R.transpose(1, 2) @ env.R, torch.eye(3, dtype=F64).expand(LARGE, 3, 3))
-    # forward: the goal's direction +x made orthogonal to up (in the plane of the two)
-    h = torch.tensor([1.0, 0.0, 0.0], dtype=F64).expand(LARGE, 3)
-    assert ((env.R[:, :, 0] * torch.cross(h, env.R[:, :, 2], dim=1)).sum(1).abs() < 1e-12).all()
-    assert (env.R[:, 0, 0] > 0.99).all()
+    # forward: the goal's direction +x plus N(0, 0.2^2) per axis, made orthogonal to up
+    # (tests/test_recipe.py checks the construction against the published code's)
+    forward = env.R[:, :, 0]
+    assert (forward[:, 0] > 0.3).all() and float(forward[:, 0].mean()) > 0.95
+    yaw = torch.atan2(forward[:, 1], forward[:, 0])
+    assert abs(float(yaw.mean())) < 0.02 and 0.17 < float(yaw.std()) < 0.23
     # the disturbance starts stationary
     for axis in range(3):
         assert_normal(env.disturbance[:, axis], 0.0, 0.2)
@@ -173,7 +175,7 @@ def test_each_environment_turns_towards_the_heading_at_its_own_yaw_rate():
     cfg = SimConfig(batch_size=6, dt_jitter=0.0, latency_lambda_std=0.0, thrust_error_std=0.0,
                     drag_quadratic_spread=0.0, drag_linear_spread=0.0, wind_std=(0.0, 0.0, 0.0),
                     disturbance_std=0.0, initial_velocity_std=0.0, initial_command_std=0.0,
-                    yaw_rate_std=2.0)
+                    initial_heading_std=0.0, yaw_rate_std=2.0, yaw_inertia=0.0)
     env = reset_env(cfg, seed=4)
     assert env.yaw_rate.unique().numel() == 6
     hover = torch.tensor([[0.0, 0.0, cfg.gravity]] * 6, dtype=F64)

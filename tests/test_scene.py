@@ -288,20 +288,26 @@ def test_code_roof_underside_and_tree_canopies():
 
 def test_code_start_and_goal_cross_the_corridor_in_both_directions():
     scene, start, goal, v_max = code_scenes(256, 14)
-    s, w = tsc.code_x_scale(v_max), tsc.code_y_stretch(v_max)
+    s = tsc.code_x_scale(v_max)
     forward = goal[:, 0] > start[:, 0]
     assert forward.double().mean() == 0.5
-    pattern = torch.tensor(tsc.CODE_START_GOAL_PATTERNS, dtype=torch.float64)[torch.arange(256) % 8]
-    jitter_s = start[:, :2] - pattern[:, :2] * torch.stack([s, w], -1)
-    jitter_g = goal[:, :2] - pattern[:, 2:] * torch.stack([s, w], -1)
+    index = torch.arange(256) % 8
+    starts, goals = (torch.tensor(p, dtype=torch.float64)[index] for p in (tsc.CODE_STARTS, tsc.CODE_GOALS))
+    jitter_s = start[:, 0] - starts[:, 0] * s
+    jitter_g = goal[:, 0] - goals[:, 0] * s
     for j in (jitter_s, jitter_g):
         assert j.abs().max() < 0.5 and 0.08 < j.std() < 0.12
+    # y: the pattern's times one lateral factor U(0.5, 1.5) shared by start and goal, not the
+    # obstacles' stretch: a lateral offset of 2 or 6 m times that factor at every speed.
+    lateral_s, lateral_g = start[:, 1] / starts[:, 1], goal[:, 1] / goals[:, 1]
+    assert ((lateral_s - lateral_g).abs() < 0.5 / 1.0).all()
+    assert lateral_s.min() > 0.5 - 0.4 and lateral_s.max() < 1.5 + 0.4
     # z ~ U(-0.5, 0.5) shared by start and goal, plus the jitter, kept 0.5 m above the ground.
     torch.testing.assert_close((start[:, 2] - goal[:, 2]).std(), torch.tensor(0.1 * 2 ** 0.5, dtype=torch.float64),
                                atol=0.03, rtol=0)
     for z in (start[:, 2], goal[:, 2]):
         assert z.min() >= -0.5 - 1e-12 and z.max() <= 0.5 + 0.5
-    assert (goal[:, 0] - start[:, 0]).abs().min() > 9 - 1
+    assert (goal[:, 0] - start[:, 0]).abs().min() > 8 - 0.5
     # Start and goal are free of obstacles: every surface (ground and roof too) >= 0.5 m away.
     assert obstacle_distance(scene, start).min() >= 0.5 - 1e-9 and obstacle_distance(scene, goal).min() >= 0.5 - 1e-9
 
@@ -337,11 +343,14 @@ def test_code_ground_voxels_add_half_buried_spheres_and_flat_ground_boxes():
     scene, _, _, v_max = code_scenes(64, 18, ground_voxels=True)
     assert scene.boxes.shape[1] == 30 + 10 and scene.spheres.shape[1] == 30
     ground_spheres = scene.spheres[:, :2]
+    emptied = ground_spheres[..., 3] == 0  # a surface within 0.5 m of a start or goal
+    assert emptied.double().mean() < 0.2
+    ground_spheres = ground_spheres[~emptied]
     r, cz = ground_spheres[..., 3], ground_spheres[..., 2]
     assert r.min() >= 8 and r.max() <= 14
     footprint = (r.square() - (cz + 1).square()).sqrt()
     assert (cz < -1).all() and footprint.min() >= 2 - 1e-9 and footprint.max() <= 6 + 1e-9
-    s = tsc.code_x_scale(v_max)[:, None]
+    s = tsc.code_x_scale(v_max)[:, None].expand(64, 2)[~emptied]
     x = ground_spheres[..., 0]
     # Footprint kept 0.3 m inside [0, 8 s] where it fits (else at the upper bound, as in the code).
     lo, hi = footprint + 0.3, 8 * s - 0.3 - footprint

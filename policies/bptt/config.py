@@ -25,6 +25,7 @@ VELOCITY_WINDOWS = ("forward", "trailing")
 SMOOTHNESS_TARGETS = ("command", "acceleration")
 DEPTH_TIMINGS = ("previous", "same")
 SCENE_DISTRIBUTIONS = ("code", "legacy")
+SWARM_GRADIENTS = ("own", "both")
 EXTRA_FAMILIES = tuple(name for name in scene_family_names() if name != "random")
 """Evaluation families a run may mix into its training scenes (`extra_family`)."""
 RETIRED_FIELDS = ("split_obstacle_loss", "obstacle_split_weights")
@@ -120,6 +121,10 @@ class TrainConfig:
     drone_height_ratio: float = DRONE_HEIGHT_RATIO
     """The drone spheroid's vertical semi-axis over r (published code 1/2: the quadric
     x^2 + y^2 + 4 z^2 = r^2)."""
+    swarm_gradient: str = "own"
+    """Which drone the distance to another drone of the group is differentiated for:
+    "own" (the drone's own position; the other is held fixed, as in the published code)
+    or "both" (the exact derivative: the avoidance loss pushes both drones apart)."""
     loss_velocity: float = 1.0
     """lambda_v, weight of the velocity-tracking term."""
     loss_obstacle: float = 2.0
@@ -258,7 +263,7 @@ class TrainConfig:
             raise bad("approach_speed_min", "must be <= 100 m/s")
         for name, allowed in (("obstacle_loss", OBSTACLE_LOSSES), ("velocity_window", VELOCITY_WINDOWS),
                               ("smoothness_on", SMOOTHNESS_TARGETS), ("depth_timing", DEPTH_TIMINGS),
-                              ("scene_distribution", SCENE_DISTRIBUTIONS)):
+                              ("scene_distribution", SCENE_DISTRIBUTIONS), ("swarm_gradient", SWARM_GRADIENTS)):
             if getattr(self, name) not in allowed:
                 raise bad(name, f"must be one of {', '.join(allowed)}")
         if not 0 <= self.yaw_drift_deg_per_s <= 90:

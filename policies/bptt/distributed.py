@@ -88,7 +88,8 @@ class Share:
 
         B = cfg.batch_size
         generator = iteration_generator(cfg.seed, iteration)
-        swarm = draw_swarm(cfg.group_sizes, cfg.drone_radius_range, cfg.drone_height_ratio, generator)
+        swarm = draw_swarm(cfg.group_sizes, cfg.drone_radius_range, cfg.drone_height_ratio, generator,
+                           cfg.swarm_gradient == "both")
         G = 1 if swarm is None else swarm.group_size
         lo, hi = self.bounds(B, G)
         if hi == lo:

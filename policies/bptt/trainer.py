@@ -137,7 +137,8 @@ def episode_env(cfg: TrainConfig, iteration: int, env_type=QuadEnv) -> Episodes:
     """The environments of `iteration`, reset: scenes, dynamics and noise drawn from
     (seed, iteration)."""
     generator = iteration_generator(cfg.seed, iteration)
-    swarm = draw_swarm(cfg.group_sizes, cfg.drone_radius_range, cfg.drone_height_ratio, generator)
+    swarm = draw_swarm(cfg.group_sizes, cfg.drone_radius_range, cfg.drone_height_ratio, generator,
+                       cfg.swarm_gradient == "both")
     scene, start, goal, max_speed, margin = draw_episodes(cfg, generator, swarm)
     env = env_type(cfg.sim, seed=int(torch.randint(0, 2**62, (1,), generator=generator)))
     env.reset(start=start, goal=goal, scene=scene, swarm=swarm)
