@@ -9,7 +9,7 @@ _os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")  # keep stdout for our
 # GOMP_SPINCOUNT set by the user wins.
 _os.environ.setdefault("GOMP_SPINCOUNT", "30000")
 from ._ti import device, init
-from .config import SimConfig
+from .config import Airframe, SimConfig
 from .distance import nearest_point, obstacle_distance
 from .env import QuadEnv
 from .eval_scenes import SCENE_FAMILIES, scene_family, scene_family_names
@@ -18,7 +18,7 @@ from .scene import Scene, load_scene, save_scene
 from .training_scenes import random_scenes
 
 __version__ = "0.1.0"
-__all__ = ["init", "device", "SimConfig", "QuadEnv", "__version__",
+__all__ = ["init", "device", "SimConfig", "Airframe", "QuadEnv", "__version__",
            "Scene", "load_scene", "save_scene", "random_scenes",
            "SCENE_FAMILIES", "scene_family", "scene_family_names",
            "NO_HIT_DEPTH", "camera_rotation", "depth_to_policy_input", "render_depth",

@@ -3,12 +3,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 DECAY_MODES = ("state", "position_velocity", "code")
 DISTURBANCE_PROCESSES = ("code", "ou")
 CAMERA_FOV_DRAWS = ("environment", "batch")
 DT_DRAWS = ("batch", "environment")
+DYNAMICS_MODELS = ("point-mass", "rigid")
 GRAVITY = 9.80665
 MAX_BATCH_SIZE = 1 << 20
 MAX_DEPTH_SIZE = 4096
@@ -40,6 +41,83 @@ def _type_error(value, default) -> str | None:
     if isinstance(default, str):
         return None if isinstance(value, str) else "must be a string"
     return None
+
+
+@dataclass
+class Airframe:
+    """The full quadrotor of `dynamics="rigid"` (`taichi_quad.rigid`): a 250-size (5-inch)
+    racing quadrotor by default. Mass, arm and thrust-to-weight are typical of that class
+    (0.6-0.9 kg with battery, 125 mm from centre to motor, 3-6 times its weight); the
+    inertia is a lumped estimate (four 35 g motor-propeller units at the arm's end and a
+    0.61 kg central body of 15 x 5 x 5 cm give diag(1.3, 2.4, 3.5) g m^2, rounded up for
+    battery and frame to diag(2.5, 2.5, 4.5) g m^2); kappa 0.016 m and the 30 ms motor
+    time constant are typical of 5-inch propellers; the gains make the rate loop about 4x
+    faster than the attitude loop. Spreads are relative, drawn per environment at reset
+    as U(1 - spread, 1 + spread) when `SimConfig.randomize` is on."""
+    mass: float = 0.75
+    """m (kg)."""
+    inertia: tuple[float, float, float] = (2.5e-3, 2.5e-3, 4.5e-3)
+    """Diagonal inertia (J_xx, J_yy, J_zz) about the body's forward, left, up axes (kg m^2)."""
+    arm: float = 0.125
+    """Distance from the centre to each motor (m), motors in an X."""
+    torque_coefficient: float = 0.016
+    """kappa (m): a motor's reaction torque about the up axis per newton of its thrust."""
+    motor_time_constant: float = 0.03
+    """tau_m (s) of the motors' first-order thrust response."""
+    thrust_to_weight: float = 4.0
+    """The four motors' largest total thrust over m g; each is clamped to [0, this m g / 4]."""
+    attitude_gain: tuple[float, float] = (10.0, 4.0)
+    """K_R (1/s) of the attitude P loop: roll and pitch, yaw."""
+    rate_gain: tuple[float, float] = (40.0, 15.0)
+    """K_w (1/s) of the body-rate P loop: roll and pitch, yaw."""
+    mass_spread: float = 0.1
+    """Relative spread of the mass (the thrust-to-weight ratio follows the drawn mass)."""
+    inertia_spread: float = 0.2
+    """Relative spread of each inertia component."""
+    motor_time_constant_spread: float = 0.2
+    """Relative spread of the motor time constant."""
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """ValueError naming the first invalid field."""
+        def bad(name: str, why: str) -> ValueError:
+            return ValueError(f"Airframe.{name} = {getattr(self, name)!r}: {why}")
+
+        defaults = {f.name: f.default for f in dataclasses.fields(Airframe)}
+        for name, default in defaults.items():
+            why = _type_error(getattr(self, name), default)
+            if why:
+                raise bad(name, why)
+        for name in ("mass", "arm", "torque_coefficient", "motor_time_constant"):
+            if not 0 < getattr(self, name) <= 100:
+                raise bad(name, "must be > 0 and <= 100")
+        if any(not 0 < j <= 100 for j in self.inertia):
+            raise bad("inertia", "must be three numbers in (0, 100] kg m^2")
+        if not 1 < self.thrust_to_weight <= 100:
+            raise bad("thrust_to_weight", "must be > 1 (it must hover) and <= 100")
+        for name in ("attitude_gain", "rate_gain"):
+            if any(not 0 < k <= 1e4 for k in getattr(self, name)):
+                raise bad(name, "must be two gains in (0, 10000] 1/s")
+        for name in ("mass_spread", "inertia_spread", "motor_time_constant_spread"):
+            if not 0 <= getattr(self, name) < 1:
+                raise bad(name, "must be in [0, 1) (a relative spread)")
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Airframe:
+        if isinstance(d, Airframe):
+            return d
+        if not isinstance(d, dict):
+            raise ValueError(f"airframe must be a dict of Airframe fields, got {type(d).__name__}")
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown Airframe fields: {sorted(unknown)}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
 @dataclass
@@ -147,6 +225,13 @@ class SimConfig:
     hover + n, n ~ N(0, std^2) (code: 0.1), a_0 = n and the up axis along u_hat_0."""
     randomize: bool = True
     """Draw the per-environment parameters above; False flies the nominal model."""
+    dynamics: str = "point-mass"
+    """"point-mass": the paper's model (`taichi_quad.dynamics`); "rigid": the full
+    quadrotor with its flight controller in the loop (`taichi_quad.rigid`, `airframe`)."""
+    rigid_substeps: int = 20
+    """Substeps of the rigid model's inner loop per control step (20 at 15 Hz: 300 Hz)."""
+    airframe: Airframe = field(default_factory=Airframe)
+    """The rigid model's quadrotor (mass, inertia, motors, flight-controller gains)."""
 
     def __post_init__(self) -> None:
         self.validate()
@@ -216,6 +301,13 @@ class SimConfig:
             raise bad("depth_noise_std", "must be in [0, 100]")
         if not 0 <= self.gravity <= 1e3:
             raise bad("gravity", "must be in [0, 1000] m/s^2")
+        if self.dynamics not in DYNAMICS_MODELS:
+            raise bad("dynamics", f"must be one of {DYNAMICS_MODELS}")
+        if not 1 <= self.rigid_substeps <= 200:
+            raise bad("rigid_substeps", "must be in [1, 200]")
+        if not isinstance(self.airframe, Airframe):
+            raise bad("airframe", "must be an Airframe")
+        self.airframe.validate()
 
     def replace(self, **changes) -> SimConfig:
         return dataclasses.replace(self, **changes)
@@ -223,6 +315,7 @@ class SimConfig:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["wind_std"] = list(self.wind_std)
+        d["airframe"] = self.airframe.to_dict()
         return d
 
     @classmethod
@@ -234,4 +327,6 @@ class SimConfig:
         d = dict(d)
         if "wind_std" in d:
             d["wind_std"] = tuple(d["wind_std"])
+        if "airframe" in d:
+            d["airframe"] = Airframe.from_dict(d["airframe"])
         return cls(**d)

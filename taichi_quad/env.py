@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import torch
 
-from . import _ti
+from . import _ti, rigid
 from . import dynamics as dyn
 from .config import SimConfig
 
@@ -107,6 +107,14 @@ class QuadEnv:
             disturbance=self.disturbance, heading=(1.0, 0.0, 0.0), yaw_rate=self.yaw_rate,
             gravity=(0.0, 0.0, -c.gravity), yaw_inertia=c.yaw_inertia, batch_size=B,
             dtype=self.dtype).to(self.device)
+        self._airframe = None
+        if c.dynamics == "rigid":  # drawn only for the rigid model: the point mass's draws stay as they were
+            af = c.airframe
+            self.mass_scale = 1.0 + on * af.mass_spread * (2 * self._rand(B) - 1)
+            self.inertia_scale = 1.0 + on * af.inertia_spread * (2 * self._rand(B, 3) - 1)
+            self.motor_tau_scale = 1.0 + on * af.motor_time_constant_spread * (2 * self._rand(B) - 1)
+            self._airframe = rigid.pack_airframe(af, c.gravity, self.mass_scale, self.inertia_scale,
+                                                 self.motor_tau_scale, batch_size=B, dtype=self.dtype).to(self.device)
 
     # -- episode --------------------------------------------------------------------------
     def reset(self, start: torch.Tensor | None = None, goal: torch.Tensor | None = None,
@@ -172,9 +180,12 @@ class QuadEnv:
         heading = to_goal / to_goal.norm(dim=1, keepdim=True).clamp(min=1e-9) + heading_noise
         forward = orthogonal_forward(heading, up)
         rotation = torch.stack([forward, torch.cross(up, forward, dim=1), up], dim=2)
-        self.state = torch.cat([
-            start, velocity, command_noise, u_hat, u_hat,
-            rotation.reshape(B, 9)], dim=1).contiguous()
+        columns = [start, velocity, command_noise, u_hat, u_hat, rotation.reshape(B, 9)]
+        if self._airframe is not None:  # at rest, each motor holding a quarter of the command
+            mass = self._airframe[:, rigid.AF_MASS:rigid.AF_MASS + 1]
+            share = mass * u_hat.norm(dim=1, keepdim=True) / (4 * self.thrust_scale[:, None].to(self.device, dt))
+            columns += [torch.zeros(B, 3, dtype=dt, device=self.device), share.expand(B, 4)]
+        self.state = torch.cat(columns, dim=1).contiguous()
         self.step_count = 0
         self.time = torch.zeros(B, dtype=torch.float64)
         self.last_dt = torch.full((B,), self.config.dt, dtype=torch.float64)
@@ -234,7 +245,11 @@ class QuadEnv:
         params[:, dyn.PARAM_DISTURBANCE:dyn.PARAM_DISTURBANCE + 3] = self.disturbance.to(params.device)
         params[:, dyn.PARAM_HEADING:dyn.PARAM_HEADING + 3] = heading.detach()
         c = self.config
-        state = dyn.dynamics_step(self.state, action, params, c.decay_alpha, c.decay_mode)
+        if self._airframe is None:
+            state = dyn.dynamics_step(self.state, action, params, c.decay_alpha, c.decay_mode)
+        else:
+            state = rigid.rigid_step(self.state, action, params, self._airframe, c.rigid_substeps,
+                                     c.decay_alpha, c.decay_mode)
         i = _first_nonfinite_row(state)
         if i is not None:
             parts = [name for name, lo in (("position", dyn.P), ("velocity", dyn.V), ("acceleration", dyn.A),
@@ -316,3 +331,19 @@ class QuadEnv:
     def R(self) -> torch.Tensor:
         """Attitude [B, 3, 3]: columns are the forward, left and up axes (world frame)."""
         return self.state[:, dyn.ROT:dyn.ROT + 9].reshape(-1, 3, 3)
+
+    @property
+    def omega(self) -> torch.Tensor:
+        """Body rates [B, 3] (rad/s, body frame) of the rigid model."""
+        self._need_rigid("omega")
+        return self.state[:, rigid.OMEGA:rigid.OMEGA + 3]
+
+    @property
+    def motor_thrusts(self) -> torch.Tensor:
+        """The four motors' thrusts [B, 4] (N) of the rigid model."""
+        self._need_rigid("motor_thrusts")
+        return self.state[:, rigid.MOTORS:rigid.MOTORS + 4]
+
+    def _need_rigid(self, name: str) -> None:
+        if self.config.dynamics != "rigid":
+            raise AttributeError(f"{name} exists only for SimConfig(dynamics='rigid'), not {self.config.dynamics!r}")

@@ -103,8 +103,8 @@ def _config_fields():
     seen = set()
     for cls, instance in ((TrainConfig, train), (SimConfig, sim)):
         for f in dataclasses.fields(cls):
-            if f.name == "sim" or f.name in seen:
-                continue
+            if f.name in seen or dataclasses.is_dataclass(getattr(instance, f.name)):
+                continue  # sim, SimConfig.airframe: set through --config or the Python API
             seen.add(f.name)
             yield f.name, cls, getattr(instance, f.name)
 
