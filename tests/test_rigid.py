@@ -1,6 +1,7 @@
 """The full quadrotor (`taichi_quad.rigid`): its NumPy twin over 100 control steps,
 float64 gradcheck of Taichi's autodiff, the decay, hover at exactly m g, the attitude
 step response, and `SimConfig(dynamics="rigid")` in `QuadEnv`."""
+import json
 import math
 
 import numpy as np
@@ -142,3 +143,15 @@ def test_airframe_is_validated_and_round_trips_through_the_config():
     assert again == cfg and again.airframe.rate_gain == (30.0, 10.0)
     assert SimConfig.from_dict({k: v for k, v in SimConfig().to_dict().items()
                                 if k not in ("dynamics", "airframe")}).dynamics == "point-mass"
+
+
+def test_eval_flies_a_point_mass_policy_in_the_rigid_model(tmp_path, capsys):
+    from policies.cli.main import main
+
+    out = tmp_path / "rigid.json"
+    assert main(["eval", "single_agent", "--scenes", "forest", "--speeds", "4", "--episodes", "2",
+                 "--dynamics", "rigid", "--json", str(out), "--quiet"]) == 0
+    report = json.loads(out.read_text())
+    assert report["dynamics"] == "rigid" and report["results"][0]["episodes"] == 2
+    assert main(["eval", "single_agent", "--task", "swap", "--dynamics", "rigid", "--quiet"]) == 2
+    assert "--dynamics applies to --task single" in capsys.readouterr().err

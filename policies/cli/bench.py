@@ -331,8 +331,51 @@ def bench_scaling() -> dict:
     return rows
 
 
+def bench_rigid(batch_size: int = 64) -> dict:
+    """The full quadrotor (`SimConfig(dynamics="rigid")`, its default 20 substeps) against
+    the point mass: one control step forward and backward per step of a 150-step
+    rollout at B = 64, float32 (`rigid_step_fwd_bwd_ms`, `point_mass_step_fwd_bwd_ms`,
+    their ratio); one `paper` training iteration under each model (`train_iter_rigid_s`,
+    `train_iter_point_mass_s`, their ratio), one after the other, twice, medians."""
+    from taichi_quad import QuadEnv, SimConfig
+
+    from ..bptt.config import preset
+    from ..bptt.trainer import make_optimizer, train_iteration
+    from ..network import policy_for
+
+    horizon = 150
+    rows = {}
+    for name, dynamics in (("point_mass", "point-mass"), ("rigid", "rigid")):
+        env = QuadEnv(SimConfig(batch_size=batch_size, dynamics=dynamics), seed=0).reset(scene=None)
+        hover = torch.zeros(batch_size, 3, device=env.device)
+        hover[:, 2] = 9.81
+        start = env.state.clone()
+
+        def rollout_fwd_bwd(env=env, hover=hover, start=start):
+            env.state = start.clone().requires_grad_(True)
+            for _ in range(horizon):
+                env.step(hover)
+            env.p.sum().backward()
+
+        rows[f"{name}_step_fwd_bwd_ms"] = 1e3 * _timeit(rollout_fwd_bwd, 5, warmup=1) / horizon
+    rows["rigid_step_per_point_mass"] = rows["rigid_step_fwd_bwd_ms"] / rows["point_mass_step_fwd_bwd_ms"]
+    iteration = iter(range(10**6))
+    for name, dynamics in (("point_mass", "point-mass"), ("rigid", "rigid")):
+        cfg = preset("paper")
+        cfg = cfg.replace(sim=cfg.sim.replace(dynamics=dynamics))
+        policy = policy_for(cfg)
+        optimizer, _ = make_optimizer(cfg, policy)
+        def one_iteration(cfg=cfg, policy=policy, optimizer=optimizer):
+            train_iteration(cfg, policy, optimizer, next(iteration))
+
+        rows[f"train_iter_{name}_s"] = _timeit(one_iteration, 2, warmup=1)
+    rows["train_iter_rigid_per_point_mass"] = rows["train_iter_rigid_s"] / rows["train_iter_point_mass_s"]
+    return rows
+
+
 BENCHMARKS = {
     "step": bench_step,
+    "rigid": bench_rigid,
     "train": bench_train,
     "render": bench_render,
     "policy": bench_policy,

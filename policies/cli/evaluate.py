@@ -6,6 +6,7 @@ import os
 import sys
 
 from taichi_quad import scene_family_names
+from taichi_quad.config import DYNAMICS_MODELS
 
 from ..bptt.config import MAX_SEED
 from ..evaluation.odometry import BIAS_WALK_STD, SCALE_STD, VELOCITY_INPUTS
@@ -106,6 +107,9 @@ def add_parser(sub) -> None:
                         "default true for a policy trained with velocity input, none without (README, "
                         "'Odometry-free flight')")
     add_drift_options(p)
+    p.add_argument("--dynamics", choices=DYNAMICS_MODELS, default=None,
+                   help="the simulator model the episodes fly in: the paper's point mass or the full quadrotor "
+                        "with its flight controller (taichi_quad.rigid) (default: the checkpoint's own)")
     p.add_argument("--json", metavar="OUT", type=writable_file_path, help="write the results as JSON")
     p.add_argument("--plots", metavar="DIR", type=writable_dir_path, help="write figures into DIR")
     add_quiet(p)
@@ -157,6 +161,9 @@ def run(args) -> int:
             print(f"taichi-quad eval: error: {flag} applies to --task swap, not {args.task}", file=sys.stderr)
             return 2
     if args.task != "single":
+        if args.dynamics is not None:
+            print(f"taichi-quad eval: error: --dynamics applies to --task single, not {args.task}", file=sys.stderr)
+            return 2
         if args.velocity_input is not None:
             print(f"taichi-quad eval: error: --velocity-input applies to --task single, not {args.task}",
                   file=sys.stderr)
@@ -174,7 +181,7 @@ def run(args) -> int:
         report = run_evaluation(args.checkpoint, scenes, args.scene_file or [], args.speeds or list(DEFAULT_SPEEDS),
                                 args.episodes, args.seed, args.plots, args.quiet, drone_radius=args.drone_radius,
                                 time_limit=args.time_limit, velocity_input=args.velocity_input,
-                                drift=drift_model(args), **radius)
+                                drift=drift_model(args), dynamics=args.dynamics, **radius)
     except ValueError as exc:
         print(f"taichi-quad eval: error: {exc}", file=sys.stderr)
         return 2

@@ -171,8 +171,13 @@ def _scene_batches(scenes, scene_files, episodes: int, speed: float, seed: int):
 def evaluate(checkpoint: str, scenes=DEFAULT_SCENES, scene_files=(), speeds=DEFAULT_SPEEDS,
              episodes: int = 64, seed: int = 0, drone_radius: float = 0.15, goal_radius: float = 5.0,
              time_limit: float | None = None, plots_dir: str | None = None, progress=print,
-             velocity_input: str | None = None, drift: DriftModel | None = None) -> dict:
+             velocity_input: str | None = None, drift: DriftModel | None = None,
+             dynamics: str | None = None) -> dict:
+    """Fly `checkpoint` over the families and speeds; `dynamics` ("point-mass" or
+    "rigid"; None: the checkpoint's own) is the simulator model the episodes fly in."""
     policy, cfg = load_policy(checkpoint)
+    if dynamics is not None:
+        cfg = cfg.replace(sim=cfg.sim.replace(dynamics=dynamics))
     feed = {"velocity_input": resolve_velocity_input(policy.use_velocity, velocity_input), "drift": drift}
     results, examples = [], {}
     for speed in speeds:
@@ -185,7 +190,8 @@ def evaluate(checkpoint: str, scenes=DEFAULT_SCENES, scene_files=(), speeds=DEFA
             if progress:
                 progress(format_row(row))
     report = {"results": results, "checkpoint": checkpoint, "seed": seed,
-              "drone_radius": drone_radius, "goal_radius": goal_radius, "velocity_input": feed["velocity_input"]}
+              "drone_radius": drone_radius, "goal_radius": goal_radius, "velocity_input": feed["velocity_input"],
+              "dynamics": cfg.sim.dynamics}
     if feed["velocity_input"] == "drift":
         report["drift"] = dataclasses.asdict(drift or DriftModel())
     if plots_dir:
