@@ -49,6 +49,7 @@ class Trajectory:
     margin: torch.Tensor           # [B]
     start: torch.Tensor            # [B, 3]
     sample_dt: float = 1.0 / 15.0  # time between consecutive samples' instants (velocity sampling)
+    v_loss: torch.Tensor | None = None  # [T, B, 3] the velocity loss's target where it differs from v_set
     depth: list = field(default_factory=list)   # per step [B, 12, 16] (when recorded)
     stem_inputs: list = field(default_factory=list)
     stem_features: list = field(default_factory=list)
@@ -83,7 +84,7 @@ def rollout(policy: CRNNPolicy, env, horizon: int, max_speed: torch.Tensor, marg
             generator: torch.Generator, substeps: int = 10, distance_sampling: str = "chord",
             depth_timing: str = "same", damped_command: bool = True, yaw_drift: torch.Tensor | None = None,
             batched_stem: bool = False, record_depth: bool = False, done_fn=None, odometry=None,
-            reference=None) -> Trajectory:
+            reference=None, loss_target=None) -> Trajectory:
     """Fly `policy` for `horizon` steps in `env` (already reset); see the module docstring.
 
     `yaw_drift [B]` (rad per step): the target vector is frozen at goal - p_0 and turned
@@ -102,6 +103,11 @@ def rollout(policy: CRNNPolicy, env, horizon: int, max_speed: torch.Tensor, marg
     that point, `point - p_fed` clipped, instead of towards the goal (the swap task's
     reference through its gate, `policies.evaluation.swarm`); None: the goal.
 
+    With `loss_target(env, target [B, 3]) -> [B, 3]` (training), the velocity loss's
+    target is that vector, clipped to the maximum speed (`Trajectory.v_loss`), in place
+    of the policy's v_set, whose unclipped vector it receives (e.g.
+    `taichi_quad.detour.detour_target`); the policy still sees v_set.
+
     With `batched_stem` (training), the CNN stem runs without gradient at each step and
     its features become leaves; after `loss.backward()`, `replay_stem` runs the stem
     on the T*B stored inputs in chunks and backpropagates the features' gradients: the
@@ -114,7 +120,8 @@ def rollout(policy: CRNNPolicy, env, horizon: int, max_speed: torch.Tensor, marg
     B, dtype = env.batch_size, env.dtype
     hidden = policy.initial_hidden(B).to(dtype)
     start = env.p.detach().clone()
-    names = ("p", "v", "a", "action", "command", "v_estimate", "v_observed", "v_set", "sample_distance", "dt")
+    names = ("p", "v", "a", "action", "command", "v_estimate", "v_observed", "v_set", "sample_distance", "dt",
+             "v_loss")
     records = {k: [] for k in names}
     traj_extra = {"depth": [], "stem_inputs": [], "stem_features": []}
     sample_dt = env.config.dt / max(substeps - 1, 1)
@@ -151,10 +158,14 @@ def rollout(policy: CRNNPolicy, env, horizon: int, max_speed: torch.Tensor, marg
             target = drifting_target(target, yaw_drift)
             v_set = clip_speed(target, max_speed.to(dtype))
             heading = target.contiguous()
+            plain = target
         else:
             aim = env.goal if reference is None else reference(p_observed.detach())
             v_set = target_velocity(p_observed, aim, max_speed.to(dtype))
             heading = None if odometry is None and reference is None else (aim - p_observed).detach().contiguous()
+            plain = aim - p_observed.detach()
+        if loss_target is not None:
+            records["v_loss"].append(clip_speed(loss_target(env, plain).to(dtype), max_speed.to(dtype)))
         frame = yaw_frame(env.R)
         state = policy_state(observed, frame, v_set, margin, policy.use_velocity)
         # 2. The action.
@@ -181,7 +192,7 @@ def rollout(policy: CRNNPolicy, env, horizon: int, max_speed: torch.Tensor, marg
             done |= done_fn(env.p.detach(), records["sample_distance"][-1].detach().min(dim=1).values)
             if done.all():
                 break
-    stacked = {k: torch.stack(v) for k, v in records.items()}
+    stacked = {k: torch.stack(v) if v else None for k, v in records.items()}
     return Trajectory(goal=env.goal, max_speed=max_speed, margin=margin, start=start,
                       distance=stacked["sample_distance"].min(dim=2).values, sample_dt=sample_dt,
                       **stacked, **traj_extra)

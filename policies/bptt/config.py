@@ -26,6 +26,7 @@ SMOOTHNESS_TARGETS = ("command", "acceleration")
 DEPTH_TIMINGS = ("previous", "same")
 SCENE_DISTRIBUTIONS = ("code", "legacy")
 SWARM_GRADIENTS = ("own", "both")
+VELOCITY_TARGETS = ("goal", "detour")
 EXTRA_FAMILIES = tuple(name for name in scene_family_names() if name != "random")
 """Evaluation families a run may mix into its training scenes (`extra_family`)."""
 RETIRED_FIELDS = ("split_obstacle_loss", "obstacle_split_weights")
@@ -86,6 +87,16 @@ class TrainConfig:
     velocity_window: str = "forward"
     """The 2 s velocity average: "forward" (the next 30 steps, published code; T - 30
     terms) or "trailing" (the last 30 steps)."""
+    velocity_target: str = "goal"
+    """The velocity loss's target: "goal" (v_set, what the policy is given: the paper) or
+    "detour" (ours): where a wall, building or trunk blocks the straight line within
+    `detour_lookahead`, v_set bent towards its nearer edge, or towards the side the drone
+    already slides to (`taichi_quad.detour`); computed from the scene, never fed to the
+    policy, which still sees v_set."""
+    detour_lookahead: float = 6.0
+    """Obstacles further than this (m) along the line to the goal do not bend the "detour" target."""
+    detour_clearance: float = 0.5
+    """The "detour" target aims this far (m) outside the blocking obstacle's edge."""
     smoothness_on: str = "command"
     """The acceleration and jerk penalties act on the "command" (commanded net
     acceleration, published code) or on the simulated "acceleration"."""
@@ -263,9 +274,14 @@ class TrainConfig:
             raise bad("approach_speed_min", "must be <= 100 m/s")
         for name, allowed in (("obstacle_loss", OBSTACLE_LOSSES), ("velocity_window", VELOCITY_WINDOWS),
                               ("smoothness_on", SMOOTHNESS_TARGETS), ("depth_timing", DEPTH_TIMINGS),
-                              ("scene_distribution", SCENE_DISTRIBUTIONS), ("swarm_gradient", SWARM_GRADIENTS)):
+                              ("scene_distribution", SCENE_DISTRIBUTIONS), ("swarm_gradient", SWARM_GRADIENTS),
+                              ("velocity_target", VELOCITY_TARGETS)):
             if getattr(self, name) not in allowed:
                 raise bad(name, f"must be one of {', '.join(allowed)}")
+        if not 0 < self.detour_lookahead <= 100:
+            raise bad("detour_lookahead", "must be > 0 and <= 100 m")
+        if not 0 <= self.detour_clearance <= 10:
+            raise bad("detour_clearance", "must be in [0, 10] m")
         if not 0 <= self.yaw_drift_deg_per_s <= 90:
             raise bad("yaw_drift_deg_per_s", "must be in [0, 90] deg/s")
         if not 0 <= self.ground_bumps <= 100:

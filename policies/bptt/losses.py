@@ -138,7 +138,8 @@ def loss_terms(cfg: TrainConfig, traj: Trajectory) -> dict[str, torch.Tensor]:
     dt = cfg.sim.dt
     clearance, v_c, smooth = _term_inputs(cfg, traj)
     terms = {
-        "loss_velocity": velocity_loss(traj.v, traj.v_set, dt, cfg.velocity_window).mean(),
+        "loss_velocity": velocity_loss(traj.v, traj.v_set if traj.v_loss is None else traj.v_loss, dt,
+                                       cfg.velocity_window).mean(),
         "loss_obstacle": obstacle_loss(clearance, v_c).mean(),
         "loss_clearance": clearance_loss(clearance, v_c).mean(),
         "loss_collision": collision_loss(clearance, v_c).mean(),
@@ -173,7 +174,8 @@ def step_loss_terms(cfg: TrainConfig, traj: Trajectory, horizon: int | None = No
     v_bar = moving_average(traj.v, average_window(dt, horizon or traj.v.shape[0]))
     pairs = torch.stack([smooth[:-1], smooth[1:]])                       # [2, T-1, B, 3]
     return {
-        "loss_velocity": _per_step(lambda v, s: velocity_loss(v, s, dt, "trailing"), v_bar, traj.v_set),
+        "loss_velocity": _per_step(lambda v, s: velocity_loss(v, s, dt, "trailing"), v_bar,
+                                   traj.v_set if traj.v_loss is None else traj.v_loss),
         "loss_obstacle": _per_step(obstacle_loss, clearance, v_c),
         "loss_clearance": _per_step(clearance_loss, clearance, v_c),
         "loss_collision": _per_step(collision_loss, clearance, v_c),

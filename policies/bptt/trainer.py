@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import torch
 
 from taichi_quad import QuadEnv, random_scenes
+from taichi_quad.detour import detour_target
 from taichi_quad.env import NonFiniteStateError
 from taichi_quad.eval_scenes import scene_family
 from taichi_quad.swarm import draw_swarm
@@ -148,11 +149,26 @@ def episode_env(cfg: TrainConfig, iteration: int, env_type=QuadEnv) -> Episodes:
 
 
 def fly(cfg: TrainConfig, policy: CRNNPolicy, episodes: Episodes, batched_stem: bool = False) -> Trajectory:
-    """Roll the episodes out for `cfg.horizon` steps with the config's sensing, sampling and command."""
+    """Roll the episodes out for `cfg.horizon` steps with the config's sensing, sampling,
+    command and velocity-loss target."""
     return rollout(policy, episodes.env, cfg.horizon, episodes.max_speed, episodes.margin, episodes.generator,
                    substeps=cfg.substeps, distance_sampling="chord" if cfg.obstacle_loss == "chord" else "velocity",
                    depth_timing=cfg.depth_timing, damped_command=cfg.damped_command,
-                   yaw_drift=episodes.yaw_drift, batched_stem=batched_stem)
+                   yaw_drift=episodes.yaw_drift, batched_stem=batched_stem, loss_target=loss_target_for(cfg))
+
+
+def loss_target_for(cfg: TrainConfig):
+    """The rollout's `loss_target` of `cfg.velocity_target`: None for "goal"; for
+    "detour", `taichi_quad.detour.detour_target` in the env's current scene."""
+    if cfg.velocity_target == "goal":
+        return None
+
+    def detour(env, plain):
+        if env.scene is None:
+            return plain
+        return detour_target(env.scene, env.p, env.goal, env.v, cfg.detour_lookahead, cfg.detour_clearance,
+                             plain=plain)
+    return detour
 
 
 def episode_losses(cfg: TrainConfig, policy: CRNNPolicy, iteration: int, batched_stem: bool = False):

@@ -1,0 +1,94 @@
+"""The detour target (`taichi_quad.detour`) on hand-made scenes: towards the nearer
+edge of a blocking wall, never through it, the plain target when the line is clear."""
+import math
+
+import torch
+
+from taichi_quad import Scene
+from taichi_quad.detour import DETOUR_CLEARANCE, detour_target
+
+F64 = torch.float64
+ORIGIN = torch.zeros(1, 3, dtype=F64)
+GOAL = torch.tensor([[15.0, 0.0, 0.0]], dtype=F64)
+
+
+def wall(y_low, y_high, x=5.0, z_low=-1.0, z_high=5.0):
+    box = [[x, 0.5 * (y_low + y_high), 0.5 * (z_low + z_high), 0.1, 0.5 * (y_high - y_low), 0.5 * (z_high - z_low)]]
+    return Scene.create(boxes=torch.tensor([box], dtype=F64), ground_z=-1.0, dtype=F64)
+
+
+def inside_grown_wall(points, y_low, y_high, x=5.0):
+    c = DETOUR_CLEARANCE
+    return ((points[:, 0] > x - 0.1 - c + 1e-9) & (points[:, 0] < x + 0.1 + c - 1e-9)
+            & (points[:, 1] > y_low - c + 1e-9) & (points[:, 1] < y_high + c - 1e-9))
+
+
+def test_a_wide_wall_bends_the_target_to_its_nearer_edge_and_not_through_it():
+    target = detour_target(wall(-4.0, 6.0), ORIGIN, GOAL)[0]
+    corner = torch.tensor([5.0 - 0.1 - DETOUR_CLEARANCE, -4.0 - DETOUR_CLEARANCE], dtype=F64)
+    direction = target[:2] / target[:2].norm()
+    torch.testing.assert_close(direction, corner / corner.norm(), rtol=0, atol=1e-12)
+    assert math.isclose(float(target.norm()), 15.0, rel_tol=1e-12)       # the plain target's length
+    path = torch.linspace(0, 1, 400, dtype=F64)[:, None] * corner[None]   # p -> the edge
+    assert not inside_grown_wall(path, -4.0, 6.0).any()
+    # Mirrored, the other edge is the nearer one.
+    mirrored = detour_target(wall(-6.0, 4.0), ORIGIN, GOAL)[0]
+    assert mirrored[1] > 0 and math.isclose(float(mirrored[1]), -float(target[1]), rel_tol=1e-12)
+
+
+def test_a_clear_line_keeps_the_plain_target():
+    for scene in (wall(3.0, 13.0), wall(-4.0, 6.0, x=30.0), wall(-4.0, 6.0, z_low=2.0, z_high=5.0)):
+        torch.testing.assert_close(detour_target(scene, ORIGIN, GOAL), GOAL - ORIGIN, rtol=0, atol=0)
+
+
+def test_a_drone_sliding_sideways_keeps_its_side():
+    still = detour_target(wall(-4.0, 6.0), ORIGIN, GOAL)[0]
+    sliding_left = detour_target(wall(-4.0, 6.0), ORIGIN, GOAL, velocity=torch.tensor([[1.0, 1.0, 0.0]], dtype=F64))
+    assert still[1] < 0 and sliding_left[0, 1] > 0       # the far edge, on the side it is moving to
+    slow = detour_target(wall(-4.0, 6.0), ORIGIN, GOAL, velocity=torch.tensor([[1.0, 0.1, 0.0]], dtype=F64))
+    torch.testing.assert_close(slow[0], still, rtol=0, atol=0)
+
+
+def test_a_trunk_bends_the_target_to_a_tangent_point_outside_it():
+    trunk = Scene.create(cylinders=torch.tensor([[[5.0, 0.2, 0.3]]], dtype=F64), dtype=F64)
+    target = detour_target(trunk, ORIGIN, GOAL)[0]
+    assert target[1] < 0                                   # the trunk's centre is left of the line
+    # The ray along the target touches the grown circle (r + c) but does not enter it.
+    d = target[:2] / target[:2].norm()
+    centre = torch.tensor([5.0, 0.2], dtype=F64)
+    miss = (centre - (centre @ d) * d).norm()
+    assert math.isclose(float(miss), 0.3 + DETOUR_CLEARANCE, rel_tol=1e-9)
+
+
+def test_each_environment_of_a_batch_gets_its_own_detour():
+    scene = Scene.create(boxes=torch.stack([wall(-4.0, 6.0).boxes[0], wall(3.0, 13.0).boxes[0]]), dtype=F64)
+    p = torch.zeros(2, 3, dtype=F64)
+    goal = GOAL.expand(2, 3).contiguous()
+    target = detour_target(scene, p, goal)
+    assert target[0, 1] < 0
+    torch.testing.assert_close(target[1], goal[1], rtol=0, atol=0)
+
+
+def test_the_detour_target_bends_the_velocity_loss_not_the_policy_input():
+    from policies.bptt import trainer as T
+    from policies.bptt.config import preset
+    from policies.bptt.losses import loss_terms
+    from policies.network import policy_for
+    from policies.rollout import rollout
+    from taichi_quad import QuadEnv
+
+    cfg = preset("tiny").replace(batch_size=2, velocity_target="detour")
+    torch.manual_seed(0)
+    policy = policy_for(cfg)
+    scene = Scene.create(boxes=wall(-4.0, 6.0).boxes.expand(2, 1, 6).contiguous(), ground_z=-1.0)
+    env = QuadEnv(cfg.sim, seed=1).reset(start=torch.zeros(2, 3), goal=GOAL.float().expand(2, 3).contiguous(),
+                                         scene=scene, velocity=torch.zeros(2, 3))  # at rest: the nearer edge
+    traj = rollout(policy, env, 5, torch.full((2,), 3.0), torch.full((2,), 0.2), torch.Generator().manual_seed(2),
+                   loss_target=T.loss_target_for(cfg))
+    assert traj.v_loss.shape == traj.v_set.shape
+    assert (traj.v_set[0, :, 1].abs() < 0.1).all() and (traj.v_loss[0, :, 1] < -1.0).all()
+    assert torch.allclose(traj.v_loss.norm(dim=-1), traj.v_set.norm(dim=-1), atol=1e-5)  # both clipped to 3 m/s
+    bent = loss_terms(cfg, traj)["loss_velocity"]
+    traj.v_loss = None
+    assert not torch.isclose(bent, loss_terms(cfg, traj)["loss_velocity"])
+    assert T.loss_target_for(preset("tiny")) is None
