@@ -66,6 +66,10 @@ class QuadEnv:
                  dtype: torch.dtype = torch.float32):
         if dtype not in (torch.float32, torch.float64):
             raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+        if config is not None and not isinstance(config, SimConfig):
+            raise ValueError(f"config must be a SimConfig (or None for the defaults), got {type(config).__name__}")
+        if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63:
+            raise ValueError(f"seed must be an integer in [0, 2^63), got {seed!r}")
         self.config = config if config is not None else SimConfig()
         self.config.validate()
         self.dtype = dtype
@@ -266,10 +270,15 @@ class QuadEnv:
         self.last_dt = dt
         return self
 
+    def _require_reset(self, what: str) -> None:
+        if self.state is None:
+            raise RuntimeError(f"call reset() before {what}")
+
     # -- sensing ------------------------------------------------------------------------
     def camera_rotation(self) -> torch.Tensor:
         """Camera axes [B, 3, 3] (forward, left, up): the body pitched up by this
         episode's `camera_pitch_deg [B]` about its left axis."""
+        self._require_reset("camera_rotation()")
         from .render import camera_rotation
         return camera_rotation(self.R.detach(), self.camera_pitch_deg)
 
@@ -277,6 +286,7 @@ class QuadEnv:
         """The depth image `[B, H, W]` (planar depth, m) the camera sees now, with this
         episode's pitch and `camera_fov_x_half_tan [B]`; no gradient. `max_depth`:
         clamp it there (and cull what lies beyond; default NO_HIT_DEPTH)."""
+        self._require_reset("render_depth()")
         from .render import NO_HIT_DEPTH, render_depth
         c = self.config
         max_depth = NO_HIT_DEPTH if max_depth is None else min(max_depth, NO_HIT_DEPTH)
@@ -299,6 +309,7 @@ class QuadEnv:
         """Signed distance from `points [B, K, 3]` to the nearest obstacle surface,
         `[B, K]` (negative inside an obstacle, so the avoidance loss pushes outwards),
         differentiable in the points (exact derivative)."""
+        self._require_reset("obstacle_distance()")
         if self.scene is None:
             return torch.full(points.shape[:2], FAR_DISTANCE, dtype=points.dtype, device=points.device)
         from .distance import obstacle_distance
@@ -307,29 +318,35 @@ class QuadEnv:
     # -- views of the packed state (they carry autograd history) -------------------------
     @property
     def p(self) -> torch.Tensor:
+        self._require_reset("reading the state")
         return self.state[:, dyn.P:dyn.P + 3]
 
     @property
     def v(self) -> torch.Tensor:
+        self._require_reset("reading the state")
         return self.state[:, dyn.V:dyn.V + 3]
 
     @property
     def a(self) -> torch.Tensor:
+        self._require_reset("reading the state")
         return self.state[:, dyn.A:dyn.A + 3]
 
     @property
     def u_hat(self) -> torch.Tensor:
         """Filtered thrust command applied by the flight controller."""
+        self._require_reset("reading the state")
         return self.state[:, dyn.U_HAT:dyn.U_HAT + 3]
 
     @property
     def u_delayed(self) -> torch.Tensor:
         """The command issued last step, applied (through the filter) this step."""
+        self._require_reset("reading the state")
         return self.state[:, dyn.U_DELAYED:dyn.U_DELAYED + 3]
 
     @property
     def R(self) -> torch.Tensor:
         """Attitude [B, 3, 3]: columns are the forward, left and up axes (world frame)."""
+        self._require_reset("reading the state")
         return self.state[:, dyn.ROT:dyn.ROT + 9].reshape(-1, 3, 3)
 
     @property

@@ -344,3 +344,16 @@ def test_a_moving_scene_of_batch_one_is_shared_by_every_environment():
     assert env.scene.batch_size == 3
     moved = env.scene.spheres[:, 0, 1]
     torch.testing.assert_close(moved, env.time.to(moved.dtype))  # y = v t, each env its own clock
+
+
+def test_bad_constructor_arguments_and_use_before_reset_are_named():
+    with pytest.raises(ValueError, match="config must be a SimConfig"):
+        QuadEnv({"batch_size": 2})
+    for seed in (None, 1.5, True, -1):
+        with pytest.raises(ValueError, match="seed must be an integer"):
+            QuadEnv(SimConfig(batch_size=2), seed=seed)
+    env = QuadEnv(SimConfig(batch_size=2))
+    for call in (env.render_depth, env.depth_input, env.camera_rotation, lambda: env.v, lambda: env.R,
+                 lambda: env.obstacle_distance(torch.zeros(2, 1, 3))):
+        with pytest.raises(RuntimeError, match=r"call reset\(\) before"):
+            call()
