@@ -1,10 +1,11 @@
-# taichi-quad: `make demo` runs the main job, `make test` the test suite.
+# taichi-quad: `make demo` runs the main job, `make test` the test suite, `make docs` the
+# documentation site (site/, warnings are errors).
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install test demo bench lint clean
+.PHONY: install test demo bench lint docs clean
 
 install: $(STAMP)
 
@@ -14,7 +15,7 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[dev,deploy,gym]'
+	$(PY) -m pip install -q -e '.[dev,deploy,gym,docs]'
 	$(PY) -m ipykernel install --sys-prefix --name python3 >/dev/null
 	touch $(STAMP)
 
@@ -27,8 +28,11 @@ demo: install
 bench: install
 	$(VENV)/bin/taichi-quad bench --json runs/bench.json
 
+docs: install
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --quiet
+
 clean:
-	rm -rf $(VENV) runs
+	rm -rf $(VENV) runs site
 
 lint: install
 	$(VENV)/bin/ruff check .

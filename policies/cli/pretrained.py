@@ -1,7 +1,10 @@
 """`taichi-quad list-pretrained` and the CKPT argument of the commands: a checkpoint
 file or a shipped policy's name (found by `policies.shipped`). A shipped policy's
 evaluation is the `NAME.eval.json` beside it or, failing that, the folder's `eval.json`
-when that file's `checkpoint` names `NAME.pt`.
+when that file's `checkpoint` names `NAME.pt`. Its model card is the `NAME.md` beside
+it; the card's `**Status:**` line is the status `list-pretrained` prints, and each of
+its evaluation tables (between `<!-- evaluation: FILE -->` and `<!-- /evaluation -->`)
+is `evaluation_table` of that file (tested).
 """
 from __future__ import annotations
 
@@ -61,8 +64,43 @@ def headline(report: dict | None) -> str:
             f"worst {worst['scene']} {worst['success_rate']:.0%}")
 
 
+STATUS_PREFIX = "**Status:**"
+
+
+def card_of(name: str) -> str | None:
+    """The text of a shipped policy's model card (`NAME.md`), or None."""
+    entry = pretrained_dir().joinpath(f"{name}.md")
+    try:
+        return entry.read_text(encoding="utf-8") if entry.is_file() else None
+    except OSError:
+        return None
+
+
+def card_status(card: str | None) -> str:
+    """The one-line status of a model card (its `**Status:**` line)."""
+    for line in (card or "").splitlines():
+        if line.startswith(STATUS_PREFIX):
+            return line[len(STATUS_PREFIX):].strip()
+    return "no model card"
+
+
+def evaluation_table(report: dict) -> str:
+    """The Markdown table of an evaluation report's rows, as the model cards hold it."""
+    def cell(value):
+        return "–" if value is None else f"{value:.2f}"
+
+    lines = ["| scene | target speed (m/s) | episodes | success | collision | timeout | avg speed | peak speed |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in report["results"]:
+        lines.append(f"| {r['scene']} | {r['target_speed']:g} | {r['episodes']} | {cell(r['success_rate'])} | "
+                     f"{cell(r['collision_rate'])} | {cell(r['timeout_rate'])} | {cell(r.get('avg_speed'))} | "
+                     f"{cell(r.get('peak_speed'))} |")
+    return "\n".join(lines)
+
+
 def listing() -> list[dict]:
-    return [{"name": n, "path": shipped_path(n), "headline": headline(evaluation_of(n))} for n in shipped_names()]
+    return [{"name": n, "path": shipped_path(n), "headline": headline(evaluation_of(n)),
+             "status": card_status(card_of(n))} for n in shipped_names()]
 
 
 def add_parser(sub) -> None:
@@ -82,7 +120,8 @@ def run(args) -> int:
         print("no shipped policies")
     width = max([len(i["name"]) for i in items] + [4])
     for item in items:
-        print(f"{item['name']:<{width}s}  {item['headline']}")
+        print(f"{item['name']:<{width}s}  {item['status']}")
+        print(f"{'':<{width}s}  {item['headline']}")
         print(f"{'':<{width}s}  {item['path']}")
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
