@@ -28,6 +28,16 @@ Every episode quantity the reward may need is kept per environment in `history`
 `episode_step [B]` (steps flown in the current episode), `max_speed [B]` (the scene's
 speed limit) and `margin [B]` (the drone's radius r_q, drawn per episode from
 `margin_range`).
+
+By name: `import taichi_quad.gym` registers `taichi_quad/Flight-v0` (`FLIGHT_ID`), so that
+`gymnasium.make(FLIGHT_ID)` and `gymnasium.make_vec(FLIGHT_ID, num_envs=N)` give the
+paper's navigation task as the shipped policies see it: the observation contract, minus
+the trainer's per-step loss as the reward, the evaluator's radii, the `single-agent`
+preset's training scenes. That task is defined on the learning side
+(`policies.gym_task`), which Gymnasium imports only when the id is made: this module
+names it by string and never imports `policies`. `render_mode="rgb_array"` renders the
+first-person view (`first_person_frame`). `SB3VecEnv` (needs Stable-Baselines3) adapts a
+SAME_STEP vector environment to Stable-Baselines3.
 """
 from __future__ import annotations
 
@@ -45,8 +55,19 @@ from gymnasium.vector.utils import batch_space
 
 from .config import SimConfig
 from .env import QuadEnv
-from .render import POLICY_POOL
+from .render import POLICY_POOL, render_depth, shade_depth
 from .training_scenes import random_scenes
+
+FLIGHT_ID = "taichi_quad/Flight-v0"
+"""The registered id of the paper's navigation task (see the module docstring)."""
+EPISODE_STEPS = 150
+"""Default episode length (steps of 1/15 s: 10 s), the paper's T = 150 (Table S1)."""
+COLLISION_RADIUS = 0.15
+"""Default collision radius (m): the evaluator's `--drone-radius`, the trainer's `collision_radius`."""
+GOAL_RADIUS = 5.0
+"""Default arrival radius (m): the evaluator's `--goal-radius`."""
+FRAME_SIZE = (320, 240)
+"""(width, height) of the first-person frame that `render()` returns."""
 
 COMMAND_LIMIT = 20.0
 """Bound (m/s^2, about 2 g) of each component of the action box."""
@@ -130,19 +151,56 @@ def _splice_rows(full, part, rows: torch.Tensor):
     return out
 
 
+def first_person_frame(env: QuadEnv, view: int = 0, width: int = FRAME_SIZE[0],
+                       height: int = FRAME_SIZE[1]) -> np.ndarray:
+    """uint8 RGB [height, width, 3]: what drone `view` of `env` sees now, rendered by the
+    policy camera's ray caster (its pitch and field of view) and depth-shaded
+    (`shade_depth`: near = bright, no hit = dark blue)."""
+    scene = env.scene.index(view) if env.scene.batch_size > 1 else env.scene
+    fov = torch.as_tensor(env.camera_fov_x_half_tan, dtype=env.dtype).expand(env.batch_size)
+    depth = render_depth(scene, env.p.detach()[view:view + 1].contiguous(),
+                         env.camera_rotation()[view:view + 1].contiguous(), width=width, height=height,
+                         fov_x_half_tan=fov[view:view + 1].contiguous())
+    return shade_depth(depth[0])
+
+
 class QuadVectorEnv(VectorEnv):
     """`num_envs` quadrotors in training scenes as a Gymnasium vector environment (see
     the module docstring). Deterministic given the seed of the first `reset` and the
     actions."""
 
-    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": ["rgb_array"], "render_fps": 15}
 
-    def __init__(self, num_envs: int, max_steps: int, *, collision_radius: float, goal_radius: float,
-                 sim: SimConfig | None = None, task: FlightTask | None = None, substeps: int = 1,
-                 distance_sampling: str = "chord",
+    def __init__(self, num_envs: int, max_steps: int = EPISODE_STEPS, *, collision_radius: float = COLLISION_RADIUS,
+                 goal_radius: float = GOAL_RADIUS, sim: SimConfig | None = None, task: FlightTask | None = None,
+                 substeps: int = 1, distance_sampling: str = "chord",
                  speed_multiplier: float = 1.0, margin_range: tuple[float, float] = (0.0, 0.0),
                  scene_options: dict | None = None,
-                 autoreset_mode: AutoresetMode | str = AutoresetMode.SAME_STEP):
+                 autoreset_mode: AutoresetMode | str = AutoresetMode.SAME_STEP, render_mode: str | None = None):
+        """`QuadVectorEnv(8)` flies 8 drones with these defaults:
+
+        - `max_steps` (150, `EPISODE_STEPS`): episode length in control steps of `sim.dt`
+          (1/15 s), after which an episode is truncated;
+        - `collision_radius` (0.15 m) and `goal_radius` (5 m): an episode terminates when
+          the drone's centre comes closer than `collision_radius` to an obstacle or within
+          `goal_radius` of its goal (the evaluator's rule);
+        - `sim`: the `SimConfig` (default `SimConfig()`, randomised dynamics; its
+          `batch_size` is set to `num_envs`);
+        - `task`: what is observed, commanded and rewarded (default `goal_task()`, built
+          from the simulator alone; `gymnasium.make(FLIGHT_ID)` passes the policies'
+          contract instead);
+        - `substeps` (1) distance samples per step, placed as `distance_sampling` says
+          ("chord": on the flown segment; "velocity": at p + v tau);
+        - `speed_multiplier` (1) scales the scenes' speed limits; `margin_range` ((0, 0) m)
+          the drone margin r_q drawn per episode; `scene_options`: `random_scenes`
+          keywords (e.g. `{"ground_voxels": True}`);
+        - `autoreset_mode` (SAME_STEP, what Stable-Baselines3 needs; NEXT_STEP; DISABLED);
+        - `render_mode` (None or "rgb_array": `render()` returns each environment's
+          first-person frame, uint8 [num_envs, 240, 320, 3]).
+        """
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.render_mode = render_mode
         if not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
         if not isinstance(max_steps, int) or max_steps < 2:
@@ -263,6 +321,15 @@ class QuadVectorEnv(VectorEnv):
                 depth[rows] = self._reset_rows(rows)
             return self._observation(depth), {}
 
+    def render(self):
+        """First-person frames of every environment, uint8 [num_envs, 240, 320, 3]
+        (`render_mode="rgb_array"`), else None."""
+        if self.render_mode != "rgb_array":
+            return None
+        if self.env is None:
+            raise RuntimeError("call reset() before render()")
+        return np.stack([first_person_frame(self.env, b) for b in range(self.num_envs)])
+
     def step(self, actions):
         if self.env is None:
             raise RuntimeError("call reset() before step()")
@@ -329,12 +396,33 @@ class QuadSingleEnv(gymnasium.Env):
     """One environment of a `QuadVectorEnv` as a `gymnasium.Env` (no autoreset): the
     single-environment view that `gymnasium.utils.env_checker.check_env` checks."""
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 15}
 
-    def __init__(self, max_steps: int, **vector_kwargs):
-        self.vector = QuadVectorEnv(1, max_steps, autoreset_mode=AutoresetMode.DISABLED, **vector_kwargs)
+    def __init__(self, max_steps: int = EPISODE_STEPS, *, render_mode: str | None = None,
+                 vector: QuadVectorEnv | None = None, **vector_kwargs):
+        """The keywords are `QuadVectorEnv`'s (same defaults), or `vector`: a
+        `QuadVectorEnv` of one environment with autoreset DISABLED to wrap.
+        `render_mode="rgb_array"`: `render()` returns the first-person frame, uint8
+        [240, 320, 3]."""
+        if vector is None:
+            vector = QuadVectorEnv(1, max_steps, autoreset_mode=AutoresetMode.DISABLED, **vector_kwargs)
+        elif vector_kwargs or vector.num_envs != 1 or vector.autoreset_mode != AutoresetMode.DISABLED:
+            raise ValueError("vector= takes a QuadVectorEnv of one environment with autoreset DISABLED, "
+                             "and no other keywords")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.vector = vector
+        self.render_mode = render_mode
         self.observation_space = self.vector.single_observation_space
         self.action_space = self.vector.single_action_space
+
+    def render(self):
+        """The first-person frame, uint8 [240, 320, 3] (`render_mode="rgb_array"`), else None."""
+        if self.render_mode != "rgb_array":
+            return None
+        if self.vector.env is None:
+            raise RuntimeError("call reset() before render()")
+        return first_person_frame(self.vector.env)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -346,3 +434,21 @@ class QuadSingleEnv(gymnasium.Env):
         obs, reward, terminated, truncated, _ = self.vector.step(np.asarray(action, dtype=np.float32)[None])
         info = {"collided": bool(self.vector.collided[0]), "arrived": bool(self.vector.arrived[0])}
         return ({k: v[0] for k, v in obs.items()}, float(reward[0]), bool(terminated[0]), bool(truncated[0]), info)
+
+
+def __getattr__(name):
+    # SB3VecEnv needs Stable-Baselines3, an optional dependency: imported on first use.
+    if name == "SB3VecEnv":
+        from ._sb3 import SB3VecEnv
+        return SB3VecEnv
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def register() -> None:
+    """Register `FLIGHT_ID` with Gymnasium (done on import; again is a no-op)."""
+    if FLIGHT_ID not in gymnasium.registry:
+        gymnasium.register(FLIGHT_ID, entry_point="policies.gym_task:make_flight_env",
+                           vector_entry_point="policies.gym_task:make_flight_vector_env")
+
+
+register()

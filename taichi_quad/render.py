@@ -648,3 +648,24 @@ def _check_policy_depth(depth: torch.Tensor) -> None:
     if depth.dim() != 3 or depth.shape[1] % POLICY_POOL or depth.shape[2] % POLICY_POOL:
         raise ValueError(f"depth must be [B, H, W] with H and W multiples of {POLICY_POOL}, "
                          f"got {list(depth.shape)}")
+
+
+SHADE_NEAR, SHADE_FAR = 0.3, 30.0
+"""Depth shading for people (`shade_depth`): brightest at SHADE_NEAR m, darkest at
+SHADE_FAR m and beyond (log scale)."""
+SHADE_SKY = (22, 26, 52)
+"""Colour of rays that hit nothing."""
+
+
+def shade_depth(depth):
+    """Planar depth [H, W] (m, a tensor or array) -> uint8 RGB [H, W, 3]: grey from white
+    at SHADE_NEAR to black at SHADE_FAR (log scale), rays that hit nothing in SHADE_SKY.
+    For videos and `render()` frames, not the policy's input."""
+    import numpy as np
+
+    d = np.asarray(depth.detach().cpu().numpy() if hasattr(depth, "detach") else depth, dtype=np.float64)
+    t = np.clip(np.log(np.clip(d, SHADE_NEAR, None) / SHADE_NEAR) / math.log(SHADE_FAR / SHADE_NEAR), 0.0, 1.0)
+    grey = np.round(255.0 * (1.0 - t) ** 1.3).astype(np.uint8)
+    out = np.repeat(grey[..., None], 3, axis=2)
+    out[d >= 0.999 * NO_HIT_DEPTH] = SHADE_SKY
+    return out

@@ -18,7 +18,6 @@ durations are the real time steps; an MP4 runs at the nominal 1 / dt frames per 
 """
 from __future__ import annotations
 
-import math
 import os
 from dataclasses import dataclass
 
@@ -26,6 +25,7 @@ import numpy as np
 import torch
 
 from taichi_quad import NO_HIT_DEPTH, QuadEnv, render_depth
+from taichi_quad.render import shade_depth
 
 from . import figures
 
@@ -34,10 +34,8 @@ FPV_SIZE = (320, 240)
 INPUT_SCALE = 10
 """Magnification of the 16 x 12 policy input (160 x 120 on screen)."""
 MAP_WIDTH = 320
-NEAR, FAR = 0.3, 30.0
-"""Depth shading: brightest at NEAR m, darkest at FAR m and beyond (log scale)."""
-SKY = (22, 26, 52)
-"""Colour of rays that hit nothing."""
+# `shade_depth` (near = bright, no hit = dark blue) is the simulator's, shared with the
+# Gymnasium environment's render().
 DRONE_COLOURS = ["#e41a1c", "#377eb8", "#4daf4a", "#984ea3", "#ff7f00", "#a65628", "#f781bf", "#17becf"]
 
 
@@ -146,17 +144,6 @@ def fly(policy, cfg, scene, start, goal, speed: float, seed: int = 0, drone_radi
 
 
 # -- drawing ---------------------------------------------------------------------------------
-
-
-def shade_depth(depth) -> np.ndarray:
-    """Planar depth [H, W] (m) -> uint8 RGB [H, W, 3]: grey from white at NEAR to black
-    at FAR (log scale), rays that hit nothing in SKY."""
-    d = np.asarray(depth.detach().cpu().numpy() if hasattr(depth, "detach") else depth, dtype=np.float64)
-    t = np.clip(np.log(np.clip(d, NEAR, None) / NEAR) / math.log(FAR / NEAR), 0.0, 1.0)
-    grey = np.round(255.0 * (1.0 - t) ** 1.3).astype(np.uint8)
-    out = np.repeat(grey[..., None], 3, axis=2)
-    out[d >= 0.999 * NO_HIT_DEPTH] = SKY
-    return out
 
 
 def shade_input(policy_input) -> np.ndarray:

@@ -22,6 +22,8 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.vec_env import VecNormalize
 
+from taichi_quad.gym import SB3VecEnv
+
 from .. import runfolder
 from ..bptt.config import TrainConfig
 from ..checkpoint import save_checkpoint
@@ -29,7 +31,6 @@ from ..network import FEATURE_DIM
 from .config import PPOConfig
 from .network import HEAD_ACTIVATION, CRNNFeatures, PPOActor, actor_for
 from .task import make_vector_env, ppo_scene_options, ppo_train_config
-from .vec_env import SB3VecEnv
 
 
 class CRNNFeaturesExtractor(BaseFeaturesExtractor):
