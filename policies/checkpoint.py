@@ -20,6 +20,7 @@ import torch
 from .bptt.config import TrainConfig
 from .network import CRNNPolicy, policy_for
 from .runfolder import OutputWriteError, write_error_message
+from .shipped import checkpoint_path
 
 CHECKPOINT_FORMAT = "taichi-quad-policy-v1"
 
@@ -167,7 +168,10 @@ def load_weights(policy, state_dict: dict, path: str) -> None:
 
 
 def load_policy(path: str) -> tuple[CRNNPolicy, TrainConfig]:
-    """The policy of a checkpoint, in eval mode, with the config it was trained with."""
+    """The policy of a checkpoint, in eval mode, with the config it was trained with.
+    `path`: a checkpoint file, or the name of a shipped policy (`load_policy("single_agent")`;
+    `policies.shipped`)."""
+    path = checkpoint_path(path)
     payload = load_checkpoint(path)
     cfg = payload["config"]
     if is_ppo(payload):  # the PPO baseline's exported actor (policies.ppo)

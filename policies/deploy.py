@@ -56,6 +56,9 @@ class Pilot:
 
     @classmethod
     def from_checkpoint(cls, path: str, max_speed: float, margin: float | None = None) -> Pilot:
+        """A Pilot of a checkpoint file or a shipped policy's name (`Pilot.from_checkpoint("single_agent",
+        max_speed=7.0)`), flying at most `max_speed` m/s with margin r_q `margin` (default: the
+        middle of the training range)."""
         policy, cfg = load_policy(path)
         return cls(policy, cfg, max_speed, margin)
 

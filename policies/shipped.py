@@ -35,6 +35,17 @@ def shipped_path(name: str) -> str:
     return os.fspath(pretrained_dir().joinpath(f"{name}.pt"))
 
 
+def checkpoint_path(text: str) -> str:
+    """`text` itself when it is an existing path or names no shipped policy, else the
+    shipped policy's file: what `load_policy` and `Pilot.from_checkpoint` open, so that a
+    missing file keeps its own error there."""
+    if isinstance(text, str) and not os.path.exists(text) and "/" not in text and os.sep not in text:
+        name = text[:-3] if text.endswith(".pt") else text
+        if name in shipped_names():
+            return shipped_path(name)
+    return text
+
+
 def resolve_checkpoint(text: str) -> str:
     """A checkpoint path as given, or the path of the shipped policy of that name."""
     if os.path.isfile(text):

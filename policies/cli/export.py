@@ -9,7 +9,8 @@ def add_parser(sub) -> None:
     from .checks import non_negative_int, writable_file_path
 
     p = sub.add_parser("export", help="write one policy step of a checkpoint as ONNX or TorchScript")
-    p.add_argument("checkpoint", metavar="CKPT")
+    p.add_argument("checkpoint", metavar="CKPT",
+                   help="a checkpoint file, or the name of a shipped policy (taichi-quad list-pretrained)")
     p.add_argument("--format", choices=FORMATS, required=True)
     p.add_argument("--out", metavar="FILE", required=True, type=writable_file_path)
     p.add_argument("--raw-depth", action="store_true",

@@ -19,9 +19,11 @@ def add_parser(sub) -> None:
                                 "(paper Fig. 5; README, 'Odometry-free flight'). Writes DIR/odometry.json, "
                                 "DIR/odometry_success_speed.png and DIR/velocity_error.png.")
     p.add_argument("--odometry", metavar="CKPT", type=checkpoint_argument,
-                   help="a policy trained with velocity input (flown with true and drifting state)")
+                   help="a policy trained with velocity input (flown with true and drifting state): a checkpoint "
+                        "file, or the name of a shipped policy (taichi-quad list-pretrained)")
     p.add_argument("--no-odometry", metavar="CKPT", type=checkpoint_argument,
-                   help="a policy trained without velocity input (odometry-free)")
+                   help="a policy trained without velocity input (odometry-free): a checkpoint file, or the name of "
+                        "a shipped policy (taichi-quad list-pretrained)")
     p.add_argument("--speeds", type=speeds, default=list(DEFAULT_COMPARE_SPEEDS), metavar="V1,V2",
                    help="comma-separated target speeds in m/s")
     p.add_argument("--episodes", type=episodes, default=32, metavar="N", help="episodes per mode, scene and speed")
