@@ -17,8 +17,9 @@ def add_parser(sub) -> None:
     p.add_argument("--out", required=True, metavar="DIR", type=writable_dir_path,
                    help="run folder (checkpoint.pt, metrics.jsonl, config.json, tb/); locked while the "
                         "run lasts; one that holds a run needs --resume or --force")
-    p.add_argument("--resume", metavar="CKPT", help="continue from a run's checkpoint file (its config); a shipped policy holds no optimiser "
-                        "state: start from one with --init-from NAME")
+    p.add_argument("--resume", metavar="CKPT",
+                   help="continue from a run's checkpoint file (its config); a shipped policy holds no "
+                        "optimiser state: start from one with --init-from NAME")
     p.add_argument("--force", action="store_true",
                    help="train into a folder that holds another run, discarding that run's files")
     p.add_argument("--stop-at", type=positive_int, metavar="ITER",
