@@ -318,9 +318,9 @@ def train(cfg: TrainConfig, out_dir: str, resume: str | None = None, progress: b
 def _train_locked(cfg, out_dir, payload, resume, start_iter, end_iter, progress, signals, share=None,
                   warm=None) -> dict:
     from torch.utils.tensorboard import SummaryWriter
-    from tqdm import tqdm
 
     from ..evaluation.figures import trajectory_figures
+    from ..progress import progress_bar
 
     policy = initial_policy(cfg, warm)
     optimizer, scheduler = make_optimizer(cfg, policy)
@@ -346,7 +346,7 @@ def _train_locked(cfg, out_dir, payload, resume, start_iter, end_iter, progress,
     # purge_step: TensorBoard drops the events of iterations >= start_iter that a killed
     # run had written past its checkpoint, so re-run iterations show once.
     writer = SummaryWriter(os.path.join(out_dir, "tb"), purge_step=start_iter if resume else None)
-    bar = tqdm(range(start_iter, end_iter), initial=start_iter, total=cfg.iters,
+    bar = progress_bar(range(start_iter, end_iter), initial=start_iter, total=cfg.iters,
                disable=not progress, dynamic_ncols=True)
     last_save = time.time()
     metrics, traj = {}, None

@@ -375,9 +375,9 @@ def run_bench(json_out: str | None = None, only=None, quiet: bool = True, device
     a tqdm bar over the benchmarks unless quiet. `device="cuda"` re-initialises
     taichi_quad on the GPU (RuntimeError without one; ValueError for a benchmark that
     runs on the CPU only)."""
-    from tqdm import tqdm
-
     import taichi_quad
+
+    from ..progress import progress_bar
 
     if isinstance(only, str):
         only = [n.strip() for n in only.split(",") if n.strip()]
@@ -394,7 +394,7 @@ def run_bench(json_out: str | None = None, only=None, quiet: bool = True, device
     rows: dict = {"torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count(), "device": device}
     if device == "cuda":
         rows["cuda_device"] = torch.cuda.get_device_name()
-    bar = tqdm(names, unit="benchmark", desc="bench", disable=quiet, dynamic_ncols=True)
+    bar = progress_bar(names, unit="benchmark", desc="bench", disable=quiet, dynamic_ncols=True)
     for name in bar:
         bar.set_postfix_str(name)
         result = BENCHMARKS[name]()

@@ -117,10 +117,10 @@ class RowBar:
     a callable for `evaluate(progress=...)`, and a context that closes the bar."""
 
     def __init__(self, rows: int, episodes: int, plots: bool, quiet: bool, desc: str = "eval"):
-        from tqdm import tqdm
+        from ..progress import progress_bar
 
         self.episodes, self.plots = episodes, plots
-        self.bar = tqdm(total=rows, unit="row", desc=desc, disable=quiet, dynamic_ncols=True, file=sys.stderr)
+        self.bar = progress_bar(total=rows, unit="row", desc=desc, disable=quiet, dynamic_ncols=True, file=sys.stderr)
 
     def __call__(self, row_text: str) -> None:
         self.bar.update(1)

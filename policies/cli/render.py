@@ -102,10 +102,9 @@ def episode_starts(name_or_file: str, drones: int, speed: float, seed: int):
 
 
 def run(args) -> int:
-    from tqdm import tqdm
-
     from ..checkpoint import load_policy
     from ..evaluation.video import fly, write_video
+    from ..progress import progress_bar
 
     try:
         policy, cfg = load_policy(args.checkpoint)
@@ -114,7 +113,7 @@ def run(args) -> int:
             print(f"flying {args.drones} drone(s) in {name} at {args.speed:g} m/s ...", file=sys.stderr, flush=True)
         flight = fly(policy, cfg, scene, start, goal, args.speed, args.seed, args.drone_radius, args.goal_radius,
                      args.time_limit, args.width, args.height)
-        bar = tqdm(total=flight.frames, unit="frame", desc=f"writing {args.out}", disable=args.quiet,
+        bar = progress_bar(total=flight.frames, unit="frame", desc=f"writing {args.out}", disable=args.quiet,
                    dynamic_ncols=True, file=sys.stderr)
         write_video(args.out, flight, cfg.sim.dt, progress=lambda: bar.update(1))
         bar.close()

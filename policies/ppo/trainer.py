@@ -217,7 +217,8 @@ def train_ppo(cfg: TrainConfig, ppo: PPOConfig, out_dir: str, progress: bool = T
 def _train_ppo_locked(cfg, ppo, out_dir, payload, resume, start_iter, end_iter, progress, on_iteration,
                       signals) -> dict:
     from torch.utils.tensorboard import SummaryWriter
-    from tqdm import tqdm
+
+    from ..progress import progress_bar
 
     rollout_steps = cfg.batch_size * cfg.horizon
     torch.manual_seed(cfg.seed)
@@ -243,7 +244,7 @@ def _train_ppo_locked(cfg, ppo, out_dir, payload, resume, start_iter, end_iter, 
     writer = SummaryWriter(os.path.join(out_dir, "tb"), purge_step=start_iter if resume else None)
     metrics, last_save, done = {}, time.time(), start_iter
     try:
-        for it in tqdm(range(start_iter, end_iter), initial=start_iter, total=end_iter, disable=not progress,
+        for it in progress_bar(range(start_iter, end_iter), initial=start_iter, total=end_iter, disable=not progress,
                        dynamic_ncols=True):
             if signals.signum is not None:
                 break
