@@ -235,18 +235,26 @@ def test_shipped_policies_are_discovered_with_their_evaluation():
     assert "success over 5 families" in line and "at 4 m/s" in line
 
 
-def test_pyproject_ships_the_policies_as_package_data():
+def test_pyproject_ships_the_current_policies_as_package_data():
+    """Every shipped policy's weights and evaluation JSON are package data, except a
+    superseded one (its model card says so), which stays in the repository only."""
     from fnmatch import fnmatch
     from pathlib import Path
 
     import tomllib
 
+    from policies.cli.pretrained import card_of, card_status
+
     root = Path(__file__).resolve().parents[1]
-    patterns = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]["policies"]
+    setuptools = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]
+    include, exclude = setuptools["package-data"]["policies"], setuptools["exclude-package-data"]["policies"]
     for f in (root / "policies" / "pretrained").iterdir():
-        if f.suffix in (".pt", ".json"):
+        name = f.name.split(".")[0]
+        if f.suffix in (".pt", ".json", ".md") and name in shipped_names():
             rel = f"pretrained/{f.name}"
-            assert any(fnmatch(rel, p) for p in patterns), rel
+            shipped = any(fnmatch(rel, p) for p in include) and not any(fnmatch(rel, p) for p in exclude)
+            superseded = card_status(card_of(name)).startswith("superseded")
+            assert shipped != superseded, rel
 
 
 def _cli(args, cwd):
