@@ -270,3 +270,46 @@ def trim_metrics(path: str, before_iter: int) -> int:
             kept.append(lines[i].decode("utf-8") + "\n")
     atomic_write_text(path, "".join(kept))
     return len(kept)
+
+
+RUN_RECORD = "run"
+"""Key of `config.json`'s record of how the run was started (`run_record`); the
+config's readers (`--config FILE`) skip it."""
+
+
+def git_commit(folder: str | None = None) -> str | None:
+    """The commit checked out where this package lies (None outside a git work tree or
+    without git)."""
+    import subprocess
+
+    folder = folder or os.path.dirname(os.path.abspath(__file__))
+    try:
+        result = subprocess.run(["git", "-C", folder, "rev-parse", "HEAD"], capture_output=True, text=True,
+                                timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    commit = result.stdout.strip()
+    return commit if result.returncode == 0 and commit else None
+
+
+def run_record(preset: str | None, previous: dict | None = None) -> dict:
+    """`{"preset", "version", "git_commit"}` of a run: the preset it started from (None:
+    a checkpoint or a config file; a resumed run keeps its folder's earlier preset), the
+    package version and the git commit when there is one."""
+    from taichi_quad import __version__
+
+    if preset is None and previous:
+        preset = previous.get("preset")
+    return {"preset": preset, "version": __version__, "git_commit": git_commit()}
+
+
+def write_config(out_dir: str, config: dict, preset: str | None = None) -> None:
+    """Write `out_dir/config.json`: the run's config (`to_dict()`) and its `run_record`."""
+    path = os.path.join(out_dir, "config.json")
+    previous = None
+    try:
+        with open(path) as f:
+            previous = json.load(f).get(RUN_RECORD)
+    except (OSError, ValueError, AttributeError):
+        pass
+    atomic_write_text(path, json.dumps({**config, RUN_RECORD: run_record(preset, previous)}, indent=2))

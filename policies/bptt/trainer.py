@@ -14,7 +14,6 @@ checkpoints, resume.
 """
 from __future__ import annotations
 
-import json
 import math
 import os
 import signal
@@ -276,8 +275,9 @@ def _kept_checkpoint(path: str, iteration: int | None, checkpoint_every_s: float
 
 
 def train(cfg: TrainConfig, out_dir: str, resume: str | None = None, progress: bool = True,
-          stop_at: int | None = None, force: bool = False) -> dict:
-    """Train and write metrics.jsonl, TensorBoard events and checkpoint.pt to `out_dir`.
+          stop_at: int | None = None, force: bool = False, preset: str | None = None) -> dict:
+    """Train and write metrics.jsonl, TensorBoard events and checkpoint.pt to `out_dir`
+    (and config.json, recording `preset`, the package version and git commit).
     `stop_at` ends this run after that iteration (as if interrupted; the learning-rate
     schedule still spans `cfg.iters`), so that `resume` can continue it.
 
@@ -310,17 +310,18 @@ def train(cfg: TrainConfig, out_dir: str, resume: str | None = None, progress: b
     else:
         with runfolder.prepare(out_dir, resume, force), _StopSignals() as signals:
             metrics = _train_locked(cfg, out_dir, payload, resume, start_iter, end_iter, progress, signals, share,
-                                    warm)
+                                    warm, preset)
     distributed.finish(share)
     return metrics
 
 
 def _train_locked(cfg, out_dir, payload, resume, start_iter, end_iter, progress, signals, share=None,
-                  warm=None) -> dict:
+                  warm=None, preset=None) -> dict:
     from torch.utils.tensorboard import SummaryWriter
 
     from ..evaluation.figures import trajectory_figures
     from ..progress import progress_bar
+    from ..tensorboard import log_hparams, scalar_tag
 
     policy = initial_policy(cfg, warm)
     optimizer, scheduler = make_optimizer(cfg, policy)
@@ -336,7 +337,7 @@ def _train_locked(cfg, out_dir, payload, resume, start_iter, end_iter, progress,
             saved_iter = start_iter
     if resume:
         runfolder.trim_metrics(metrics_path, start_iter)
-    runfolder.atomic_write_text(os.path.join(out_dir, "config.json"), json.dumps(cfg.to_dict(), indent=2))
+    runfolder.write_config(out_dir, cfg.to_dict(), preset)
 
     def save(iteration: int, extra: dict | None = None) -> None:
         nonlocal saved_iter
@@ -374,7 +375,7 @@ def _train_locked(cfg, out_dir, payload, resume, start_iter, end_iter, progress,
             done = it + 1
             for k, v in metrics.items():
                 if k != "iter":
-                    writer.add_scalar(k, v, it)
+                    writer.add_scalar(scalar_tag(k), v, it)
             bar.set_postfix(loss=f"{metrics['loss']:.3f}", success=f"{metrics['success']:.2f}",
                             speed=f"{metrics['avg_speed']:.2f}")
             if cfg.figure_every and (it + 1) % cfg.figure_every == 0:
@@ -394,6 +395,7 @@ def _train_locked(cfg, out_dir, payload, resume, start_iter, end_iter, progress,
             for name, fig in trajectory_figures(traj).items():
                 writer.add_figure(name, fig, end_iter)
         save(end_iter, extra={"train_wall_s": time.time() - t_start})
+        log_hparams(writer, cfg.to_dict(), metrics)
     except TrainingInterrupted as exc:
         if "second" in str(exc):  # a second signal: no new checkpoint
             kept = _kept_checkpoint(ckpt_path, saved_iter, cfg.checkpoint_every_s).replace(" (before it)", "")

@@ -29,6 +29,7 @@ import textwrap
 from taichi_quad import SimConfig
 
 from ..bptt.config import PRESETS, TrainConfig, preset
+from ..runfolder import RUN_RECORD
 
 # -- the parser every command uses ----------------------------------------------------------
 
@@ -258,6 +259,7 @@ def load_config_file(text: str) -> TrainConfig:
         raise argparse.ArgumentTypeError(f"{text} is not JSON: {exc}") from None
     if not isinstance(data, dict):
         raise argparse.ArgumentTypeError(f"{text} holds no config object")
+    data = {k: v for k, v in data.items() if k != RUN_RECORD}  # how the run was started, not its config
     try:
         return TrainConfig.from_dict(data)
     except (ValueError, TypeError) as exc:

@@ -20,6 +20,7 @@ def run_ppo(args, fail) -> int:
         return fail(f"error: the PPO baseline needs the [gym] extra (pip install -e '.[gym]'): {exc}", 2)
     from ..bptt.trainer import TrainingInterrupted
     from ..runfolder import OutputWriteError
+    from .train import run_preset
 
     try:
         if args.resume:
@@ -29,7 +30,7 @@ def run_ppo(args, fail) -> int:
             cfg, ppo = apply_config_options(preset(args.preset), args), PPOConfig()
         ppo = ppo.replace(total_steps=cfg.iters * cfg.batch_size * cfg.horizon)
         metrics = train_ppo(cfg, ppo, args.out, progress=not args.no_progress, resume=args.resume,
-                            stop_at=args.stop_at, force=args.force)
+                            stop_at=args.stop_at, force=args.force, preset=run_preset(args))
     except TrainingInterrupted as exc:
         return fail(str(exc), exc.exit_status)
     except OutputWriteError as exc:

@@ -25,7 +25,7 @@ def add_parser(sub) -> None:
     p.add_argument("--stop-at", type=positive_int, metavar="ITER",
                    help="end this run after ITER iterations (resume it later); between the "
                         "checkpoint's iteration and --iters")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-progress", "--quiet", action="store_true", help="no progress bar (or log lines)")
     p.add_argument("--algo", choices=("bptt", "ppo"), default="bptt",
                    help="bptt (default) or ppo: the PPO baseline on the same simulator (policies/cli/ppo.py)")
     add_config_options(p)
@@ -47,6 +47,12 @@ def run(args) -> int:
             signal.signal(signal.SIGTERM, previous)
 
 
+def run_preset(args) -> str | None:
+    """The preset a run starts from, for its config.json: None when it starts from a
+    checkpoint (`--resume`) or a config file (`--config`)."""
+    return None if args.resume or getattr(args, "config", None) else args.preset
+
+
 def _run(args) -> int:
     from ..bptt.trainer import TrainingDiverged, TrainingInterrupted, train
     from ..runfolder import OutputWriteError
@@ -61,7 +67,7 @@ def _run(args) -> int:
         return _fail(f"error: {exc}", 2)
     try:
         metrics = train(cfg, args.out, resume=args.resume, progress=not args.no_progress,
-                        stop_at=args.stop_at, force=args.force)
+                        stop_at=args.stop_at, force=args.force, preset=run_preset(args))
     except TrainingDiverged as exc:
         return _fail(f"diverged: {exc}", 3)
     except TrainingInterrupted as exc:

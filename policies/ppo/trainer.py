@@ -9,7 +9,6 @@ iteration), then runs `PPOConfig.n_epochs` epochs of clipped-surrogate updates
 """
 from __future__ import annotations
 
-import json
 import math
 import os
 import signal
@@ -166,8 +165,10 @@ def load_ppo_checkpoint(path: str) -> tuple[dict, PPOConfig]:
 
 
 def train_ppo(cfg: TrainConfig, ppo: PPOConfig, out_dir: str, progress: bool = True, on_iteration=None,
-              resume: str | None = None, stop_at: int | None = None, force: bool = False) -> dict:
-    """Train and write metrics.jsonl, TensorBoard events, config.json and checkpoint.pt
+              resume: str | None = None, stop_at: int | None = None, force: bool = False,
+              preset: str | None = None) -> dict:
+    """Train and write metrics.jsonl, TensorBoard events, config.json (recording `preset`,
+    the package version and git commit) and checkpoint.pt
     (the exported actor, which `eval` flies, and the training state) to `out_dir`.
     `on_iteration(iteration, samples, actor)` is called after every iteration. Returns
     the last iteration's metrics.
@@ -205,7 +206,7 @@ def train_ppo(cfg: TrainConfig, ppo: PPOConfig, out_dir: str, progress: bool = T
         raise ValueError(f"--stop-at {stop_at} is outside the iteration range [{start_iter}, {iters}]")
     with runfolder.prepare(out_dir, resume, force), _StopSignals() as signals:
         metrics = _train_ppo_locked(cfg, ppo, out_dir, payload, resume, start_iter, end_iter, progress,
-                                    on_iteration, signals)
+                                    on_iteration, signals, preset)
     if signals.signum is not None:
         name = signal.Signals(signals.signum).name
         path = os.path.join(out_dir, "checkpoint.pt")
@@ -215,10 +216,11 @@ def train_ppo(cfg: TrainConfig, ppo: PPOConfig, out_dir: str, progress: bool = T
 
 
 def _train_ppo_locked(cfg, ppo, out_dir, payload, resume, start_iter, end_iter, progress, on_iteration,
-                      signals) -> dict:
+                      signals, preset=None) -> dict:
     from torch.utils.tensorboard import SummaryWriter
 
     from ..progress import progress_bar
+    from ..tensorboard import log_hparams, scalar_tag
 
     rollout_steps = cfg.batch_size * cfg.horizon
     torch.manual_seed(cfg.seed)
@@ -230,8 +232,7 @@ def _train_ppo_locked(cfg, ppo, out_dir, payload, resume, start_iter, end_iter, 
     ckpt_path = os.path.join(out_dir, "checkpoint.pt")
     if resume:
         runfolder.trim_metrics(metrics_path, start_iter)
-    runfolder.atomic_write_text(os.path.join(out_dir, "config.json"),
-                                json.dumps({**cfg.to_dict(), "ppo": ppo.to_dict()}, indent=2))
+    runfolder.write_config(out_dir, {**cfg.to_dict(), "ppo": ppo.to_dict()}, preset)
     t_start = time.time()
     wall_before = payload["extra"].get("train_wall_s", 0.0) if payload is not None else 0.0
 
@@ -261,13 +262,14 @@ def _train_ppo_locked(cfg, ppo, out_dir, payload, resume, start_iter, end_iter, 
             done = it + 1
             for k, v in metrics.items():
                 if k != "iter":
-                    writer.add_scalar(k, v, it)
+                    writer.add_scalar(scalar_tag(k), v, it)
             if on_iteration is not None:
                 on_iteration(it, metrics["samples"], export_actor(model, cfg, ppo))
             if time.time() - last_save > cfg.checkpoint_every_s:
                 save(done)
                 last_save = time.time()
         save(done)
+        log_hparams(writer, {**cfg.to_dict(), "ppo": ppo.to_dict()}, metrics)
     finally:
         writer.close()
     return metrics
