@@ -140,7 +140,7 @@ def test_resume_trims_a_torn_metrics_line_and_removes_killed_temporaries_and_ten
     assert not list(out.glob("*.tmp.*"))
     acc = EventAccumulator(str(out / "tb"))
     acc.Reload()
-    assert [e.step for e in acc.Scalars("loss")] == [0, 1, 2, 3]
+    assert [e.step for e in acc.Scalars("loss/loss")] == [0, 1, 2, 3]
 
 
 def test_a_full_disk_says_so_and_keeps_the_previous_checkpoint(tmp_path, monkeypatch, capsys):
