@@ -71,6 +71,13 @@ def test_registration_does_not_import_the_learning_side(tmp_path):
     assert result.returncode == 0, result.stderr
 
 
+def test_gymnasiums_module_form_imports_and_registers(tmp_path):
+    code = ("import gymnasium; env = gymnasium.make_vec('taichi_quad.gym:taichi_quad/Flight-v0', num_envs=2); "
+            "assert env.num_envs == 2 and env.single_observation_space['state'].shape == (10,)")
+    result = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+
+
 def test_sb3_ppo_learns_on_the_registered_environment():
     sb3 = pytest.importorskip("stable_baselines3")
     import torch
