@@ -1,7 +1,7 @@
 """A deployable policy step: `Pilot` turns what a flight stack measures into the thrust
 acceleration command, keeping the policy's hidden state between calls; no `QuadEnv`.
 
-Frames (README "Frames"): world W (x, y horizontal, z up; gravity (0, 0, -g)); body B,
+Frames (docs/deployment.md, "Frames"): world W (x, y horizontal, z up; gravity (0, 0, -g)); body B,
 the attitude R [3, 3] whose columns are the body's forward, left and up axes in W;
 camera C, the body pitched up by `camera_pitch_deg` about its left axis, looking along
 its forward axis (depth = distance along it); yaw-aligned Y, the body's forward axis

@@ -40,7 +40,7 @@ OUTPUT_NAMES = ("command", "velocity_estimate", "hidden_out")
 MATCH_TOLERANCE = 1e-5
 """Largest accepted |exported - PyTorch| on any output of a recorded step."""
 SHIPPED_POLICY = os.path.join(os.path.dirname(os.path.abspath(__file__)), "pretrained", "single_agent.pt")
-"""The checkpoint shipped with the package (README "The shipped policy")."""
+"""The checkpoint shipped with the package (its model card: policies/pretrained/single_agent.md)."""
 RECORD_SCENE = "forest"
 RECORD_SPEED = 7.0
 """The recorded flight: one episode of this evaluation family at this target speed (m/s)."""

@@ -1,6 +1,6 @@
 """A run you can trust (issue 12): run folders, stops, checked inputs, met as a user meets
 them. Every refusal is one line on stderr without a traceback, nothing that existed is
-lost, and the exit status is the documented one (README, "Exit statuses and run folders")."""
+lost, and the exit status is the documented one (docs/exit-statuses.md)."""
 import errno
 import json
 import os

@@ -10,7 +10,8 @@ def add_parser(sub) -> None:
     from ..calibrate import GRADIENT_MAX_RUNS, GRID_LEVELS, GRID_POINTS
 
     p = sub.add_parser("calibrate", help="fit drag, latency and thrust scale to a flight log (CSV)")
-    p.add_argument("log", metavar="LOG.csv", help="flight log: t, thrust_* or acc_*, vel_*, qw..qz (README)")
+    p.add_argument("log", metavar="LOG.csv",
+                   help="flight log: t, thrust_* or acc_*, vel_*, qw..qz (docs/deployment.md)")
     p.add_argument("--out", metavar="DIR", required=True, type=writable_dir_path,
                    help="writes calibration.json and velocity_fit.png")
     p.add_argument("--grid-points", type=positive_int, default=GRID_POINTS, metavar="N",

@@ -73,7 +73,7 @@ def add_episode_options(p: argparse.ArgumentParser, seed_default: int = 0) -> No
 def add_parser(sub) -> None:
     p = add_command(sub, "eval", help="success rate and speed of a checkpoint per scene and speed",
                     description="Success rate and speed of a checkpoint per scene family and target speed "
-                                "(protocol: README, 'Evaluation').")
+                                "(protocol: docs/evaluation.md).")
     p.add_argument("checkpoint", metavar="CKPT", type=checkpoint_argument,
                    help="a checkpoint file, or the name of a shipped policy (taichi-quad list-pretrained)")
     p.add_argument("--scenes", metavar="NAMES", type=scene_names,
@@ -89,8 +89,8 @@ def add_parser(sub) -> None:
     add_episode_options(p)
     p.add_argument("--task", choices=("single",) + SWARM_TASKS, default="single",
                    help="single: one drone per scene (--scenes, --scene-file); swap: two sides of three swap "
-                        "through one narrow gate; swarm-forest: six drones cross a forest abreast (README, "
-                        "'Swarms'; goal radius 1.2 m unless --goal-radius)")
+                        "through one narrow gate; swarm-forest: six drones cross a forest abreast "
+                        "(docs/swarms.md; goal radius 1.2 m unless --goal-radius)")
     p.set_defaults(goal_radius=None)
     low, high = SWAP_GATE_SIDE_RANGE
     p.add_argument("--gate-side", type=float_in_range(low, high), metavar="M",
@@ -103,8 +103,7 @@ def add_parser(sub) -> None:
     p.add_argument("--velocity-input", choices=VELOCITY_INPUTS, metavar="{" + ",".join(VELOCITY_INPUTS) + "}",
                    help="the state the policy is fed: true (position and velocity), drift (a drifting VIO-like "
                         "estimate of both), none (odometry-free: no velocity, the target frozen at goal - start); "
-                        "default true for a policy trained with velocity input, none without (README, "
-                        "'Odometry-free flight')")
+                        "default true for a policy trained with velocity input, none without (docs/odometry-free.md)")
     add_drift_options(p)
     p.add_argument("--json", metavar="OUT", type=writable_file_path, help="write the results as JSON")
     p.add_argument("--plots", metavar="DIR", type=writable_dir_path, help="write figures into DIR")

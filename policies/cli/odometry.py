@@ -16,7 +16,7 @@ def add_parser(sub) -> None:
                     help="success rate and maximum speed with true odometry, drifting odometry and odometry-free",
                     description="Fly a policy trained with velocity input fed the true state and a drifting "
                                 "estimate, and an odometry-free policy, on the same episodes at each target speed "
-                                "(paper Fig. 5; README, 'Odometry-free flight'). Writes DIR/odometry.json, "
+                                "(paper Fig. 5; docs/odometry-free.md). Writes DIR/odometry.json, "
                                 "DIR/odometry_success_speed.png and DIR/velocity_error.png.")
     p.add_argument("--odometry", metavar="CKPT", type=checkpoint_argument,
                    help="a policy trained with velocity input (flown with true and drifting state): a checkpoint "
