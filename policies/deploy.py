@@ -1,7 +1,7 @@
 """A deployable policy step: `Pilot` turns what a flight stack measures into the thrust
 acceleration command, keeping the policy's hidden state between calls; no `QuadEnv`.
 
-Frames (README "Frames"): world W (x, y horizontal, z up; gravity (0, 0, -g)); body B,
+Frames (docs/deployment.md, "Frames"): world W (x, y horizontal, z up; gravity (0, 0, -g)); body B,
 the attitude R [3, 3] whose columns are the body's forward, left and up axes in W;
 camera C, the body pitched up by `camera_pitch_deg` about its left axis, looking along
 its forward axis (depth = distance along it); yaw-aligned Y, the body's forward axis
@@ -56,6 +56,9 @@ class Pilot:
 
     @classmethod
     def from_checkpoint(cls, path: str, max_speed: float, margin: float | None = None) -> Pilot:
+        """A Pilot of a checkpoint file or a shipped policy's name (`Pilot.from_checkpoint("single_agent",
+        max_speed=7.0)`), flying at most `max_speed` m/s with margin r_q `margin` (default: the
+        middle of the training range)."""
         policy, cfg = load_policy(path)
         return cls(policy, cfg, max_speed, margin)
 
