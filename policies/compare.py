@@ -29,10 +29,11 @@ import torch
 from taichi_quad import scene_family
 
 from .bptt.config import TrainConfig
-from .bptt.trainer import initial_policy, make_optimizer, train_iteration
+from .bptt.iteration import initial_policy, make_optimizer, train_iteration
 from .checkpoint import save_checkpoint
 from .evaluation.evaluate import DEFAULT_SPEEDS, evaluate, evaluate_batch, summarize
 from .runfolder import atomic_write_text
+from .runloop import Checkpointer, MetricsLog, RunLoop, StopSignals, TrainingInterrupted, check_divergence
 
 METHODS = ("bptt_decay", "bptt_no_decay", "ppo")
 LABELS = {"bptt_decay": "BPTT with decay", "bptt_no_decay": "BPTT (alpha = 0)", "ppo": "PPO"}
@@ -109,8 +110,6 @@ def run_bptt(cfg: TrainConfig, iters: int, eval_at, evaluate_fn, out_dir: str, p
     SIGINT/SIGTERM, then TrainingInterrupted, and the final policy, which `taichi-quad
     eval` flies) to `out_dir`. `start` > 0: continue from the checkpoint there (bit for
     bit), `curve` holding the points before it (`resume_point`). Returns the points."""
-    from . import runfolder
-    from .bptt.trainer import TrainingInterrupted, _StopSignals
     from .checkpoint import load_checkpoint, restore_training_state
 
     cfg = cfg.replace(iters=iters)
@@ -118,38 +117,32 @@ def run_bptt(cfg: TrainConfig, iters: int, eval_at, evaluate_fn, out_dir: str, p
     optimizer, scheduler = make_optimizer(cfg, policy)
     samples_per_iter = cfg.batch_size * cfg.horizon
     ckpt_path = os.path.join(out_dir, "checkpoint.pt")
-    metrics_path = os.path.join(out_dir, "metrics.jsonl")
     curve = curve if curve is not None else PartialCurve(out_dir, {})
     if start:
         restore_training_state(load_checkpoint(ckpt_path), ckpt_path, policy, optimizer, scheduler)
-        runfolder.trim_metrics(metrics_path, start)
+    checkpoint = Checkpointer(ckpt_path, lambda it, extra: save_checkpoint(ckpt_path, cfg, policy, optimizer,
+                                                                           scheduler, iteration=it),
+                              cfg.checkpoint_every_s, ckpt_path if start else None, start)
 
-    def save(iteration: int) -> None:
-        save_checkpoint(ckpt_path, cfg, policy, optimizer, scheduler, iteration=iteration)
+    def evaluate_at(it: int) -> None:
+        point = [it * samples_per_iter, *evaluate_fn(policy, cfg)]
+        curve.add(point)
+        progress(f"  samples {point[0]:>9d}  success {point[1]:.2f}  avg speed {point[2]}")
 
-    last_save = time.time()
-    with _StopSignals() as signals, open(metrics_path, "a" if start else "w") as log:
-        for it in range(start, iters + 1):
-            if eval_at(it) or it == iters:
-                point = [it * samples_per_iter, *evaluate_fn(policy, cfg)]
-                curve.add(point)
-                progress(f"  samples {point[0]:>9d}  success {point[1]:.2f}  avg speed {point[2]}")
-            if it == iters:
-                break
-            if signals.signum is not None:
-                save(it)
-                raise TrainingInterrupted(f"stopped by {signal.Signals(signals.signum).name} before iteration {it} "
-                                          f"of {out_dir}; the same command continues it", signals.signum)
+    with StopSignals() as signals, RunLoop(range(start, iters), signals, checkpoint,
+                                            MetricsLog(out_dir, start, resumed=bool(start), tensorboard=False)) as loop:
+        for it in loop:
+            if eval_at(it):
+                evaluate_at(it)
             t0 = time.time()
-            metrics, _ = train_iteration(cfg, policy, optimizer, it)
+            metrics, traj = train_iteration(cfg, policy, optimizer, it)
+            check_divergence(it, traj, policy)
             scheduler.step()
-            log.write(json.dumps({"iter": it, "samples": (it + 1) * samples_per_iter, **metrics,
-                                  "wall_s": time.time() - t0}) + "\n")
-            log.flush()
-            if time.time() - last_save > cfg.checkpoint_every_s:
-                save(it + 1)
-                last_save = time.time()
-    save(iters)
+            loop.record({"iter": it, "samples": (it + 1) * samples_per_iter, **metrics, "wall_s": time.time() - t0})
+        loop.stop_if_signalled(lambda name, done: f"stopped by {name} before iteration {done} of {out_dir}; "
+                                                  f"the same command continues it")
+        evaluate_at(iters)
+        checkpoint.save(iters)
     return curve.points
 
 
@@ -178,8 +171,6 @@ def run_ppo(cfg: TrainConfig, ppo, iters: int, eval_at, evaluate_fn, out_dir: st
         if eval_at(it + 1) or it + 1 == iters:
             curve.add([samples, *evaluate_fn(actor, ppo_cfg)])
             progress(f"  samples {samples:>9d}  success {curve.points[-1][1]:.2f}  avg speed {curve.points[-1][2]}")
-
-    from .bptt.trainer import TrainingInterrupted
 
     resume = os.path.join(out_dir, "checkpoint.pt") if start else None
     try:

@@ -116,7 +116,7 @@ def test_split_episodes_are_the_single_process_episodes(group_size):
     whole = T.episode_env(cfg, 3)
     for rank in range(WORLD):
         share = D.Share(rank, WORLD)
-        part = share.episodes(cfg, 3)
+        part = T.episode_env(cfg, 3, share=share)
         lo, hi = share.bounds(cfg.batch_size, group_size)
         assert part.env.batch_size == share.size == hi - lo == cfg.batch_size // WORLD
         assert torch.equal(part.env.p, whole.env.p[lo:hi])

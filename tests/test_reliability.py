@@ -185,8 +185,8 @@ def test_diverged_weights_stop_with_exit_3_naming_the_iteration_and_keep_a_check
     from policies.bptt import trainer as T
     real = T.train_iteration
 
-    def blow_up(cfg, policy, optimizer, iteration):
-        metrics, traj = real(cfg, policy, optimizer, iteration)
+    def blow_up(cfg, policy, optimizer, iteration, share=None):
+        metrics, traj = real(cfg, policy, optimizer, iteration, share)
         if iteration == 2:  # loss and gradient were finite; the step made the weights absurd
             with torch.no_grad():
                 next(policy.parameters()).mul_(1e6)

@@ -6,8 +6,9 @@ finds them through `setup` (torchrun's RANK / WORLD_SIZE / MASTER_ADDR variables
   whole iteration's swarm, scenes, starts, goals, maximum speeds, margins and yaw drifts
   from the (seed, iteration) generator as a single process does, and keeps its share of
   the M = B / G groups of G drones (G = 1 without a swarm): groups [r M / N, (r + 1) M / N)
-  (`Share.episodes`); its environments' dynamics, time steps
-  and depth noise come from seeds of its own (rank 0 keeps the single process's), so on
+  (`policies.bptt.iteration.episode_env` with the rank's Share); its environments'
+  dynamics, time steps and depth noise come from seeds of its own (`Share.own_draws`;
+  rank 0 keeps the single process's), so on
   a config without those draws (`randomize=False`, `dt_jitter=0`, `depth_noise_std=0`)
   N ranks x B/N compute the gradient of 1 rank x B (tested);
 - after the backward and the stem replay, one all-reduce sums the ranks' gradients
@@ -15,9 +16,9 @@ finds them through `setup` (torchrun's RANK / WORLD_SIZE / MASTER_ADDR variables
   mean over environments, so the sum is the gradient of the mean over all B. Every rank
   then holds the same gradient, clips it the same way and takes the same AdamW step, so
   the parameters stay identical (tested) without being broadcast;
-- rank 0 runs the whole `train` loop (run folder, metrics, TensorBoard, checkpoints,
-  progress) with the ranks' metrics averaged (`Share.mean_metrics`); the other ranks
-  run `follow`, the same iterations with no output;
+- every rank runs `train`'s loop (`policies.runloop`); rank 0 alone with its outputs
+  (run folder, metrics, TensorBoard, checkpoints, progress), with the ranks' metrics
+  averaged (`Share.mean_metrics`); the other ranks fly the same iterations with none;
 - a SIGINT/SIGTERM seen by any rank stops every rank after the same iteration
   (`Share.agreed_signal`), and rank 0 writes the final checkpoint;
 - `--resume` and `--init-from`: rank 0 reads the checkpoint and sends it to the other
@@ -37,14 +38,11 @@ CUDA ones.
 from __future__ import annotations
 
 import atexit
-import dataclasses
 import os
 from dataclasses import dataclass
 
 import torch
 import torch.distributed as dist
-
-from taichi_quad import QuadEnv
 
 RANK_SEED_MULTIPLIER = 1_000_033
 """Rank r > 0 seeds its environments and depth noise from (env seed, r) through it."""
@@ -58,7 +56,7 @@ def backend_for(device: torch.device) -> str:
 @dataclass
 class Share:
     """This process's part of a data-parallel run: rank `rank` of `world_size`; `size`,
-    the number of environments it flies in the current iteration (set by `episodes`)."""
+    the number of environments it flies in the current iteration (set by `claim`)."""
     rank: int
     world_size: int
     size: int = 0
@@ -78,35 +76,25 @@ class Share:
         """n_r / B: this rank's share of the current iteration's environments."""
         return self.size / batch_size
 
-    def episodes(self, cfg, iteration: int, env_type=QuadEnv):
-        """This rank's share of `iteration`'s episodes (see the module docstring); the
-        same draws, in the same order, as `trainer.episode_env`."""
-        from taichi_quad.swarm import draw_swarm
-
-        from ..rollout import yaw_drift_angles
-        from .trainer import Episodes, draw_episodes, iteration_generator
-
-        B = cfg.batch_size
-        generator = iteration_generator(cfg.seed, iteration)
-        swarm = draw_swarm(cfg.group_sizes, cfg.drone_radius_range, cfg.drone_height_ratio, generator)
-        G = 1 if swarm is None else swarm.group_size
-        lo, hi = self.bounds(B, G)
+    def claim(self, batch_size: int, group_size: int, iteration: int) -> tuple[int, int]:
+        """This rank's environments [lo, hi) of `iteration` (`bounds`), which it then flies
+        (`size`); ValueError if whole groups leave it none."""
+        lo, hi = self.bounds(batch_size, group_size)
         if hi == lo:
-            raise ValueError(f"iteration {iteration}: {B // G} groups of {G} drones leave rank {self.rank} of "
-                             f"{self.world_size} without one (raise batch_size or use fewer ranks)")
+            raise ValueError(f"iteration {iteration}: {batch_size // group_size} groups of {group_size} drones "
+                             f"leave rank {self.rank} of {self.world_size} without one (raise batch_size or use "
+                             f"fewer ranks)")
         self.size = hi - lo
-        scene, start, goal, max_speed, margin = draw_episodes(cfg, generator, swarm)
-        env_seed = int(torch.randint(0, 2**62, (1,), generator=generator))
-        drift = (yaw_drift_angles(B, cfg.yaw_drift_deg_per_s, cfg.sim.dt, generator)
-                 if cfg.yaw_drift else None)
-        if not self.is_main:
-            generator = torch.Generator().manual_seed((env_seed * RANK_SEED_MULTIPLIER + self.rank) % 2**63)
-            env_seed = int(torch.randint(0, 2**62, (1,), generator=generator))
-        env = env_type(cfg.sim.replace(batch_size=hi - lo), seed=env_seed)
-        rows = (lo, hi) if scene.batch_size == B else (lo // G, hi // G)
-        env.reset(start=start[lo:hi].contiguous(), goal=goal[lo:hi].contiguous(), scene=_scene_rows(scene, *rows),
-                  swarm=swarm)
-        return Episodes(env, max_speed[lo:hi], margin[lo:hi], None if drift is None else drift[lo:hi], generator)
+        return lo, hi
+
+    def own_draws(self, generator: torch.Generator, env_seed: int) -> tuple[torch.Generator, int]:
+        """(generator, environment seed) for this rank's dynamics, time steps and depth
+        noise: rank 0 keeps the single process's, rank r > 0 derives its own from
+        (env_seed, r)."""
+        if self.is_main:
+            return generator, env_seed
+        generator = torch.Generator().manual_seed((env_seed * RANK_SEED_MULTIPLIER + self.rank) % 2**63)
+        return generator, int(torch.randint(0, 2**62, (1,), generator=generator))
 
     def all_reduce_gradients(self, policy, batch_size: int) -> None:
         """Replace every parameter's gradient by sum_r (n_r / B) g_r over the ranks (one
@@ -143,15 +131,6 @@ class Share:
             return None
         signals.signum = signals.signum or int(signum.item())
         return int(signum.item())
-
-
-def _scene_rows(scene, lo: int, hi: int):
-    """Scenes lo .. hi - 1 of a scene batch (a batch of one is shared and kept whole)."""
-    if scene.batch_size == 1:
-        return scene
-    rows = lambda x: None if x is None else x[lo:hi].contiguous()
-    return dataclasses.replace(scene, **{f.name: rows(getattr(scene, f.name))
-                                         for f in dataclasses.fields(scene) if f.name != "name"})
 
 
 def setup(cfg) -> Share | None:
@@ -215,41 +194,3 @@ def load_shared(load, share: Share | None) -> dict:
     if isinstance(box[0], str):
         raise ValueError(box[0])
     return box[0]
-
-
-def follow(share: Share, cfg, payload: dict | None, resume: str | None, start_iter: int, end_iter: int,
-           warm: dict | None = None) -> dict:
-    """A rank other than 0: the iterations start_iter .. end_iter - 1 of `train`, in step
-    with rank 0 (same policy, optimiser and schedule; no output). Returns the last
-    iteration's metrics (averaged over the ranks). Raises TrainingDiverged and
-    TrainingInterrupted as `train` does."""
-    from ..checkpoint import restore_training_state
-    from .trainer import (
-        TrainingDiverged,
-        TrainingInterrupted,
-        _StopSignals,
-        initial_policy,
-        make_optimizer,
-        state_divergence,
-        train_iteration,
-        weights_divergence,
-    )
-
-    policy = initial_policy(cfg, warm)
-    optimizer, scheduler = make_optimizer(cfg, policy)
-    if payload is not None:
-        restore_training_state(payload, resume, policy, optimizer, scheduler)
-    metrics = {}
-    with _StopSignals() as signals:
-        for it in range(start_iter, end_iter):
-            signum = share.agreed_signal(signals)
-            if signum is not None:
-                raise TrainingInterrupted(f"rank {share.rank} stopped with the run before iteration {it}; "
-                                          f"rank 0 writes the checkpoint", signum)
-            metrics, traj = train_iteration(cfg, policy, optimizer, it, share)
-            why = state_divergence(traj) or weights_divergence(policy)
-            if why:
-                raise TrainingDiverged(f"rank {share.rank}, iteration {it}: {why}")
-            scheduler.step()
-            metrics = {"iter": it, **metrics, "lr": scheduler.get_last_lr()[0]}
-    return metrics

@@ -30,9 +30,9 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from ..bptt.trainer import TrainingInterrupted
     from ..compare import compare
     from ..evaluation.evaluate import DEFAULT_SPEEDS
+    from ..runloop import TrainingInterrupted
 
     try:
         cfg = preset(args.preset).replace(seed=args.seed)

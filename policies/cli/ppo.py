@@ -18,8 +18,8 @@ def run_ppo(args, fail) -> int:
         from ..ppo.trainer import load_ppo_checkpoint, train_ppo
     except ImportError as exc:
         return fail(f"error: the PPO baseline needs the [gym] extra (pip install -e '.[gym]'): {exc}", 2)
-    from ..bptt.trainer import TrainingInterrupted
     from ..runfolder import OutputWriteError
+    from ..runloop import TrainingInterrupted
 
     try:
         if args.resume:

@@ -46,8 +46,9 @@ def run(args) -> int:
 
 
 def _run(args) -> int:
-    from ..bptt.trainer import TrainingDiverged, TrainingInterrupted, train
+    from ..bptt.trainer import train
     from ..runfolder import OutputWriteError
+    from ..runloop import TrainingDiverged, TrainingInterrupted
 
     if args.algo == "ppo":
         from .ppo import run_ppo

@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import signal
 import time
 
 import numpy as np
@@ -26,6 +25,7 @@ from .. import runfolder
 from ..bptt.config import TrainConfig
 from ..checkpoint import save_checkpoint
 from ..network import FEATURE_DIM
+from ..runloop import Checkpointer, MetricsLog, RunLoop, StopSignals
 from .config import PPOConfig
 from .network import HEAD_ACTIVATION, CRNNFeatures, PPOActor, actor_for
 from .task import make_vector_env, ppo_scene_options, ppo_train_config
@@ -176,8 +176,6 @@ def train_ppo(cfg: TrainConfig, ppo: PPOConfig, out_dir: str, progress: bool = T
     `cfg.checkpoint_every_s`, at the end, at `stop_at` and after the iteration in which
     a SIGINT/SIGTERM came (then TrainingInterrupted). A resumed run continues the
     weights, optimiser, reward scaling and RNG states, with fresh episodes."""
-    from ..bptt.trainer import TrainingInterrupted, _StopSignals
-
     cfg = ppo_train_config(cfg)
     cfg.validate()
     ppo.validate()
@@ -202,50 +200,36 @@ def train_ppo(cfg: TrainConfig, ppo: PPOConfig, out_dir: str, progress: bool = T
                          f"(raise --iters)")
     if not start_iter <= end_iter <= iters:
         raise ValueError(f"--stop-at {stop_at} is outside the iteration range [{start_iter}, {iters}]")
-    with runfolder.prepare(out_dir, resume, force), _StopSignals() as signals:
-        metrics = _train_ppo_locked(cfg, ppo, out_dir, payload, resume, start_iter, end_iter, progress,
-                                    on_iteration, signals)
-    if signals.signum is not None:
-        name = signal.Signals(signals.signum).name
-        path = os.path.join(out_dir, "checkpoint.pt")
-        raise TrainingInterrupted(f"stopped by {name} after PPO iteration {metrics.get('iter', start_iter - 1)}; "
-                                  f"continue with --algo ppo --resume {path}", signals.signum)
-    return metrics
+    with runfolder.prepare(out_dir, resume, force), StopSignals() as signals:
+        return _train_ppo_locked(cfg, ppo, out_dir, payload, resume, start_iter, end_iter, progress,
+                                 on_iteration, signals)
 
 
 def _train_ppo_locked(cfg, ppo, out_dir, payload, resume, start_iter, end_iter, progress, on_iteration,
                       signals) -> dict:
-    from torch.utils.tensorboard import SummaryWriter
-    from tqdm import tqdm
-
     rollout_steps = cfg.batch_size * cfg.horizon
     torch.manual_seed(cfg.seed)
     model, venv = make_model(cfg, ppo, env_seed=cfg.seed + RESUME_SEED_STRIDE * start_iter)
     if payload is not None:
         restore_ppo_training_state(model, payload["trainer_state"], resume)
         torch.set_rng_state(payload["torch_rng"])
-    metrics_path = os.path.join(out_dir, "metrics.jsonl")
     ckpt_path = os.path.join(out_dir, "checkpoint.pt")
-    if resume:
-        runfolder.trim_metrics(metrics_path, start_iter)
-    runfolder.atomic_write_text(os.path.join(out_dir, "config.json"),
-                                json.dumps({**cfg.to_dict(), "ppo": ppo.to_dict()}, indent=2))
     t_start = time.time()
     wall_before = payload["extra"].get("train_wall_s", 0.0) if payload is not None else 0.0
 
-    def save(iteration: int) -> None:
+    def write(iteration: int, _extra) -> None:
         extra = {**ppo_checkpoint_extra(ppo, iteration * rollout_steps),
                  "train_wall_s": wall_before + time.time() - t_start}
         save_checkpoint(ckpt_path, cfg, export_actor(model, cfg, ppo), iteration=iteration, extra=extra,
                         trainer_state=ppo_training_state(model))
 
-    writer = SummaryWriter(os.path.join(out_dir, "tb"), purge_step=start_iter if resume else None)
-    metrics, last_save, done = {}, time.time(), start_iter
-    try:
-        for it in tqdm(range(start_iter, end_iter), initial=start_iter, total=end_iter, disable=not progress,
-                       dynamic_ncols=True):
-            if signals.signum is not None:
-                break
+    checkpoint = Checkpointer(ckpt_path, write, cfg.checkpoint_every_s, resume, start_iter)
+    log = MetricsLog(out_dir, start_iter, resumed=bool(resume))
+    runfolder.atomic_write_text(os.path.join(out_dir, "config.json"),
+                                json.dumps({**cfg.to_dict(), "ppo": ppo.to_dict()}, indent=2))
+    metrics = {}
+    with RunLoop(range(start_iter, end_iter), signals, checkpoint, log, progress=progress, total=end_iter) as loop:
+        for it in loop:
             t0 = time.time()
             stats = RolloutStats(venv)
             model.learn(rollout_steps, callback=stats, log_interval=None, reset_num_timesteps=it == 0)
@@ -254,18 +238,10 @@ def _train_ppo_locked(cfg, ppo, out_dir, payload, resume, start_iter, end_iter, 
             model.logger.name_to_value.clear()
             metrics = {"iter": it, "samples": (it + 1) * rollout_steps, **stats.summary(), **train_values,
                        "wall_s": time.time() - t0}
-            runfolder.append_metrics(metrics_path, metrics, lambda: "the last checkpoint is kept"
-                                     if os.path.exists(ckpt_path) else "no checkpoint was written")
-            done = it + 1
-            for k, v in metrics.items():
-                if k != "iter":
-                    writer.add_scalar(k, v, it)
+            loop.record(metrics)
             if on_iteration is not None:
                 on_iteration(it, metrics["samples"], export_actor(model, cfg, ppo))
-            if time.time() - last_save > cfg.checkpoint_every_s:
-                save(done)
-                last_save = time.time()
-        save(done)
-    finally:
-        writer.close()
+        loop.stop_if_signalled(lambda name, done: f"stopped by {name} after PPO iteration {done - 1}; "
+                                                  f"continue with --algo ppo --resume {ckpt_path}")
+        checkpoint.save(loop.done)
     return metrics

@@ -1,0 +1,204 @@
+"""One BPTT iteration and what it is made of, for the single-process trainer
+(`policies.bptt.trainer`) and the data-parallel ranks (`policies.bptt.distributed`)
+alike: the episodes an iteration draws (`draw_episodes`, `episode_env`), the rollout
+(`fly`), the physics-driven loss and the AdamW step (`train_iteration`), and what a run
+starts from (`initial_policy`, `warm_start`, `make_optimizer`).
+
+Everything an iteration draws comes from a generator seeded by (seed, iteration), so a
+resumed run continues bit for bit. A data-parallel rank passes its `Share`: it draws the
+whole iteration as a single process does and keeps its rows.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import torch
+
+from taichi_quad import QuadEnv, random_scenes
+from taichi_quad.eval_scenes import scene_family
+from taichi_quad.swarm import draw_swarm
+
+from ..checkpoint import is_ppo, load_checkpoint, load_weights
+from ..network import CRNNPolicy, policy_for
+from ..observation import state_dim
+from ..rollout import Trajectory, replay_stem, rollout, yaw_drift_angles
+from ..runloop import TrainingDiverged
+from ..shipped import resolve_checkpoint
+from .config import TrainConfig
+from .losses import loss_terms
+
+
+def iteration_generator(seed: int, iteration: int) -> torch.Generator:
+    return torch.Generator().manual_seed(seed * 1_000_003 + iteration)
+
+
+def draw_episodes(cfg: TrainConfig, generator: torch.Generator, swarm=None):
+    """Random training scenes with start, goal, maximum speed and margin per env (with a
+    `swarm` of groups of G: one scene per group, `taichi_quad.swarm.group_scenes`); in a
+    share `extra_family_probability` of the iterations, evaluation scenes of `extra_family`."""
+    gates = cfg.gate_probability > 0 and bool(torch.rand(1, generator=generator) < cfg.gate_probability)
+    extra = cfg.extra_family_probability > 0 and bool(
+        torch.rand(1, generator=generator) < cfg.extra_family_probability)
+    if extra:
+        scene, start, goal, max_speed = scene_family(cfg.extra_family, cfg.batch_size, generator,
+                                                     speed_multiplier=cfg.speed_multiplier)
+    else:
+        scene, start, goal, max_speed = (random_scenes if swarm is None else swarm.scenes)(
+            cfg.batch_size, generator, speed_multiplier=cfg.speed_multiplier, gates=gates, **cfg.scene_options())
+    margin = cfg.margin_min + (cfg.margin_max - cfg.margin_min) * torch.rand(
+        cfg.batch_size, generator=generator, dtype=torch.float64)
+    return scene, start.float(), goal.float(), max_speed.float(), margin.float()
+
+
+def flight_metrics(traj: Trajectory, collision_radius: float) -> dict[str, float]:
+    speed = traj.v.detach().norm(dim=-1)
+    collided = (traj.distance.detach() < collision_radius).any(dim=0)
+    return {"success": 1.0 - collided.double().mean().item(),
+            "avg_speed": speed.mean().item(),
+            "max_speed": speed.max().item()}
+
+
+def initial_policy(cfg: TrainConfig, warm: dict | None = None) -> CRNNPolicy:
+    """The policy a run starts from: seeded random weights, or the `warm` weights of
+    `warm_start` (a run that resumes loads its own checkpoint over either)."""
+    torch.manual_seed(cfg.seed)
+    policy = policy_for(cfg)
+    if warm is not None:
+        policy.load_state_dict(warm)
+    return policy
+
+
+def warm_start(cfg: TrainConfig) -> dict | None:
+    """The weights of the checkpoint `cfg.init_from` names (a file or a shipped policy),
+    checked against `cfg`'s architecture; None without one. Across the velocity input
+    (`use_velocity`) the state projection is adapted: the odometry-free state is the
+    first `state_dim(False)` inputs of the state with velocity, so an odometry-free run
+    drops the velocity columns and a run with velocity gives them zero weight. ValueError
+    names a missing, corrupt, PPO or otherwise mismatched checkpoint."""
+    if not cfg.init_from:
+        return None
+    path = resolve_checkpoint(cfg.init_from)
+    payload = load_checkpoint(path)
+    if is_ppo(payload):
+        raise ValueError(f"--init-from {cfg.init_from!r} is a PPO actor; a BPTT run starts only from a CRNN "
+                         f"policy's checkpoint")
+    weights = dict(payload["model"])
+    projection = weights.get("state_proj.weight")
+    without, with_velocity = state_dim(False), state_dim(True)
+    if projection is not None and projection.dim() == 2:
+        if projection.shape[1] == with_velocity and not cfg.use_velocity:
+            weights["state_proj.weight"] = projection[:, :without].clone()
+        elif projection.shape[1] == without and cfg.use_velocity:
+            weights["state_proj.weight"] = torch.cat(
+                [projection, projection.new_zeros(projection.shape[0], with_velocity - without)], dim=1)
+    load_weights(policy_for(cfg), weights, path)
+    return weights
+
+
+def make_optimizer(cfg: TrainConfig, policy: CRNNPolicy):
+    optimizer = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    final = cfg.lr_final_fraction
+
+    def cosine(it):
+        progress = min(it, cfg.iters) / max(cfg.iters, 1)
+        return final + (1 - final) * 0.5 * (1 + math.cos(math.pi * progress))
+
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, cosine)
+    return optimizer, scheduler
+
+
+@dataclass
+class Episodes:
+    """The environments of one iteration, reset, and what the rollout needs of them."""
+    env: QuadEnv
+    max_speed: torch.Tensor     # [B]
+    margin: torch.Tensor        # [B]
+    yaw_drift: torch.Tensor | None  # [B] rad per step, or None
+    generator: torch.Generator  # the rest of the iteration's draws (depth noise)
+
+
+def episode_env(cfg: TrainConfig, iteration: int, env_type=QuadEnv, share=None) -> Episodes:
+    """The environments of `iteration`, reset: scenes, dynamics and noise drawn from
+    (seed, iteration). With a data-parallel `share` (`policies.bptt.distributed.Share`):
+    the same draws, in the same order, of which this rank keeps its rows, whole swarm
+    groups; its dynamics, time steps and depth noise come from seeds of its own (rank 0
+    keeps the single process's)."""
+    B = cfg.batch_size
+    generator = iteration_generator(cfg.seed, iteration)
+    swarm = draw_swarm(cfg.group_sizes, cfg.drone_radius_range, cfg.drone_height_ratio, generator)
+    G = 1 if swarm is None else swarm.group_size
+    lo, hi = (0, B) if share is None else share.claim(B, G, iteration)
+    scene, start, goal, max_speed, margin = draw_episodes(cfg, generator, swarm)
+    env_seed = int(torch.randint(0, 2**62, (1,), generator=generator))
+    drift = yaw_drift_angles(B, cfg.yaw_drift_deg_per_s, cfg.sim.dt, generator) if cfg.yaw_drift else None
+    sim = cfg.sim
+    if share is not None:
+        generator, env_seed = share.own_draws(generator, env_seed)
+        sim = sim.replace(batch_size=hi - lo)
+        scene = scene_rows(scene, *((lo, hi) if scene.batch_size == B else (lo // G, hi // G)))
+        start, goal = start[lo:hi].contiguous(), goal[lo:hi].contiguous()
+        max_speed, margin = max_speed[lo:hi], margin[lo:hi]
+        drift = None if drift is None else drift[lo:hi]
+    env = env_type(sim, seed=env_seed)
+    env.reset(start=start, goal=goal, scene=scene, swarm=swarm)
+    return Episodes(env, max_speed, margin, drift, generator)
+
+
+def scene_rows(scene, lo: int, hi: int):
+    """Scenes lo .. hi - 1 of a scene batch (a batch of one is shared and kept whole)."""
+    if scene.batch_size == 1:
+        return scene
+    rows = lambda x: None if x is None else x[lo:hi].contiguous()
+    return dataclasses.replace(scene, **{f.name: rows(getattr(scene, f.name))
+                                         for f in dataclasses.fields(scene) if f.name != "name"})
+
+
+def fly(cfg: TrainConfig, policy: CRNNPolicy, episodes: Episodes, batched_stem: bool = False) -> Trajectory:
+    """Roll the episodes out for `cfg.horizon` steps with the config's sensing, sampling and command."""
+    return rollout(policy, episodes.env, cfg.horizon, episodes.max_speed, episodes.margin, episodes.generator,
+                   substeps=cfg.substeps, distance_sampling="chord" if cfg.obstacle_loss == "chord" else "velocity",
+                   depth_timing=cfg.depth_timing, damped_command=cfg.damped_command,
+                   yaw_drift=episodes.yaw_drift, batched_stem=batched_stem)
+
+
+def episode_losses(cfg: TrainConfig, policy: CRNNPolicy, iteration: int, batched_stem: bool = False):
+    """The loss terms of `iteration`'s episodes flown by `policy`; returns (terms, trajectory)."""
+    traj = fly(cfg, policy, episode_env(cfg, iteration), batched_stem)
+    return loss_terms(cfg, traj), traj
+
+
+def train_iteration(cfg: TrainConfig, policy: CRNNPolicy, optimizer, iteration: int,
+                    share=None):
+    """One iteration; returns (metrics dict, trajectory). Raises TrainingDiverged.
+    With `share` (data-parallel, `policies.bptt.distributed`): this rank's share of the
+    episodes, gradients all-reduced over the ranks, metrics of the whole batch."""
+    # 1. The episodes of this iteration.
+    episodes = episode_env(cfg, iteration, share=share)
+    # 2. Roll out through the differentiable simulator.
+    traj = fly(cfg, policy, episodes, cfg.batched_stem)
+    # 3. The physics-driven loss.
+    terms = loss_terms(cfg, traj)
+    for name, value in terms.items():
+        if not torch.isfinite(value):
+            raise TrainingDiverged(f"iteration {iteration}: {name} is {value.item()}")
+    # 4. Backpropagate through policy and physics; one AdamW step.
+    optimizer.zero_grad(set_to_none=True)
+    terms["loss"].backward()
+    replay_stem(policy, traj)
+    if share is not None:
+        share.all_reduce_gradients(policy, cfg.batch_size)
+    grad_norm = torch.nn.utils.clip_grad_norm_(
+        policy.parameters(), cfg.grad_clip if cfg.grad_clip > 0 else float("inf"))
+    if not torch.isfinite(grad_norm):
+        finite = ", ".join(f"{k}={v.item():.4g}" for k, v in terms.items())
+        raise TrainingDiverged(f"iteration {iteration}: gradient norm is {grad_norm.item()} "
+                               f"(loss terms were finite: {finite})")
+    optimizer.step()
+    metrics = {k: v.item() for k, v in terms.items()}
+    metrics.update(flight_metrics(traj, cfg.collision_radius))
+    metrics["grad_norm"] = grad_norm.item()
+    if share is not None:
+        metrics = share.mean_metrics(metrics, cfg.batch_size)
+    return metrics, traj
