@@ -13,7 +13,7 @@ MAX_BATCH_SIZE = 1 << 20
 MAX_DEPTH_SIZE = 4096
 
 
-def _type_error(value, default) -> str | None:
+def type_error(value, default) -> str | None:
     """Why `value` cannot stand in a config field whose default is `default` (None if it
     can): bools only for bool fields, ints (not floats, not bools) for int fields, finite
     real numbers for float fields, tuples of finite numbers of the default's length."""
@@ -146,7 +146,7 @@ class SimConfig:
         defaults = SimConfig.__dataclass_fields__
         for f in dataclasses.fields(self):
             value, default = getattr(self, f.name), defaults[f.name].default
-            why = _type_error(value, default)
+            why = type_error(value, default)
             if why:
                 raise bad(f.name, why)
         if self.batch_size < 1:

@@ -1,4 +1,4 @@
-"""What the policy is fed (policies/evaluation/odometry.py): the drifting estimate's
+"""What the policy is fed (policies/evaluation/state_estimate.py and odometry.py): the drifting estimate's
 statistics, odometry-free flight seeing neither position nor velocity, the mode checks,
 and the Fig. 5 comparison's outputs (`taichi-quad odometry-compare`)."""
 import json
@@ -11,14 +11,8 @@ from policies.bptt.config import preset
 from policies.checkpoint import load_policy, save_checkpoint
 from policies.cli.main import main
 from policies.evaluation.evaluate import evaluate_batch
-from policies.evaluation.odometry import (
-    DriftingOdometry,
-    DriftModel,
-    compare_odometry,
-    drift_generator,
-    reached_behind,
-    resolve_velocity_input,
-)
+from policies.evaluation.odometry import compare_odometry, reached_behind
+from policies.evaluation.state_estimate import DriftingOdometry, DriftModel, drift_generator, resolve_velocity_input
 from policies.network import policy_for
 from taichi_quad import QuadEnv
 

@@ -204,7 +204,7 @@ class TrainConfig:
         follow `batch_size`; otherwise they must agree."""
         def bad(name, why):
             return ValueError(f"TrainConfig.{name} = {getattr(self, name)!r}: {why}")
-        from taichi_quad.config import _type_error
+        from taichi_quad.config import type_error
 
         defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
         for name, default in defaults.items():
@@ -212,7 +212,7 @@ class TrainConfig:
                 if not isinstance(self.sim, SimConfig):
                     raise bad("sim", "must be a SimConfig")
                 continue
-            why = _type_error(getattr(self, name), default)
+            why = type_error(getattr(self, name), default)
             if why:
                 raise bad(name, why)
         for name in ("iters", "batch_size", "substeps", "first_stride"):

@@ -15,9 +15,9 @@ import torch
 def _sync() -> None:
     """Wait for the GPU's queued work (Taichi's and torch's) when running on CUDA, so a
     timing covers it."""
-    from taichi_quad import _ti
+    from taichi_quad import device
 
-    if _ti.arch() == "cuda":
+    if device().type == "cuda":
         import taichi as ti
         ti.sync()
         torch.cuda.synchronize()
@@ -102,8 +102,8 @@ def _iteration_breakdown(cfg, policy, optimizer, iteration: int) -> dict:
     from taichi_quad import QuadEnv
     from taichi_quad import dynamics as dyn
 
+    from ..bptt.iteration import episode_env, fly
     from ..bptt.losses import loss_terms
-    from ..bptt.trainer import episode_env, fly
     from ..rollout import replay_stem
 
     seconds = dict.fromkeys(BREAKDOWN, 0.0)
@@ -164,7 +164,7 @@ def bench_train() -> dict:
     timed right after it (pairs, so that a change of the machine's load between the rows
     does not enter the ratio)."""
     from ..bptt.config import preset
-    from ..bptt.trainer import make_optimizer, train_iteration
+    from ..bptt.iteration import make_optimizer, train_iteration
     from ..network import CRNNPolicy, policy_for
     from ..observation import depth_input_hw, state_dim
 

@@ -8,7 +8,7 @@ import sys
 from taichi_quad import scene_family_names
 
 from ..bptt.config import MAX_SEED
-from ..evaluation.odometry import BIAS_WALK_STD, SCALE_STD, VELOCITY_INPUTS
+from ..evaluation.state_estimate import BIAS_WALK_STD, SCALE_STD, VELOCITY_INPUTS
 from ..evaluation.swarm import SWAP_GATE_SIDE, SWAP_GATE_SIDE_RANGE, SWAP_REFERENCES, SwapOptions
 from ..evaluation.swarm import TASKS as SWARM_TASKS
 from .checks import float_in_range, float_list, int_in_range, name_list, writable_dir_path, writable_file_path
@@ -44,7 +44,7 @@ def add_drift_options(p: argparse.ArgumentParser) -> None:
 
 def drift_model(args):
     """The DriftModel of --drift-bias-walk / --drift-scale-std (defaults where not given)."""
-    from ..evaluation.odometry import DriftModel
+    from ..evaluation.state_estimate import DriftModel
 
     given = {"bias_walk_std": args.drift_bias_walk, "scale_std": args.drift_scale_std}
     return DriftModel(**{k: v for k, v in given.items() if v is not None})

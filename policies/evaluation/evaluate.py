@@ -27,7 +27,7 @@ from ..bptt.config import TrainConfig
 from ..checkpoint import load_policy
 from ..rollout import Trajectory, rollout
 from . import figures
-from .odometry import DriftModel, observer_for, resolve_velocity_input
+from .state_estimate import DriftModel, observer_for, resolve_velocity_input
 
 DEFAULT_SCENES = scene_family_names()
 """Every evaluation family of the registry."""
@@ -150,7 +150,7 @@ def summarize(outcome: EpisodeOutcome) -> dict:
             "height_above_line": float(outcome.height.mean())}
 
 
-def _scene_batches(scenes, scene_files, episodes: int, speed: float, seed: int):
+def scene_batches(scenes, scene_files, episodes: int, speed: float, seed: int):
     """Yield (name, scene, start, goal) for each requested family and scene file."""
     for i, name in enumerate(scenes):
         g = torch.Generator().manual_seed(seed * 7919 + i * 104729 + int(round(speed * 1000)))
@@ -176,7 +176,7 @@ def evaluate(checkpoint: str, scenes=DEFAULT_SCENES, scene_files=(), speeds=DEFA
     feed = {"velocity_input": resolve_velocity_input(policy.use_velocity, velocity_input), "drift": drift}
     results, examples = [], {}
     for speed in speeds:
-        for name, scene, start, goal in _scene_batches(scenes, scene_files, episodes, speed, seed):
+        for name, scene, start, goal in scene_batches(scenes, scene_files, episodes, speed, seed):
             traj, outcome, _ = evaluate_batch(policy, cfg, scene, start, goal, speed, seed,
                                               drone_radius, goal_radius, time_limit, **feed)
             row = {"scene": name, "target_speed": float(speed), **summarize(outcome)}
