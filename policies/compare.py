@@ -383,8 +383,6 @@ def figure(result: dict, path: str, speed: float, ppo_rewards: list | None = Non
     it, the average speed of the successful episodes written at about 8 points per
     curve. Right, when `ppo_rewards` (per iteration) and the plateau are there: PPO's
     training reward per step and the means of its tenths, thick where they judge its plateau."""
-    import matplotlib
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     plateau = result.get("ppo_reward_plateau")

@@ -2,12 +2,6 @@
 import os as _os
 
 _os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")  # keep stdout for our own output
-# torch's OpenMP workers (libgomp) busy-wait after each parallel op, by default long
-# enough to take a core from the Taichi kernel that follows; a simulation step alternates
-# the two. A short spin keeps both fast (a `paper` training iteration on 2 cores:
-# 3.9-4.4 s -> 3.2-3.7 s). Takes effect only when this package is imported before torch;
-# GOMP_SPINCOUNT set by the user wins.
-_os.environ.setdefault("GOMP_SPINCOUNT", "30000")
 from ._ti import device, init
 from .config import SimConfig
 from .distance import nearest_point, obstacle_distance
@@ -17,7 +11,7 @@ from .render import NO_HIT_DEPTH, camera_rotation, depth_to_policy_input, render
 from .scene import Scene, load_scene, save_scene
 from .training_scenes import random_scenes
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 __all__ = ["init", "device", "SimConfig", "QuadEnv", "__version__",
            "Scene", "load_scene", "save_scene", "random_scenes",
            "SCENE_FAMILIES", "scene_family", "scene_family_names",

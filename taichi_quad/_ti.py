@@ -1,5 +1,7 @@
 """Taichi runtime: initialised once per process, on the CPU (default) or a CUDA GPU,
-computing in float64.
+computing in float64. It starts on the first kernel call (or the first `arch()` or
+`device()`), not at import: importing taichi_quad starts no runtime, so
+`taichi_quad.init(arch="cuda")` takes effect whenever it is called before that.
 
 Kernels take torch tensors as `ti.types.ndarray()` without a fixed dtype, so each
 kernel is compiled once per tensor dtype and reads/writes float32 or float64 storage
@@ -7,7 +9,7 @@ directly (zero-copy). Arithmetic inside the kernels runs in float64
 (`default_fp=ti.f64`), so float32 tensors only round on load and store.
 
 The arch: `taichi_quad.init(arch="cuda")`, or `TAICHI_QUAD_ARCH=cuda` in the
-environment before `import taichi_quad` (values: cpu, cuda; default cpu). On CUDA the
+environment before the first kernel call (values: cpu, cuda; default cpu). On CUDA the
 kernels read and write CUDA torch tensors in place, and every input must be on
 `device()`; on the CPU, on the CPU. Switching arch after kernels ran re-initialises
 Taichi: kernels recompile on their next call and the fields registered with `on_init`
@@ -19,6 +21,7 @@ are rebuilt.
 the tests run the step's autodiff backward once in such a process.
 """
 import contextlib
+import functools
 import io
 import os
 
@@ -94,10 +97,31 @@ def device() -> torch.device:
 
 
 def on_init(build) -> None:
-    """Call `build()` now and after every re-initialisation (it creates Taichi fields)."""
-    init()
+    """Call `build()` (it creates Taichi fields) once Taichi runs, and again after every
+    re-initialisation: now if Taichi runs already, else when it starts."""
     _on_init.append(build)
-    build()
+    if _arch is not None:
+        build()
+
+
+def _start_on_first_kernel_call() -> None:
+    """Make every Taichi kernel launch (a field's `from_torch` and `to_torch` included)
+    start the runtime through `init` when it has not started: Taichi itself would
+    refuse, and its defaults (float32) are not this package's."""
+    kernel = ti.lang.kernel_impl.Kernel
+    launch = kernel.__call__
+
+    @functools.wraps(launch)
+    def call(self, *args, **kwargs):
+        if _arch is None:
+            init()
+        return launch(self, *args, **kwargs)
+
+    kernel.__call__ = call
+
+
+_start_on_first_kernel_call()
+_requested_arch(None)  # a TAICHI_QUAD_ARCH that names no arch is refused at import; the runtime starts later
 
 
 def check_device(name: str, x: torch.Tensor) -> None:

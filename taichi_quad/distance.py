@@ -32,8 +32,6 @@ from .geometry import INF, nearest_on_primitive, nearest_on_spheroid, vec3
 from .scene import HEADER_CEILING, HEADER_GROUND, Scene
 from .swarm import SINGLE, Swarm
 
-_ti.init()
-
 OUT_Q, OUT_N, OUT_SIGNED, OUT_SIDE, OUT_DRONE = 0, 3, 6, 7, 8
 OUT_WIDTH = 9
 NO_DRONE = -1.0

@@ -31,8 +31,6 @@ import torch
 
 from . import _ti
 
-_ti.init()
-
 STATE_DIM = 24
 P, V, A, U_HAT, U_DELAYED, ROT = 0, 3, 6, 9, 12, 15
 

@@ -8,10 +8,7 @@ tests/reference_geometry.py use the same rules, so results agree to rounding).
 """
 import taichi as ti
 
-from . import _ti
 from .scene import PRIM_BOX, PRIM_CYLINDER, PRIM_CYLINDER_H, PRIM_SPHERE
-
-_ti.init()
 
 INF = 1e300
 PARALLEL_EPS = 1e-12

@@ -57,8 +57,6 @@ from .scene import (
 )
 from .swarm import SINGLE, Swarm
 
-_ti.init()
-
 NO_HIT_DEPTH = 100.0
 """Depth (m) of a pixel whose ray meets nothing within this planar depth."""
 DEFAULT_WIDTH = 64

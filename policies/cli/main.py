@@ -10,12 +10,20 @@ It lives in `policies` because its jobs use both packages; `taichi_quad` itself 
 imports `policies`."""
 from __future__ import annotations
 
+import os
 import sys
 
-from taichi_quad import __version__
+# torch's OpenMP workers (libgomp) busy-wait after each parallel op, by default long
+# enough to take a core from the Taichi kernel that follows; a simulation step alternates
+# the two. A short spin keeps both fast (a `paper` training iteration on 2 cores:
+# 3.9-4.4 s -> 3.2-3.7 s). libgomp reads it when torch loads, so it is set here, before
+# the commands' imports load torch; GOMP_SPINCOUNT set by the user wins.
+os.environ.setdefault("GOMP_SPINCOUNT", "30000")
 
-from . import bench, calibrate, compare, demo, evaluate, export, odometry, pretrained, render, train
-from .options import CLIParser, HelpFormatter
+from taichi_quad import __version__  # noqa: E402
+
+from . import bench, calibrate, compare, demo, evaluate, export, odometry, pretrained, render, train  # noqa: E402
+from .options import CLIParser, HelpFormatter  # noqa: E402
 
 COMMANDS = (train, evaluate, demo, render, pretrained, bench, export, calibrate, compare, odometry)
 

@@ -26,7 +26,6 @@ from taichi_quad import QuadEnv, load_scene, scene_family, scene_family_names
 from ..bptt.config import TrainConfig
 from ..checkpoint import load_policy
 from ..rollout import Trajectory, rollout
-from . import figures
 from .state_estimate import DriftModel, observer_for, resolve_velocity_input
 
 DEFAULT_SCENES = scene_family_names()
@@ -202,6 +201,8 @@ def write_plots(plots_dir: str, report: dict, examples: dict, policy, cfg, seed:
                 drone_radius: float, goal_radius: float, **feed) -> list[str]:
     """Fly the episodes the figures show (with `feed`: evaluate_batch's velocity_input and
     drift) and write them into `plots_dir`; returns the paths."""
+    from . import figures
+
     os.makedirs(plots_dir, exist_ok=True)
     written = []
 
