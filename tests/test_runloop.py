@@ -53,6 +53,7 @@ def test_a_first_signal_stops_before_the_next_iteration_and_writes_the_checkpoin
 def test_a_second_signal_stops_at_once_flagged_and_names_the_checkpoint_kept(tmp_path):
     writes = Writes()
     checkpoint = Checkpointer(str(tmp_path / "checkpoint.pt"), writes, every_s=0.0)
+    before = signal.getsignal(signal.SIGINT)
     with StopSignals() as signals, pytest.raises(TrainingInterrupted) as stopped:
         with RunLoop(range(0, 10), signals, checkpoint) as loop:
             for it in loop:
@@ -63,7 +64,7 @@ def test_a_second_signal_stops_at_once_flagged_and_names_the_checkpoint_kept(tmp
     assert str(stopped.value) == (f"stopped at once by a second SIGINT; the checkpoint of iteration 2 is kept in "
                                   f"{tmp_path / 'checkpoint.pt'}")
     assert [it for it, _ in writes.calls] == [1, 2]
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler   # the handlers are given back
+    assert signal.getsignal(signal.SIGINT) is before   # the handler is given back
 
 
 def test_a_checkpoint_is_written_after_an_iteration_once_every_s_have_passed(tmp_path, monkeypatch):
