@@ -1,10 +1,11 @@
-# taichi-quad: `make demo` runs the main job, `make test` the test suite.
+# taichi-quad: `make demo` runs the main job, `make test` the test suite (notebooks included),
+# `make test-fast` all but the slow tests (subprocesses, torchrun, PPO, compare, notebooks).
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install test demo bench lint clean
+.PHONY: install test test-fast demo bench lint clean
 
 install: $(STAMP)
 
@@ -20,6 +21,9 @@ $(STAMP): pyproject.toml
 
 test: install
 	$(PY) -m pytest -q tests
+
+test-fast: install
+	$(PY) -m pytest -q -m "not slow" tests
 
 demo: install
 	$(VENV)/bin/taichi-quad demo --out runs/demo

@@ -255,12 +255,14 @@ def _cli(args, cwd):
                           capture_output=True, text=True, timeout=300)
 
 
+@pytest.mark.slow
 def test_list_pretrained_from_another_directory(tmp_path):
     result = _cli(["list-pretrained"], tmp_path)
     assert result.returncode == 0, result.stderr
     assert "single_agent" in result.stdout and "success over" in result.stdout
 
 
+@pytest.mark.slow
 def test_eval_by_name_from_another_directory(tmp_path):
     result = _cli(["eval", "single_agent", "--scenes", "random", "--speeds", "4", "--episodes", "2",
                    "--time-limit", "1", "--json", "out/eval.json", "--quiet"], tmp_path)

@@ -13,6 +13,7 @@ from policies.cli.main import main  # noqa: E402
 from policies.compare import METHODS, compare, samples_to_reach  # noqa: E402
 
 
+@pytest.mark.slow
 def test_compare_on_a_tiny_budget_writes_its_json_and_figure(tmp_path):
     out = str(tmp_path / "cmp")
     status = main(["compare", "--budget", "96", "--eval-every", "48", "--episodes", "1", "--preset", "tiny",
@@ -73,6 +74,7 @@ def test_cli_reports_bad_budget_in_one_line(tmp_path, capsys):
     assert len(err) == 1 and "budget" in err[0]
 
 
+@pytest.mark.slow
 def test_a_finished_curve_of_the_same_setup_is_read_not_trained_again(tmp_path):
     out = str(tmp_path / "cmp")
     kwargs = dict(budget=48, eval_every=48, episodes=1, speed=4.0)
@@ -119,6 +121,7 @@ def test_a_ppo_curve_from_before_ppo_drew_the_configs_scenes_matches_only_where_
     assert not same_setup({k: v for k, v in gates.items() if k != "ppo_scenes"}, gates)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["bptt_decay", "ppo"])
 def test_an_interrupted_comparison_continues_where_it_stopped(tmp_path, method):
     from policies.bptt.trainer import TrainingInterrupted

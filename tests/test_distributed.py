@@ -90,6 +90,7 @@ def _one_rank_step():
     return [p.grad.clone() for p in policy.parameters()], metrics
 
 
+@pytest.mark.slow
 def test_two_ranks_keep_identical_parameters_after_a_step(two_ranks):
     ranks = [torch.load(two_ranks / f"step_rank{r}.pt") for r in range(WORLD)]
     for a, b in zip(ranks[0]["params"], ranks[1]["params"], strict=True):
@@ -98,6 +99,7 @@ def test_two_ranks_keep_identical_parameters_after_a_step(two_ranks):
         assert torch.equal(a, b)
 
 
+@pytest.mark.slow
 def test_two_ranks_of_half_the_batch_give_the_gradient_of_one_rank(two_ranks):
     rank0 = torch.load(two_ranks / "step_rank0.pt")
     grads, metrics = _one_rank_step()
@@ -127,6 +129,7 @@ def test_split_episodes_are_the_single_process_episodes(group_size):
         assert (part.env.swarm is None) == (group_size == 1)
 
 
+@pytest.mark.slow
 def test_distributed_run_resumes_bit_for_bit_and_rank0_alone_writes(two_ranks):
     full = C.load_checkpoint(str(two_ranks / "full" / "checkpoint.pt"))
     half = C.load_checkpoint(str(two_ranks / "half" / "checkpoint.pt"))
@@ -140,6 +143,7 @@ def test_distributed_run_resumes_bit_for_bit_and_rank0_alone_writes(two_ranks):
     assert sorted(os.listdir(two_ranks)) == ["full", "half", "step_rank0.pt", "step_rank1.pt", "warm"]
 
 
+@pytest.mark.slow
 def test_a_warm_start_reaches_every_rank(two_ranks, tmp_path):
     """Rank 0 reads --init-from and sends it: the two ranks' first iteration (each flying
     half the batch) has the loss of one process flying the whole batch from those weights,
@@ -165,6 +169,7 @@ def _torchrun_train(out, *options):
     return argv, dict(os.environ, TAICHI_QUAD_THREADS="1", OMP_NUM_THREADS="1")
 
 
+@pytest.mark.slow
 def test_torchrun_trains_through_the_cli(tmp_path):
     out = tmp_path / "run"
     argv, env = _torchrun_train(out, "--iters", "2")
@@ -175,6 +180,7 @@ def test_torchrun_trains_through_the_cli(tmp_path):
     assert C.load_checkpoint(str(out / "checkpoint.pt"))["iteration"] == 2
 
 
+@pytest.mark.slow
 def test_sigint_to_torchrun_stops_every_rank_after_one_iteration_with_a_final_checkpoint(tmp_path):
     """torchrun passes the signal to each rank once; the ranks agree to stop after the
     same iteration and rank 0 writes the checkpoint of the iterations done."""

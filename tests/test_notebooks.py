@@ -26,6 +26,7 @@ def test_committed_notebook_is_small(path):
     assert os.path.getsize(path) < MAX_COMMITTED_BYTES, "strip the outputs before committing"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=os.path.basename)
 def test_notebook_runs_top_to_bottom_and_draws_its_figures(path, monkeypatch):
     nbformat = pytest.importorskip("nbformat")

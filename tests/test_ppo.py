@@ -11,6 +11,7 @@ import torch
 
 pytest.importorskip("gymnasium")
 pytest.importorskip("stable_baselines3")
+pytestmark = pytest.mark.slow
 
 from gymnasium.vector import AutoresetMode  # noqa: E402
 

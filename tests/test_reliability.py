@@ -70,6 +70,7 @@ def wait_for_lines(path, n, proc, timeout=90):
 
 
 # -- run folders -----------------------------------------------------------------------------
+@pytest.mark.slow
 def test_a_locked_run_folder_is_refused_naming_the_holder_and_a_dead_holders_lock_is_taken_over(tmp_path, capsys):
     out = tmp_path / "run"
     out.mkdir()
@@ -165,6 +166,7 @@ def test_a_full_disk_says_so_and_keeps_the_previous_checkpoint(tmp_path, monkeyp
 
 
 # -- stops -----------------------------------------------------------------------------------
+@pytest.mark.slow
 @pytest.mark.parametrize("sig, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_sigint_and_sigterm_write_a_final_checkpoint_and_exit_with_the_conventional_status(tmp_path, sig, status):
     out = tmp_path / "run"
