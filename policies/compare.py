@@ -17,7 +17,6 @@ says whether PPO's curve has flattened within the budget.
 """
 from __future__ import annotations
 
-import inspect
 import json
 import math
 import os
@@ -31,7 +30,8 @@ from taichi_quad import scene_family
 from .bptt.config import TrainConfig
 from .bptt.iteration import initial_policy, make_optimizer, train_iteration
 from .checkpoint import save_checkpoint
-from .evaluation.evaluate import DEFAULT_SPEEDS, evaluate, evaluate_batch, summarize
+from .evaluation.evaluate import DEFAULT_SPEEDS, evaluate_batch, summarize
+from .evaluation.protocol import PROTOCOL
 from .runfolder import atomic_write_text
 from .runloop import Checkpointer, MetricsLog, RunLoop, StopSignals, TrainingInterrupted, check_divergence
 
@@ -39,8 +39,6 @@ METHODS = ("bptt_decay", "bptt_no_decay", "ppo")
 LABELS = {"bptt_decay": "BPTT with decay", "bptt_no_decay": "BPTT (alpha = 0)", "ppo": "PPO"}
 HELD_OUT_SEED = 7_777_777
 """Seed offset of the evaluation scenes (training draws from other generators)."""
-GOAL_RADIUS = inspect.signature(evaluate).parameters["goal_radius"].default
-"""The evaluator's success radius."""
 
 
 def evaluate_policy(policy, cfg: TrainConfig, speed: float, episodes: int, seed: int) -> tuple[float, float | None]:
@@ -51,7 +49,7 @@ def evaluate_policy(policy, cfg: TrainConfig, speed: float, episodes: int, seed:
     was_training = policy.training
     policy.eval()
     _, outcome, _ = evaluate_batch(policy, cfg, scene, start, goal, speed, HELD_OUT_SEED + seed,
-                                   drone_radius=cfg.collision_radius, goal_radius=GOAL_RADIUS)
+                                   drone_radius=cfg.collision_radius, goal_radius=PROTOCOL.goal_radius)
     policy.train(was_training)
     s = summarize(outcome)
     return s["success_rate"], s["avg_speed"]

@@ -8,6 +8,7 @@ import sys
 from taichi_quad import scene_family_names
 
 from ..bptt.config import MAX_SEED
+from ..evaluation.protocol import PROTOCOL
 from ..evaluation.state_estimate import BIAS_WALK_STD, SCALE_STD, VELOCITY_INPUTS
 from ..evaluation.swarm import SWAP_GATE_SIDE, SWAP_GATE_SIDE_RANGE, SWAP_REFERENCES, SwapOptions
 from ..evaluation.swarm import TASKS as SWARM_TASKS
@@ -61,10 +62,10 @@ def add_episode_options(p: argparse.ArgumentParser, seed_default: int = 0) -> No
     """--seed, --drone-radius, --goal-radius, --time-limit (eval and render)."""
     p.add_argument("--seed", type=seed, default=seed_default, metavar="S",
                    help=f"seed of the scenes, starts and dynamics drawn, integer in [0, {MAX_SEED}]")
-    p.add_argument("--drone-radius", type=drone_radius, default=0.15, metavar="M",
+    p.add_argument("--drone-radius", type=drone_radius, default=PROTOCOL.collision_radius, metavar="M",
                    help="collision radius (m): an episode fails when the drone's centre comes closer than this "
                         "to an obstacle, in (0, 5]")
-    p.add_argument("--goal-radius", type=goal_radius, default=5.0, metavar="M",
+    p.add_argument("--goal-radius", type=goal_radius, default=PROTOCOL.goal_radius, metavar="M",
                    help="success radius (m) around the goal, in (0, 1000]")
     p.add_argument("--time-limit", type=time_limit, metavar="S",
                    help="episode time limit in seconds, in (0, 3600] (default 2 x distance / speed + 5)")

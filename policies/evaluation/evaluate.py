@@ -1,8 +1,8 @@
 """`taichi-quad eval`: a deterministic evaluator of success rate and speed.
 
-Protocol (paper, Results D): an episode succeeds when the drone comes within
-`goal_radius` (5 m) of the goal before the time limit without touching an obstacle
-(centre closer than `drone_radius` to the nearest obstacle surface). Each (scene family,
+Protocol (paper, Results D; `policies.evaluation.protocol`): an episode succeeds when
+the drone comes within `goal_radius` (5 m) of the goal before the time limit without
+touching an obstacle (centre closer than `drone_radius` to the nearest obstacle surface). Each (scene family,
 target speed) pair flies `episodes` episodes in one batch, without gradients. Speeds
 are reported over successful episodes: `avg_speed` is the mean over them of each
 episode's mean speed until it reached the goal, `peak_speed` the mean of their peaks.
@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 from dataclasses import dataclass
 
@@ -26,6 +25,7 @@ from taichi_quad import QuadEnv, load_scene, scene_family, scene_family_names
 from ..bptt.config import TrainConfig
 from ..checkpoint import load_policy
 from ..rollout import Trajectory, rollout
+from .protocol import PROTOCOL, EvalProtocol, family_generator, scene_file_generator
 from .state_estimate import DriftModel, observer_for, resolve_velocity_input
 
 DEFAULT_SCENES = scene_family_names()
@@ -89,14 +89,6 @@ def height_above_line(p: torch.Tensor, start: torch.Tensor, goal: torch.Tensor) 
     return p[..., 2] - (start[None, :, 2] + progress.clamp(0.0, 1.0) * line[None, :, 2])
 
 
-def episode_steps(start, goal, speed: float, dt: float, time_limit: float | None) -> int:
-    """Time limit: given, or twice the straight-line flight time at the target speed + 5 s."""
-    if time_limit is None:
-        distance = (goal - start).norm(dim=1).max().item()
-        time_limit = 2.0 * distance / speed + 5.0
-    return max(2, int(math.ceil(time_limit / dt)))
-
-
 def evaluate_batch(policy, cfg: TrainConfig, scene, start, goal, speed: float, seed: int,
                    drone_radius: float, goal_radius: float, time_limit: float | None = None,
                    margin: float | None = None, record_depth: bool = False, env_type=QuadEnv, swarm=None,
@@ -115,7 +107,7 @@ def evaluate_batch(policy, cfg: TrainConfig, scene, start, goal, speed: float, s
     env = env_type(sim, seed=seed).reset(start=start.float().contiguous(), goal=goal.float().contiguous(), scene=scene,
                                          swarm=swarm)
     margin_value = 0.5 * (cfg.margin_min + cfg.margin_max) if margin is None else margin
-    T = episode_steps(start, goal, speed, sim.dt, time_limit)
+    T = EvalProtocol(drone_radius, goal_radius, time_limit).steps(start, goal, speed, sim.dt)
     goal_f = goal.to(env.dtype)
     velocity_input = resolve_velocity_input(policy.use_velocity, velocity_input)
     if odometry is not None and velocity_input != "drift":
@@ -152,8 +144,7 @@ def summarize(outcome: EpisodeOutcome) -> dict:
 def scene_batches(scenes, scene_files, episodes: int, speed: float, seed: int):
     """Yield (name, scene, start, goal) for each requested family and scene file."""
     for i, name in enumerate(scenes):
-        g = torch.Generator().manual_seed(seed * 7919 + i * 104729 + int(round(speed * 1000)))
-        scene, start, goal, _ = scene_family(name, episodes, g, max_speed=speed)
+        scene, start, goal, _ = scene_family(name, episodes, family_generator(seed, i, speed), max_speed=speed)
         yield name, scene, start, goal
     for path in scene_files:
         scene = load_scene(path)
@@ -162,13 +153,13 @@ def scene_batches(scenes, scene_files, episodes: int, speed: float, seed: int):
         start = scene.start.float().expand(episodes, 3).clone()
         goal = scene.goal.float().expand(episodes, 3).clone()
         # Episodes differ in a small initial position perturbation and the dynamics drawn.
-        g = torch.Generator().manual_seed(seed + int(round(speed * 1000)))
-        start = start + 0.1 * torch.randn(episodes, 3, generator=g)
+        start = start + 0.1 * torch.randn(episodes, 3, generator=scene_file_generator(seed, speed))
         yield scene.name or os.path.splitext(os.path.basename(path))[0], scene.to(torch.float32), start, goal
 
 
 def evaluate(checkpoint: str, scenes=DEFAULT_SCENES, scene_files=(), speeds=DEFAULT_SPEEDS,
-             episodes: int = 64, seed: int = 0, drone_radius: float = 0.15, goal_radius: float = 5.0,
+             episodes: int = 64, seed: int = 0, drone_radius: float = PROTOCOL.collision_radius,
+             goal_radius: float = PROTOCOL.goal_radius,
              time_limit: float | None = None, plots_dir: str | None = None, progress=print,
              velocity_input: str | None = None, drift: DriftModel | None = None) -> dict:
     policy, cfg = load_policy(checkpoint)

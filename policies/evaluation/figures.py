@@ -8,6 +8,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.patches import Circle, Rectangle
 
+from .protocol import PROTOCOL
+
 
 def _np(x):
     return x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
@@ -56,8 +58,8 @@ def time_series_figure(traj, env_index: int = 0):
     return fig
 
 
-def trajectories_figure(traj, scene=None, collision_radius: float = 0.15, max_envs: int = 16, ax=None,
-                        end_steps=None):
+def trajectories_figure(traj, scene=None, collision_radius: float = PROTOCOL.collision_radius, max_envs: int = 16,
+                        ax=None, end_steps=None):
     """Top-down (x-y) paths coloured by speed, collisions marked with a red x; with
     `end_steps [B]`, each path is drawn up to its episode's end."""
     own = ax is None
@@ -93,7 +95,7 @@ SWARM_COLOURS = ["#e41a1c", "#377eb8", "#4daf4a", "#984ea3", "#ff7f00", "#a65628
 
 
 def swarm_trajectories_figure(traj, scene, group_size: int, run: int = 0, end_step: int | None = None,
-                              drone_radius: float = 0.15, ax=None):
+                              drone_radius: float = PROTOCOL.collision_radius, ax=None):
     """Top-down paths of the `group_size` drones of run `run` (environments
     run G .. run G + G - 1, scene `run`), one colour per drone, pale at the start and
     full at the end (time), a dot every second; starts o, goals *. Only boxes that

@@ -12,6 +12,7 @@ from dataclasses import asdict
 import torch
 
 from .evaluate import evaluate_batch, first_step, scene_batches, summarize
+from .protocol import PROTOCOL
 from .state_estimate import DriftModel, observer_for
 
 # -- the comparison (Fig. 5) -------------------------------------------------------------------
@@ -80,7 +81,8 @@ def load_compared(odometry_checkpoint: str | None, no_odometry_checkpoint: str |
 
 def compare_odometry(odometry_checkpoint: str | None, no_odometry_checkpoint: str | None, out_dir: str,
                      speeds=DEFAULT_COMPARE_SPEEDS, episodes: int = 32, scenes=DEFAULT_COMPARE_SCENES,
-                     seed: int = 0, drone_radius: float = 0.15, goal_radius: float = 5.0,
+                     seed: int = 0, drone_radius: float = PROTOCOL.collision_radius,
+                     goal_radius: float = PROTOCOL.goal_radius,
                      time_limit: float | None = None, drift: DriftModel | None = None,
                      site_half_width: float = SITE_HALF_WIDTH, progress=print) -> dict:
     """Fly the odometry policy with true and drifting state and the odometry-free policy

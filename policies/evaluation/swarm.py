@@ -35,6 +35,7 @@ from taichi_quad.training_scenes import GROUND_Z, gate_wall_boxes
 
 from ..checkpoint import load_policy
 from .evaluate import evaluate_batch, first_step
+from .protocol import PROTOCOL
 
 TASKS = ("swap", "swarm-forest")
 SWARM_DRONES = 6
@@ -240,7 +241,7 @@ def _mean_where(x: torch.Tensor, ok: torch.Tensor) -> float | None:
 
 
 def evaluate_swarm(checkpoint: str, task: str, speeds=DEFAULT_SWARM_SPEEDS, episodes: int = 50, seed: int = 0,
-                   drone_radius: float = 0.15, goal_radius: float = SWARM_GOAL_RADIUS,
+                   drone_radius: float = PROTOCOL.collision_radius, goal_radius: float = SWARM_GOAL_RADIUS,
                    time_limit: float | None = None, plots_dir: str | None = None, progress=print,
                    swap: SwapOptions | None = None) -> dict:
     """The task's rows (one per target speed, `episodes` runs each) in the layout of

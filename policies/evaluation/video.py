@@ -28,6 +28,7 @@ import torch
 from taichi_quad import NO_HIT_DEPTH, QuadEnv, render_depth
 
 from . import figures
+from .protocol import PROTOCOL
 
 FPV_SIZE = (320, 240)
 """(width, height) of the first-person view."""
@@ -122,8 +123,8 @@ class Flight:
         return self.p.shape[0]
 
 
-def fly(policy, cfg, scene, start, goal, speed: float, seed: int = 0, drone_radius: float = 0.15,
-        goal_radius: float = 5.0, time_limit: float | None = None, width: int = FPV_SIZE[0],
+def fly(policy, cfg, scene, start, goal, speed: float, seed: int = 0, drone_radius: float = PROTOCOL.collision_radius,
+        goal_radius: float = PROTOCOL.goal_radius, time_limit: float | None = None, width: int = FPV_SIZE[0],
         height: int = FPV_SIZE[1], view: int = 0) -> Flight:
     """Fly B = len(start) drones in `scene` (batch 1) through `evaluate_batch`, recording
     every step."""
