@@ -7,16 +7,7 @@ import signal
 import pytest
 import torch
 
-from policies.runloop import (
-    Checkpointer,
-    MetricsLog,
-    RunLoop,
-    StopSignals,
-    TrainingDiverged,
-    TrainingInterrupted,
-    check_divergence,
-    weights_divergence,
-)
+from policies import runloop as L
 
 
 class Writes:
@@ -36,9 +27,9 @@ def logged(folder):
 
 def test_a_first_signal_stops_before_the_next_iteration_and_writes_the_checkpoint_of_the_iterations_done(tmp_path):
     writes = Writes()
-    checkpoint = Checkpointer(str(tmp_path / "checkpoint.pt"), writes, every_s=1e9)
-    with StopSignals() as signals, pytest.raises(TrainingInterrupted) as stopped:
-        with RunLoop(range(0, 10), signals, checkpoint, MetricsLog(str(tmp_path), 0, False, False)) as loop:
+    checkpoint = L.Checkpointer(str(tmp_path / "checkpoint.pt"), writes, every_s=1e9)
+    with L.StopSignals() as signals, pytest.raises(L.TrainingInterrupted) as stopped:
+        with L.RunLoop(range(0, 10), signals, checkpoint, L.MetricsLog(str(tmp_path), 0, False, False)) as loop:
             for it in loop:
                 loop.record({"iter": it})
                 if it == 2:
@@ -52,10 +43,10 @@ def test_a_first_signal_stops_before_the_next_iteration_and_writes_the_checkpoin
 
 def test_a_second_signal_stops_at_once_flagged_and_names_the_checkpoint_kept(tmp_path):
     writes = Writes()
-    checkpoint = Checkpointer(str(tmp_path / "checkpoint.pt"), writes, every_s=0.0)
+    checkpoint = L.Checkpointer(str(tmp_path / "checkpoint.pt"), writes, every_s=0.0)
     before = signal.getsignal(signal.SIGINT)
-    with StopSignals() as signals, pytest.raises(TrainingInterrupted) as stopped:
-        with RunLoop(range(0, 10), signals, checkpoint) as loop:
+    with L.StopSignals() as signals, pytest.raises(L.TrainingInterrupted) as stopped:
+        with L.RunLoop(range(0, 10), signals, checkpoint) as loop:
             for it in loop:
                 if it == 2:
                     os.kill(os.getpid(), signal.SIGINT)
@@ -71,8 +62,8 @@ def test_a_checkpoint_is_written_after_an_iteration_once_every_s_have_passed(tmp
     clock = [0.0]
     monkeypatch.setattr("policies.runloop.time.time", lambda: clock[0])
     writes = Writes()
-    checkpoint = Checkpointer(str(tmp_path / "checkpoint.pt"), writes, every_s=10.0)
-    with StopSignals() as signals, RunLoop(range(0, 6), signals, checkpoint) as loop:
+    checkpoint = L.Checkpointer(str(tmp_path / "checkpoint.pt"), writes, every_s=10.0)
+    with L.StopSignals() as signals, L.RunLoop(range(0, 6), signals, checkpoint) as loop:
         for _ in loop:
             clock[0] += 4.0
     assert [it for it, _ in writes.calls] == [3, 6]   # after 12 s and after 24 s
@@ -81,34 +72,34 @@ def test_a_checkpoint_is_written_after_an_iteration_once_every_s_have_passed(tmp
 def test_a_divergence_says_which_checkpoint_is_kept_and_a_resumed_run_keeps_its_own(tmp_path):
     path = tmp_path / "checkpoint.pt"
     path.write_bytes(b"the resumed run's")
-    checkpoint = Checkpointer(str(path), Writes(), every_s=1e9, resume=str(path), start=4)
-    with StopSignals() as signals, pytest.raises(TrainingDiverged) as diverged:
-        with RunLoop(range(4, 9), signals, checkpoint, prefix="rank 0, ") as loop:
+    checkpoint = L.Checkpointer(str(path), Writes(), every_s=1e9, resume=str(path), start=4)
+    with L.StopSignals() as signals, pytest.raises(L.TrainingDiverged) as diverged:
+        with L.RunLoop(range(4, 9), signals, checkpoint, prefix="rank 0, ") as loop:
             for it in loop:
-                raise TrainingDiverged(f"iteration {it}: loss is nan")
+                raise L.TrainingDiverged(f"iteration {it}: loss is nan")
     assert str(diverged.value) == f"rank 0, iteration 4: loss is nan; the checkpoint of iteration 4 (before it) " \
                                   f"is kept in {path}"
-    fresh = Checkpointer(str(tmp_path / "other.pt"), Writes(), every_s=30.0)
+    fresh = L.Checkpointer(str(tmp_path / "other.pt"), Writes(), every_s=30.0)
     assert fresh.kept() == "no checkpoint was written yet (one is written every 30 s), so none is kept"
 
 
 def test_a_resumed_log_is_cut_back_to_its_first_iteration_and_a_fresh_one_is_emptied(tmp_path):
     (tmp_path / "metrics.jsonl").write_text("".join(json.dumps({"iter": i}) + "\n" for i in range(5)))
-    MetricsLog(str(tmp_path), 3, resumed=True, tensorboard=False)
+    L.MetricsLog(str(tmp_path), 3, resumed=True, tensorboard=False)
     assert logged(tmp_path) == [0, 1, 2]
-    MetricsLog(str(tmp_path), 0, resumed=False, tensorboard=False)
+    L.MetricsLog(str(tmp_path), 0, resumed=False, tensorboard=False)
     assert logged(tmp_path) == []
 
 
 def test_weights_beyond_the_limit_or_not_finite_count_as_diverged():
     policy = torch.nn.Linear(2, 2)
-    assert weights_divergence(policy) is None
+    assert L.weights_divergence(policy) is None
     with torch.no_grad():
         policy.weight[0, 0] = 101.0
-    assert "|w| = 101 > 100" in weights_divergence(policy)
+    assert "|w| = 101 > 100" in L.weights_divergence(policy)
     with torch.no_grad():
         policy.bias[1] = float("nan")
-    assert weights_divergence(policy) == "weight bias is not finite"
+    assert L.weights_divergence(policy) == "weight bias is not finite"
 
 
 def test_a_simulated_velocity_beyond_its_limit_stops_the_run_naming_the_iteration():
@@ -118,5 +109,5 @@ def test_a_simulated_velocity_beyond_its_limit_stops_the_run_naming_the_iteratio
         a = torch.zeros(3, 2, 3)
 
     Flight.v[2, 1, 0] = 600.0
-    with pytest.raises(TrainingDiverged, match=r"iteration 7: the simulated velocity reached 600 \(limit 500\)"):
-        check_divergence(7, Flight, torch.nn.Linear(1, 1))
+    with pytest.raises(L.TrainingDiverged, match=r"iteration 7: the simulated velocity reached 600 \(limit 500\)"):
+        L.check_divergence(7, Flight, torch.nn.Linear(1, 1))

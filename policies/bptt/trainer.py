@@ -23,9 +23,7 @@ import time
 
 from .. import runfolder
 from ..checkpoint import load_checkpoint, restore_training_state, save_checkpoint
-from ..runloop import (  # noqa: F401 - the trainer's errors and checks, as the CLI and tests name them
-    MAX_WEIGHT,
-    STATE_LIMITS,
+from ..runloop import (  # noqa: F401 - TrainingDiverged, TrainingInterrupted: the trainer's errors, as callers name them
     Checkpointer,
     MetricsLog,
     RunLoop,
@@ -33,7 +31,6 @@ from ..runloop import (  # noqa: F401 - the trainer's errors and checks, as the 
     TrainingDiverged,
     TrainingInterrupted,
     check_divergence,
-    state_divergence,
     weights_divergence,
 )
 from . import distributed
