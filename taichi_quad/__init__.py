@@ -3,7 +3,7 @@ import os as _os
 
 _os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")  # keep stdout for our own output
 from ._ti import device, init
-from .config import SimConfig
+from .config import Airframe, SimConfig
 from .distance import nearest_point, obstacle_distance
 from .env import QuadEnv
 from .eval_scenes import SCENE_FAMILIES, scene_family, scene_family_names
@@ -12,7 +12,7 @@ from .scene import Scene, load_scene, save_scene
 from .training_scenes import random_scenes
 
 __version__ = "0.2.0"
-__all__ = ["init", "device", "SimConfig", "QuadEnv", "__version__",
+__all__ = ["init", "device", "SimConfig", "Airframe", "QuadEnv", "__version__",
            "Scene", "load_scene", "save_scene", "random_scenes",
            "SCENE_FAMILIES", "scene_family", "scene_family_names",
            "NO_HIT_DEPTH", "camera_rotation", "depth_to_policy_input", "render_depth",

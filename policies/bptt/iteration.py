@@ -127,7 +127,8 @@ def episode_env(cfg: TrainConfig, iteration: int, env_type=QuadEnv, share=None) 
     keeps the single process's)."""
     B = cfg.batch_size
     generator = iteration_generator(cfg.seed, iteration)
-    swarm = draw_swarm(cfg.group_sizes, cfg.drone_radius_range, cfg.drone_height_ratio, generator)
+    swarm = draw_swarm(cfg.group_sizes, cfg.drone_radius_range, cfg.drone_height_ratio, generator,
+                       cfg.swarm_gradient == "both")
     G = 1 if swarm is None else swarm.group_size
     lo, hi = (0, B) if share is None else share.claim(B, G, iteration)
     scene, start, goal, max_speed, margin = draw_episodes(cfg, generator, swarm)
