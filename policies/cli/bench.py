@@ -340,7 +340,7 @@ def bench_rigid(batch_size: int = 64) -> dict:
     from taichi_quad import QuadEnv, SimConfig
 
     from ..bptt.config import preset
-    from ..bptt.trainer import make_optimizer, train_iteration
+    from ..bptt.iteration import make_optimizer, train_iteration
     from ..network import policy_for
 
     horizon = 150
