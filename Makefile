@@ -1,11 +1,12 @@
-# taichi-quad: `make demo` runs the main job, `make test` the test suite, `make docs` the
-# documentation site (site/, warnings are errors).
+# taichi-quad: `make demo` runs the main job, `make test` the test suite (notebooks included),
+# `make test-fast` all but the slow tests (subprocesses, torchrun, PPO, compare, notebooks),
+# `make docs` the documentation site (site/, warnings are errors).
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install test demo bench lint docs clean
+.PHONY: install test test-fast demo bench lint docs clean
 
 install: $(STAMP)
 
@@ -21,6 +22,9 @@ $(STAMP): pyproject.toml
 
 test: install
 	$(PY) -m pytest -q tests
+
+test-fast: install
+	$(PY) -m pytest -q -m "not slow" tests
 
 demo: install
 	$(VENV)/bin/taichi-quad demo --out runs/demo

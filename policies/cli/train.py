@@ -54,8 +54,9 @@ def run_preset(args) -> str | None:
 
 
 def _run(args) -> int:
-    from ..bptt.trainer import TrainingDiverged, TrainingInterrupted, train
+    from ..bptt.trainer import train
     from ..runfolder import OutputWriteError
+    from ..runloop import TrainingDiverged, TrainingInterrupted
 
     if args.algo == "ppo":
         from .ppo import run_ppo
