@@ -266,6 +266,12 @@ def load_config_file(text: str) -> TrainConfig:
         raise argparse.ArgumentTypeError(f"{text} is not a valid TrainConfig: {exc}") from None
 
 
+def run_preset(args) -> str | None:
+    """The preset a run starts from, for its config.json: None when it starts from a
+    checkpoint (`--resume`) or a config file (`--config`)."""
+    return None if args.resume or getattr(args, "config", None) else args.preset
+
+
 def add_preset_option(parser: argparse.ArgumentParser, default: str = "quick") -> None:
     """`--preset NAME`, its choices and what each sets (from `PRESETS`)."""
     presets = "; ".join(f"{name}: {what}" for name, what in PRESETS.items())

@@ -20,7 +20,7 @@ def run_ppo(args, fail) -> int:
         return fail(f"error: the PPO baseline needs the [gym] extra (pip install -e '.[gym]'): {exc}", 2)
     from ..runfolder import OutputWriteError
     from ..runloop import TrainingInterrupted
-    from .train import run_preset
+    from .options import run_preset
 
     try:
         if args.resume:

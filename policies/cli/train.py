@@ -8,7 +8,7 @@ import threading
 from ..bptt.config import preset
 from ..checkpoint import load_checkpoint
 from .checks import positive_int, writable_dir_path
-from .options import add_command, add_config_options, add_preset_option, apply_config_options
+from .options import add_command, add_config_options, add_preset_option, apply_config_options, run_preset
 
 
 def add_parser(sub) -> None:
@@ -45,12 +45,6 @@ def run(args) -> int:
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
-
-
-def run_preset(args) -> str | None:
-    """The preset a run starts from, for its config.json: None when it starts from a
-    checkpoint (`--resume`) or a config file (`--config`)."""
-    return None if args.resume or getattr(args, "config", None) else args.preset
 
 
 def _run(args) -> int:
