@@ -35,6 +35,8 @@ from taichi_quad import QuadEnv, SimConfig
 from taichi_quad import dynamics as dyn
 from taichi_quad.config import GRAVITY
 
+from . import runfolder
+
 PARAMETERS = ("drag_quadratic", "drag_linear", "latency_lambda", "thrust_scale")
 """The identified parameters: theta_1 (1/m), theta_2 (1/s), lambda (1/s), s = 1 + eps_thrust."""
 BOUNDS = {"drag_quadratic": (0.0, 0.05), "drag_linear": (0.05, 1.0),
@@ -416,8 +418,7 @@ def calibrate(log_path: str, out_dir: str, grid_points: int = GRID_POINTS, grid_
         "gradient_runs_to_grid_rmse": runs_to_reach(grad, lambda h: h["rmse"], grid.rmse),
     }
     os.makedirs(out_dir, exist_ok=True)
-    with open(os.path.join(out_dir, "calibration.json"), "w") as f:
-        json.dump(report, f, indent=2)
+    runfolder.atomic_write_text(os.path.join(out_dir, "calibration.json"), json.dumps(report, indent=2))
     report["figure"] = velocity_figure(log, grid, grad, os.path.join(out_dir, "velocity_fit.png"), sim)
     return report
 

@@ -85,6 +85,37 @@ def test_cli_export_writes_a_checked_file_and_rejects_bad_input(tmp_path, capsys
     assert main(["export", SHIPPED_POLICY, "--format", "torchscript", "--out", str(out), "--check-steps", "3"]) == 0
     assert out.is_file() and "max |torchscript - pytorch| over 3 recorded steps" in capsys.readouterr().out
     assert main(["export", str(tmp_path / "missing.pt"), "--format", "onnx", "--out", str(out)]) == 2
-    assert "does not exist" in capsys.readouterr().err
+    assert "no file" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["export", SHIPPED_POLICY, "--format", "tflite", "--out", str(out)])
+
+
+def test_export_refuses_its_own_checkpoint_as_output_and_leaves_it_intact(tmp_path, capsys):
+    import shutil
+
+    ckpt = tmp_path / "policy.pt"
+    shutil.copy(SHIPPED_POLICY, ckpt)
+    before = ckpt.read_bytes()
+    assert main(["export", str(ckpt), "--format", "onnx", "--out", str(ckpt), "--check-steps", "0"]) == 2
+    assert "is the checkpoint being exported" in capsys.readouterr().err
+    assert ckpt.read_bytes() == before
+
+
+def test_a_failed_check_keeps_the_existing_output_and_leaves_no_partial_file(tmp_path, monkeypatch, capsys):
+    pytest.importorskip("onnxruntime")
+    out = tmp_path / "keep.onnx"
+    out.write_bytes(b"a good model")
+    monkeypatch.setattr("policies.export.max_difference", lambda *a, **k: float("nan"))
+    assert main(["export", "single_agent", "--format", "onnx", "--out", str(out), "--check-steps", "2"]) == 1
+    err = capsys.readouterr().err
+    assert "was not written" in err and "wrote" not in err
+    assert out.read_bytes() == b"a good model"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.onnx"]
+
+
+def test_a_ppo_checkpoint_gets_one_line(tmp_path, capsys):
+    import os
+
+    ppo = os.path.join(os.path.dirname(SHIPPED_POLICY), "compare_run", "ppo", "checkpoint.pt")
+    assert main(["export", ppo, "--format", "onnx", "--out", str(tmp_path / "x.onnx")]) == 2
+    assert "PPO actor" in capsys.readouterr().err and not (tmp_path / "x.onnx").exists()

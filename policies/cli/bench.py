@@ -11,6 +11,8 @@ import time
 
 import torch
 
+from .. import runfolder
+
 
 def _sync() -> None:
     """Wait for the GPU's queued work (Taichi's and torch's) when running on CUDA, so a
@@ -447,6 +449,5 @@ def run_bench(json_out: str | None = None, only=None, quiet: bool = True, device
     bar.close()
     if json_out:
         os.makedirs(os.path.dirname(os.path.abspath(json_out)), exist_ok=True)
-        with open(json_out, "w") as f:
-            json.dump(rows, f, indent=2)
+        runfolder.atomic_write_text(json_out, json.dumps(rows, indent=2))
     return rows

@@ -22,22 +22,48 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from ..checkpoint import load_policy
-    from ..export import MATCH_TOLERANCE, export_policy, max_difference, record_steps
+    """Export to a temporary file beside `--out`, check it, and only then move it into
+    place: a failed or interrupted export leaves no partial file and never replaces a
+    good one."""
+    import os
 
+    from ..checkpoint import is_ppo, load_checkpoint, load_policy
+    from ..export import MATCH_TOLERANCE, export_policy, max_difference, record_steps
+    from ..shipped import resolve_checkpoint
+
+    def fail(message: str, status: int) -> int:
+        print(f"taichi-quad export: error: {message}", file=sys.stderr)
+        return status
+
+    partial = None
     try:
-        policy, cfg = load_policy(args.checkpoint)
-        export_policy(policy, args.format, args.out, raw_depth=args.raw_depth)
-        print(f"wrote {args.out}")
+        source = resolve_checkpoint(args.checkpoint)
+        if os.path.realpath(source) == os.path.realpath(args.out):
+            return fail(f"--out {args.out} is the checkpoint being exported; choose another file", 2)
+        if is_ppo(load_checkpoint(source)):
+            return fail(f"{args.checkpoint} is a PPO actor's checkpoint; export takes a CRNN policy's "
+                        f"(a BPTT run's or a shipped policy)", 2)
+        policy, cfg = load_policy(source)
+        folder, name = os.path.split(os.path.abspath(args.out))
+        partial = os.path.join(folder, f".{name}.partial-{os.getpid()}")
+        export_policy(policy, args.format, partial, raw_depth=args.raw_depth)
         if args.check_steps:
             recorded = record_steps(policy, cfg, steps=args.check_steps)
-            diff = max_difference(policy, args.out, args.format, recorded, args.raw_depth)
+            diff = max_difference(policy, partial, args.format, recorded, args.raw_depth)
             print(f"max |{args.format} - pytorch| over {recorded.state.shape[0]} recorded steps: {diff:.2e}")
-            if diff > MATCH_TOLERANCE:
-                print(f"taichi-quad export: error: the exported step differs from PyTorch by {diff:.2e} "
-                      f"(> {MATCH_TOLERANCE:g})", file=sys.stderr)
-                return 1
+            if not diff <= MATCH_TOLERANCE:  # NaN fails too
+                return fail(f"the exported step differs from PyTorch by {diff:.2e} (> {MATCH_TOLERANCE:g}); "
+                            f"{args.out} was not written", 1)
+        os.replace(partial, args.out)
+        partial = None
+        print(f"wrote {args.out}")
     except ValueError as exc:
-        print(f"taichi-quad export: error: {exc}", file=sys.stderr)
-        return 2
+        return fail(str(exc), 2)
+    except OSError as exc:
+        return fail(f"cannot write {args.out}: {exc.strerror or exc}; nothing was written", 4)
+    except KeyboardInterrupt:
+        return fail("interrupted; nothing was written", 130)
+    finally:
+        if partial is not None and os.path.exists(partial):
+            os.remove(partial)
     return 0

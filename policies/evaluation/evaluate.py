@@ -22,6 +22,7 @@ import torch
 
 from taichi_quad import QuadEnv, load_scene, scene_family, scene_family_names
 
+from .. import runfolder
 from ..bptt.config import TrainConfig
 from ..checkpoint import load_policy
 from ..rollout import Trajectory, rollout
@@ -252,5 +253,4 @@ def format_table(report: dict) -> str:
 
 def write_json(report: dict, path: str) -> None:
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path, "w") as f:
-        json.dump(report, f, indent=2)
+    runfolder.atomic_write_text(path, json.dumps(report, indent=2))  # never a partial file

@@ -11,6 +11,7 @@ from dataclasses import asdict
 
 import torch
 
+from .. import runfolder
 from .evaluate import evaluate_batch, first_step, scene_batches, summarize
 from .protocol import PROTOCOL
 from .state_estimate import DriftModel, observer_for
@@ -144,8 +145,7 @@ def compare_odometry(odometry_checkpoint: str | None, no_odometry_checkpoint: st
         figures.plt.close(fig)
         written.append(path)
     report["figures"] = written
-    with open(os.path.join(out_dir, "odometry.json"), "w") as f:
-        json.dump(report, f, indent=2)
+    runfolder.atomic_write_text(os.path.join(out_dir, "odometry.json"), json.dumps(report, indent=2))
     return report
 
 
