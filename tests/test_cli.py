@@ -188,10 +188,23 @@ def test_config_file_errors_name_the_option(tmp_path, capsys):
     (["train", "--out", "runs/x", "--decay-mode", "sideways"], "--decay-mode", "state"),
     (["train", "--out", "runs/x", "--use-velocity", "maybe"], "--use-velocity", "true or false"),
     (["train", "--out", "runs/x", "--wind-std", "1,1"], "--wind-std", "3 comma-separated"),
+    (["train", "--out", "runs/x", "--group-sizes", "4,8.5"], "--group-sizes", "integer"),
+    (["compare", "--budget", "0", "--out", "runs/c"], "--budget", ">= 1"),
+    (["compare", "--budget", "96", "--out", "runs/c", "--speed", "0"], "--speed", "(0, 50]"),
+    (["compare", "--budget", "96", "--out", "runs/c", "--speed", "-3"], "--speed", "(0, 50]"),
+    (["compare", "--budget", "96", "--out", "runs/c", "--methods", ""], "--methods", "at least 1"),
+    (["compare", "--budget", "96", "--out", "runs/c", "--methods", "ppo,sac"], "--methods", "sac"),
+    (["compare", "--budget", "96", "--out", "runs/c", "--episodes", "0"], "--episodes", "[1, 65536]"),
 ])
 def test_bad_values_end_the_parse_naming_the_option(argv, option, text, capsys):
     line = parse_error(argv, capsys)
     assert f"argument {option}:" in line and text in line, line
+
+
+def test_integer_tuples_parse_as_integers():
+    args = parse(["train", "--out", "runs/x", "--preset", "swarm-cpu", "--group-sizes", "4,8"])
+    cfg = apply_config_options(preset(args.preset), args)
+    assert cfg.group_sizes == (4, 8) and all(type(g) is int for g in cfg.group_sizes)
 
 
 def test_output_paths_are_checked_before_any_work(tmp_path, capsys):

@@ -7,24 +7,31 @@ from ..bptt.config import PRESETS, preset
 
 
 def add_parser(sub) -> None:
+    from ..compare import METHODS
+    from .checks import float_in_range, int_in_range, name_list, positive_int, seed
+
     p = sub.add_parser("compare", help="BPTT with decay, BPTT without decay and PPO under the same sample budget")
-    p.add_argument("--budget", type=int, required=True, metavar="SAMPLES",
+    p.add_argument("--budget", type=positive_int, required=True, metavar="SAMPLES",
                    help="simulated environment steps per method")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (compare.json, compare.png)")
     p.add_argument("--preset", default="quick", choices=list(PRESETS), help="batch, horizon, lr (default quick)")
-    p.add_argument("--eval-every", type=int, metavar="SAMPLES",
+    p.add_argument("--eval-every", type=positive_int, metavar="SAMPLES",
                    help="evaluate every this many samples (default: budget / 10)")
-    p.add_argument("--episodes", type=int, default=32, help="held-out episodes per evaluation (default 32)")
-    p.add_argument("--speed", type=float, help="target speed of the evaluation (default: the evaluator's lowest)")
-    p.add_argument("--seed", type=int, default=0, help="seed of every method (default 0)")
-    p.add_argument("--batch-size", type=int, help="environments per iteration (default: the preset's)")
-    p.add_argument("--horizon", type=int, help="steps per rollout and episode (default: the preset's)")
-    p.add_argument("--methods", default="bptt_decay,bptt_no_decay,ppo",
+    p.add_argument("--episodes", type=int_in_range(1, 65536), default=32,
+                   help="held-out episodes per evaluation, in [1, 65536] (default 32)")
+    p.add_argument("--speed", type=float_in_range(0, 50, low_open=True),
+                   help="target speed of the evaluation, in (0, 50] m/s (default: the evaluator's lowest)")
+    p.add_argument("--seed", type=seed, default=0, help="seed of every method (default 0)")
+    p.add_argument("--batch-size", type=positive_int, help="environments per iteration (default: the preset's)")
+    p.add_argument("--horizon", type=int_in_range(2, 100_000),
+                   help="steps per rollout and episode, >= 2 (default: the preset's)")
+    p.add_argument("--methods", type=name_list(METHODS), default=list(METHODS),
                    help="comma-separated subset; a method whose DIR/METHOD/curve.json holds a finished curve of "
                         "the same setup is read, not trained again (so methods can run in separate processes "
                         "into one DIR, and a last call with all of them writes the comparison)")
-    p.add_argument("--ppo-lr", type=float, help="PPO's learning rate (default: PPOConfig's, SB3's 3e-4)")
-    p.add_argument("--ppo-minibatches", type=int,
+    p.add_argument("--ppo-lr", type=float_in_range(0, 10, low_open=True),
+                   help="PPO's learning rate, in (0, 10] (default: PPOConfig's, SB3's 3e-4)")
+    p.add_argument("--ppo-minibatches", type=positive_int,
                    help="PPO minibatches per epoch (default: PPOConfig's 1, the whole rollout as in Table S2)")
     p.set_defaults(func=run)
 
@@ -43,7 +50,7 @@ def run(args) -> int:
         samples_per_iter = cfg.batch_size * cfg.horizon
         eval_every = args.eval_every or max(samples_per_iter, args.budget // 10 // samples_per_iter * samples_per_iter)
         speed = args.speed if args.speed is not None else DEFAULT_SPEEDS[0]
-        methods = tuple(m for m in args.methods.split(",") if m)
+        methods = tuple(args.methods)
         ppo = None
         if "ppo" in methods:
             from ..ppo.config import PPOConfig

@@ -195,11 +195,17 @@ def _parse_text(text: str, default):
     if isinstance(default, float):
         return finite_float(text)
     if isinstance(default, tuple):
-        values = tuple(float_list(finite_float)(text))
+        integers = all(isinstance(x, int) and not isinstance(x, bool) for x in default)
+        values = tuple(float_list(_parse_int if integers else finite_float)(text))
         if len(values) != len(default):
             raise argparse.ArgumentTypeError(f"expected {len(default)} comma-separated numbers, got {text!r}")
         return values
     return str(text)
+
+
+def _parse_int(text) -> int:
+    from .checks import int_in_range
+    return int_in_range(None, None)(text)
 
 
 _CONFIG_MESSAGE = re.compile(r"^(?:SimConfig|TrainConfig)\.(\w+) = (.*?): (.*)$", re.S)
