@@ -372,3 +372,19 @@ def test_train_resume_gives_the_same_clear_errors_as_eval_for_bad_checkpoints(tm
     assert cli_main(["train", "--out", str(tmp_path / "o"), "--resume", str(tmp_path / "bare.pt"),
                      "--no-progress"]) == 2
     assert "cannot be resumed" in one_line_error(capsys.readouterr().err)
+
+
+# -- signals in every command ------------------------------------------------------------------
+@pytest.mark.slow
+@pytest.mark.parametrize("sig, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_a_signal_ends_eval_with_one_line_and_no_json(tmp_path, sig, status):
+    out = tmp_path / "eval.json"
+    proc = popen(["eval", "single_agent", "--speeds", "4,7,10,13", "--episodes", "256", "--quiet",
+                  "--json", out])
+    time.sleep(6)  # past the imports, flying
+    assert proc.poll() is None, proc.communicate()
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == status, err
+    assert "Traceback" not in err and err.strip().splitlines()[-1].endswith(f"stopped by {sig.name}")
+    assert not out.exists() and list(tmp_path.iterdir()) == []

@@ -40,6 +40,18 @@ def build_parser() -> CLIParser:
     return parser
 
 
+class Terminated(Exception):
+    """SIGTERM, raised where the command was (as SIGINT raises KeyboardInterrupt)."""
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated()
+
+
+INTERRUPTED_STATUS = {KeyboardInterrupt: (130, "SIGINT"), Terminated: (143, "SIGTERM")}
+"""Exit status and signal name of a command ended by Ctrl-C or SIGTERM (128 + signal)."""
+
+
 def main(argv=None) -> int:
     import matplotlib
     matplotlib.use("Agg")  # files only, no display
@@ -48,7 +60,28 @@ def main(argv=None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 0
-    return int(args.func(args) or 0)
+    return run_command(args)
+
+
+def run_command(args) -> int:
+    """Run the parsed command. Ctrl-C or SIGTERM that the command does not handle itself
+    (`train` stops after the iteration and writes its checkpoint) ends it with one line
+    on stderr and exit status 130 or 143, never a traceback; outputs are written
+    atomically, so none is left half written."""
+    import signal
+    import threading
+
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_terminated) if main_thread else None
+    try:
+        return int(args.func(args) or 0)
+    except (KeyboardInterrupt, Terminated) as exc:
+        status, name = INTERRUPTED_STATUS[type(exc)]
+        print(f"taichi-quad {args.command}: stopped by {name}", file=sys.stderr)
+        return status
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":
