@@ -195,6 +195,9 @@ def test_config_file_errors_name_the_option(tmp_path, capsys):
     (["compare", "--budget", "96", "--out", "runs/c", "--methods", ""], "--methods", "at least 1"),
     (["compare", "--budget", "96", "--out", "runs/c", "--methods", "ppo,sac"], "--methods", "sac"),
     (["compare", "--budget", "96", "--out", "runs/c", "--episodes", "0"], "--episodes", "[1, 65536]"),
+    (["export", "single_agent", "--format", "onnx", "--out", "x.onnx", "--check-steps", "100000"], "--check-steps",
+     "[0, 1000]"),
+    (["calibrate", "log.csv", "--out", "runs/cal", "--grid-points", "20"], "--grid-points", "[2, 12]"),
 ])
 def test_bad_values_end_the_parse_naming_the_option(argv, option, text, capsys):
     line = parse_error(argv, capsys)

@@ -3,7 +3,11 @@ from __future__ import annotations
 
 import sys
 
-from .checks import positive_int, writable_dir_path
+from .checks import int_in_range, writable_dir_path
+
+MAX_GRID_POINTS, MAX_GRID_LEVELS, MAX_RUNS = 12, 10, 1000
+"""Bounds of the work options: N^4 simulator runs per grid level (12^4 = 20 736, about
+9x the default's), so that no value runs for hours in silence."""
 
 
 def add_parser(sub) -> None:
@@ -14,12 +18,13 @@ def add_parser(sub) -> None:
                    help="flight log: t, thrust_* or acc_*, vel_*, qw..qz (docs/deployment.md)")
     p.add_argument("--out", metavar="DIR", required=True, type=writable_dir_path,
                    help="writes calibration.json and velocity_fit.png")
-    p.add_argument("--grid-points", type=positive_int, default=GRID_POINTS, metavar="N",
-                   help=f"grid values per parameter and level (default {GRID_POINTS})")
-    p.add_argument("--grid-levels", type=positive_int, default=GRID_LEVELS, metavar="N",
-                   help=f"zoomed grid levels (default {GRID_LEVELS})")
-    p.add_argument("--max-runs", type=positive_int, default=GRADIENT_MAX_RUNS, metavar="N",
-                   help=f"most simulator runs of the gradient fit (default {GRADIENT_MAX_RUNS})")
+    p.add_argument("--grid-points", type=int_in_range(2, MAX_GRID_POINTS), default=GRID_POINTS, metavar="N",
+                   help=f"grid values per parameter and level, in [2, {MAX_GRID_POINTS}]: N^4 simulator runs "
+                        f"per level (default {GRID_POINTS})")
+    p.add_argument("--grid-levels", type=int_in_range(1, MAX_GRID_LEVELS), default=GRID_LEVELS, metavar="N",
+                   help=f"zoomed grid levels, in [1, {MAX_GRID_LEVELS}] (default {GRID_LEVELS})")
+    p.add_argument("--max-runs", type=int_in_range(1, MAX_RUNS), default=GRADIENT_MAX_RUNS, metavar="N",
+                   help=f"most simulator runs of the gradient fit, in [1, {MAX_RUNS}] (default {GRADIENT_MAX_RUNS})")
     p.set_defaults(func=run)
 
 

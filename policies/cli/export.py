@@ -3,10 +3,13 @@ from __future__ import annotations
 
 import sys
 
+MAX_CHECK_STEPS = 1000
+"""The export check replays at most this many recorded steps (a rollout of that length)."""
+
 
 def add_parser(sub) -> None:
     from ..export import FORMATS, MATCH_TOLERANCE
-    from .checks import non_negative_int, writable_file_path
+    from .checks import int_in_range, writable_file_path
 
     p = sub.add_parser("export", help="write one policy step of a checkpoint as ONNX or TorchScript")
     p.add_argument("checkpoint", metavar="CKPT",
@@ -15,9 +18,9 @@ def add_parser(sub) -> None:
     p.add_argument("--out", metavar="FILE", required=True, type=writable_file_path)
     p.add_argument("--raw-depth", action="store_true",
                    help="take the 64x48 depth image in metres (normalisation and 4x4 max-pool inside the model)")
-    p.add_argument("--check-steps", type=non_negative_int, default=40, metavar="N",
-                   help=f"compare the file with PyTorch on N steps recorded from a rollout "
-                        f"(fails above {MATCH_TOLERANCE:g}; 0 = skip)")
+    p.add_argument("--check-steps", type=int_in_range(0, MAX_CHECK_STEPS), default=40, metavar="N",
+                   help=f"compare the file with PyTorch on N steps recorded from a rollout, in [0, "
+                        f"{MAX_CHECK_STEPS}] (fails above {MATCH_TOLERANCE:g}; 0 = skip)")
     p.set_defaults(func=run)
 
 
