@@ -49,6 +49,10 @@ VELOCITY_COLUMNS = ("vel_x", "vel_y", "vel_z")
 QUATERNION_COLUMNS = ("qw", "qx", "qy", "qz")
 QUATERNION_NORM_TOL = 1e-3
 MIN_ROWS = 10
+MAX_LOGGED_ACCELERATION = 200.0
+MAX_LOGGED_SPEED = 100.0
+"""A logged command beyond 200 m/s^2 (20 g) or a velocity beyond 100 m/s is no drone's of
+this model: such a row is an error in the log, not data to fit."""
 
 GRID_POINTS = 7
 """Values per parameter and level of the grid search (7^4 = 2401 simulator runs a level)."""
@@ -146,6 +150,12 @@ def read_log(path: str, gravity: float = GRAVITY) -> FlightLog:
         bad = int(torch.nonzero(norm_error > QUATERNION_NORM_TOL)[0]) + 2
         raise ValueError(f"flight log {path!r}: the quaternion of line {bad} is not a unit quaternion")
     thrust = data[:, 1:4] + torch.tensor([0.0, 0.0, offset], dtype=torch.float64)
+    for values, limit, what in ((thrust, MAX_LOGGED_ACCELERATION, "command beyond 200 m/s^2"),
+                                (data[:, 4:7], MAX_LOGGED_SPEED, "velocity beyond 100 m/s")):
+        absurd = values.norm(dim=1) > limit
+        if bool(absurd.any()):
+            line = int(torch.nonzero(absurd)[0]) + 2
+            raise ValueError(f"flight log {path!r}: line {line} holds a {what}, which no drone of this model flies")
     return FlightLog(t=t, thrust=thrust, velocity=data[:, 4:7],
                      R=quaternion_to_rotation(q / q.norm(dim=1, keepdim=True)))
 
@@ -409,6 +419,10 @@ def calibrate(log_path: str, out_dir: str, grid_points: int = GRID_POINTS, grid_
     sim = SimConfig()
     grid = grid_search(log, grid_points, grid_levels, sim)
     grad = gradient_fit(log, sim, max_runs)
+    for fit in (grid, grad):
+        if not (math.isfinite(fit.rmse) and all(math.isfinite(v) for v in fit.parameters.values())):
+            raise ValueError(f"the {fit.method} fit of {log_path!r} is not finite (velocity RMSE {fit.rmse}); "
+                             f"no calibration was written")
     report = {
         "log": os.path.abspath(log_path), "rows": int(log.t.shape[0]),
         "sim_config": sim_config_snippet(grad),

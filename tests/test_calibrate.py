@@ -84,6 +84,10 @@ def test_log_file_round_trip_and_the_net_acceleration_form(synthetic, tmp_path):
     (lambda lines: lines[:1] + [lines[1].rsplit(",", 4)[0] + ",2,0,0,0"] + lines[2:], "line 2 is not a unit"),
     (lambda lines: lines[:1] + [lines[1].replace(lines[1].split(",")[4], "fast", 1)] + lines[2:], "not a number"),
     (lambda lines: lines[:5], "calibration needs at least"),
+    (lambda lines: lines[:1] + [",".join(lines[1].split(",")[:4] + ["500"] + lines[1].split(",")[5:])] + lines[2:],
+     "line 2 holds a velocity beyond 100 m/s"),
+    (lambda lines: lines[:1] + [",".join(lines[1].split(",")[:3] + ["1e4"] + lines[1].split(",")[4:])] + lines[2:],
+     "line 2 holds a command beyond 200 m/s"),
 ])
 def test_a_bad_log_is_rejected_with_its_problem_named(tmp_path, edit, message):
     lines = open(cal.EXAMPLE_LOG).read().splitlines()
@@ -110,3 +114,16 @@ def test_cli_writes_the_sim_config_snippet_and_the_figure(tmp_path, capsys):
     assert (out / "velocity_fit.png").stat().st_size > 10_000
     assert main(["calibrate", str(tmp_path / "none.csv"), "--out", str(out)]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_a_fit_that_is_not_finite_writes_no_calibration(tmp_path, monkeypatch):
+    real = cal.gradient_fit
+
+    def broken(*args, **kwargs):
+        fit = real(*args, **kwargs)
+        return cal.Fit(fit.method, fit.parameters, float("nan"), fit.runs, fit.history)
+
+    monkeypatch.setattr(cal, "gradient_fit", broken)
+    with pytest.raises(ValueError, match="gradient fit .* is not finite"):
+        cal.calibrate(cal.EXAMPLE_LOG, str(tmp_path / "cal"), grid_points=2, grid_levels=1, max_runs=2)
+    assert not (tmp_path / "cal" / "calibration.json").exists()
