@@ -87,10 +87,32 @@ def state_divergence(traj) -> str | None:
     return None
 
 
-def check_divergence(iteration: int, traj, policy) -> None:
+BLOW_UP_LOSS_FACTOR = 1000.0
+"""A run whose loss climbs past this many times its first iteration's has blown up."""
+BLOW_UP_MEAN_SPEED = 50.0
+"""m/s: a batch whose mean speed is above this flies faster than any drone of this model
+is asked to (the evaluation's fastest target is 13 m/s, the paper's real flights 20 m/s)."""
+
+
+def blow_up(metrics: dict, first_loss: float | None) -> str | None:
+    """Why an iteration's finite metrics say the run has blown up (its loss past
+    BLOW_UP_LOSS_FACTOR times the run's first, or a mean speed past BLOW_UP_MEAN_SPEED),
+    or None."""
+    loss, speed = metrics.get("loss"), metrics.get("avg_speed")
+    if first_loss is not None and loss is not None and first_loss > 0 and loss > BLOW_UP_LOSS_FACTOR * first_loss:
+        return f"the loss reached {loss:.3g}, {loss / first_loss:.0f} times the run's first ({first_loss:.3g})"
+    if speed is not None and speed > BLOW_UP_MEAN_SPEED:
+        return f"the drones' mean speed reached {speed:.3g} m/s (no drone of this model flies past " \
+               f"{BLOW_UP_MEAN_SPEED:g})"
+    return None
+
+
+def check_divergence(iteration: int, traj, policy, metrics: dict | None = None,
+                     first_loss: float | None = None) -> None:
     """TrainingDiverged if the rollout's state or the policy's weights after the step
-    have diverged (the loss and the gradient were checked before the step)."""
-    why = state_divergence(traj) or weights_divergence(policy)
+    have diverged (the loss and the gradient were checked before the step), or the
+    iteration's `metrics` say the run has blown up against its `first_loss` (`blow_up`)."""
+    why = state_divergence(traj) or weights_divergence(policy) or blow_up(metrics or {}, first_loss)
     if why:
         raise TrainingDiverged(f"iteration {iteration}: {why} (loss and gradient were finite)")
 

@@ -388,3 +388,22 @@ def test_a_signal_ends_eval_with_one_line_and_no_json(tmp_path, sig, status):
     assert proc.returncode == status, err
     assert "Traceback" not in err and err.strip().splitlines()[-1].endswith(f"stopped by {sig.name}")
     assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_a_blown_up_run_is_a_divergence_not_done(tmp_path, capsys):
+    """`--lr 10` sends the loss to 1e5 times its start and the drones past 100 m/s
+    within a few iterations: exit 3, named, instead of "done"."""
+    out = tmp_path / "blow"
+    status = exit_status(lambda: cli_main(["train", "--preset", "tiny", "--iters", "20", "--lr", "10",
+                                                "--out", str(out), "--quiet"]))
+    assert status == 3
+    err = capsys.readouterr().err
+    assert "diverged" in err and ("times the run's first" in err or "mean speed" in err)
+
+
+def test_blow_up_judges_the_loss_against_the_runs_start_and_the_speed():
+    from policies.runloop import BLOW_UP_MEAN_SPEED, blow_up
+
+    assert blow_up({"loss": 5.0, "avg_speed": 6.0}, first_loss=3.0) is None
+    assert "times the run's first" in blow_up({"loss": 4000.0, "avg_speed": 6.0}, first_loss=3.0)
+    assert "mean speed" in blow_up({"loss": 3.0, "avg_speed": BLOW_UP_MEAN_SPEED + 1}, first_loss=3.0)

@@ -114,7 +114,7 @@ def _train_locked(cfg, out_dir, payload, resume, start_iter, end_iter, progress,
         log = MetricsLog(out_dir, start_iter, resumed=bool(resume))
         runfolder.write_config(out_dir, cfg.to_dict(), preset)
     show = lambda m: dict(loss=f"{m['loss']:.3f}", success=f"{m['success']:.2f}", speed=f"{m['avg_speed']:.2f}")
-    metrics, traj = {}, None
+    metrics, traj, first_loss = {}, None, None
     t_start = time.time()
     with RunLoop(range(start_iter, end_iter), signals, checkpoint, log,
                  agree=None if share is None else share.agreed_signal, progress=progress, total=cfg.iters,
@@ -122,7 +122,8 @@ def _train_locked(cfg, out_dir, payload, resume, start_iter, end_iter, progress,
         for it in loop:
             t0 = time.time()
             metrics, traj = train_iteration(cfg, policy, optimizer, it, share)
-            check_divergence(it, traj, policy)
+            first_loss = metrics["loss"] if first_loss is None else first_loss
+            check_divergence(it, traj, policy, metrics, first_loss)
             scheduler.step()
             metrics = {"iter": it, **metrics, "lr": scheduler.get_last_lr()[0], "wall_s": time.time() - t0}
             loop.record(metrics)
