@@ -168,3 +168,20 @@ def test_each_plot_writes_a_non_empty_image(tmp_path, tiny_checkpoint):
                         plots_dir=str(tmp_path / "plots"), progress=None)
     assert len(report["plots"]) >= 4
     assert all(os.path.getsize(p) > 1000 for p in report["plots"])
+
+
+def test_an_episode_that_cannot_be_flown_is_refused_naming_it(tmp_path, capsys):
+    import json as _json
+
+    from policies.cli.main import main as cli
+
+    def scene_file(name, **scene):
+        path = tmp_path / name
+        path.write_text(_json.dumps({"ground_z": -1.0, **scene}))
+        return str(path)
+
+    inside = scene_file("inside.json", spheres=[[0.0, 0.0, 0.0, 1.0]], start=[0.0, 0.0, 0.0], goal=[20.0, 0.0, 0.0])
+    at_goal = scene_file("at_goal.json", start=[0.0, 0.0, 0.0], goal=[2.0, 0.0, 0.0])
+    for path, text in ((inside, "inside an obstacle"), (at_goal, "within the goal radius")):
+        assert cli(["eval", "single_agent", "--scene-file", path, "--speeds", "4", "--episodes", "2", "--quiet"]) == 2
+        assert text in capsys.readouterr().err

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import torch
 
-from taichi_quad import QuadEnv, load_scene, scene_family, scene_family_names
+from taichi_quad import QuadEnv, load_scene, obstacle_distance, scene_family, scene_family_names
 
 from .. import runfolder
 from ..bptt.config import TrainConfig
@@ -142,6 +142,23 @@ def summarize(outcome: EpisodeOutcome) -> dict:
             "height_above_line": float(outcome.height.mean())}
 
 
+def check_episodes(name: str, scene, start, goal, drone_radius: float, goal_radius: float) -> None:
+    """ValueError if an episode could not be flown as asked: its start already within the
+    goal radius (success at step 0) or within the drone radius of an obstacle (a
+    collision at step 0)."""
+    near_goal = (start - goal).norm(dim=1) < goal_radius
+    if bool(near_goal.any()):
+        i = int(near_goal.nonzero()[0, 0])
+        raise ValueError(f"{name}: the start of episode {i} lies within the goal radius {goal_radius:g} m of its "
+                         f"goal ({(start[i] - goal[i]).norm():.2f} m away); move the goal or pass --goal-radius")
+    clearance = obstacle_distance(scene.to(start.dtype), start[:, None, :].contiguous(), signed=True)[:, 0]
+    blocked = clearance < drone_radius
+    if bool(blocked.any()):
+        i = int(blocked.nonzero()[0, 0])
+        where = "inside an obstacle" if clearance[i] < 0 else f"{clearance[i]:.2f} m from an obstacle"
+        raise ValueError(f"{name}: the start of episode {i} lies {where} (the drone radius is {drone_radius:g} m)")
+
+
 def scene_batches(scenes, scene_files, episodes: int, speed: float, seed: int):
     """Yield (name, scene, start, goal) for each requested family and scene file."""
     for i, name in enumerate(scenes):
@@ -173,6 +190,7 @@ def evaluate(checkpoint: str, scenes=DEFAULT_SCENES, scene_files=(), speeds=DEFA
     results, examples = [], {}
     for speed in speeds:
         for name, scene, start, goal in scene_batches(scenes, scene_files, episodes, speed, seed):
+            check_episodes(name, scene, start, goal, drone_radius, goal_radius)
             traj, outcome, _ = evaluate_batch(policy, cfg, scene, start, goal, speed, seed,
                                               drone_radius, goal_radius, time_limit, **feed)
             row = {"scene": name, "target_speed": float(speed), **summarize(outcome)}
