@@ -407,3 +407,14 @@ def test_blow_up_judges_the_loss_against_the_runs_start_and_the_speed():
     assert blow_up({"loss": 5.0, "avg_speed": 6.0}, first_loss=3.0) is None
     assert "times the run's first" in blow_up({"loss": 4000.0, "avg_speed": 6.0}, first_loss=3.0)
     assert "mean speed" in blow_up({"loss": 3.0, "avg_speed": BLOW_UP_MEAN_SPEED + 1}, first_loss=3.0)
+
+
+def test_init_from_with_resume_is_refused_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert train(out, "--iters", "2") == 0
+    before = snapshot(out)
+    capsys.readouterr()
+    status = exit_status(lambda: cli_main(["train", "--out", str(out), "--resume", str(out / "checkpoint.pt"),
+                                           "--init-from", "swarm", "--no-progress"]))
+    assert status == 2 and "--init-from starts a new run" in capsys.readouterr().err
+    assert snapshot(out) == before

@@ -376,3 +376,10 @@ def test_swap_figure_shows_the_paths_not_the_whole_wall():
     assert x1 == pytest.approx(float(reach[:, 0].max()) + SWARM_VIEW_MARGIN)
     assert y1 == pytest.approx(float(reach[:, 1].max()) + SWARM_VIEW_MARGIN)
     assert y1 - y0 < 20, "the wall runs on for 60 m either side; the view stays on the drones"
+
+
+def test_the_gate_reference_is_refused_for_an_odometry_free_policy(capsys):
+    from policies.cli.main import main as cli
+
+    assert cli(["eval", "no_odom", "--task", "swap", "--swap-reference", "gate", "--episodes", "2", "--quiet"]) == 2
+    assert "odometry-free policy" in capsys.readouterr().err

@@ -55,6 +55,9 @@ def _run(args) -> int:
     if args.algo == "ppo":
         from .ppo import run_ppo
         return run_ppo(args, _fail)
+    if args.resume and getattr(args, "cfg_init_from", None):
+        return _fail("error: --init-from starts a new run from other weights; a run continued with --resume keeps "
+                     "its own (drop one of them)", 2)
     try:
         cfg = load_checkpoint(args.resume, for_resume=True)["config"] if args.resume else preset(args.preset)
         cfg = apply_config_options(cfg, args)

@@ -250,6 +250,9 @@ def evaluate_swarm(checkpoint: str, task: str, speeds=DEFAULT_SWARM_SPEEDS, epis
         raise ValueError(f"swap options (gate side, reference) apply to the swap task, not {task}")
     swap = swap or SwapOptions()
     policy, cfg = load_policy(checkpoint)
+    if task == "swap" and swap.reference == "gate" and not getattr(policy, "use_velocity", True):
+        raise ValueError("--swap-reference gate steers by the drone's position; an odometry-free policy flies its "
+                         "target frozen at the start and never sees a reference (use the default, goal)")
     results, examples = [], {}
     for speed in speeds:
         scene, traj, outcome, _ = fly_task(policy, cfg, task, episodes, speed, seed, drone_radius, goal_radius,
