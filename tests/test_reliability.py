@@ -418,3 +418,13 @@ def test_init_from_with_resume_is_refused_and_writes_nothing(tmp_path, capsys):
                                            "--init-from", "swarm", "--no-progress"]))
     assert status == 2 and "--init-from starts a new run" in capsys.readouterr().err
     assert snapshot(out) == before
+
+
+def test_demo_refuses_a_folder_holding_a_run_it_did_not_write(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert train(out, "--iters", "1") == 0
+    before = snapshot(out)
+    capsys.readouterr()
+    assert exit_status(lambda: cli_main(["demo", "--out", str(out), "--iters", "1", "--quiet"])) == 2
+    assert "demo did not write" in capsys.readouterr().err
+    assert snapshot(out) == before

@@ -20,7 +20,7 @@ def add_parser(sub) -> None:
                                 "result, write the table and the figures.")
     p.add_argument("--out", default="runs/demo", type=writable_dir_path, metavar="DIR",
                    help="output directory (checkpoint, metrics, eval.json, plots); a demo run already in it "
-                        "is replaced (a run still going there is refused)")
+                        "is replaced; a folder holding another run, or a run still going, is refused")
     p.add_argument("--iters", type=int_in_range(1, 100_000_000), metavar="N",
                    help="training iterations, at least 1 (default: the quick preset's 300)")
     p.add_argument("--episodes", type=episodes, default=32, metavar="N",
@@ -33,13 +33,23 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
+DEMO_MARK = ".demo"
+"""The file by which `demo` knows a folder's run as its own (and so replaces it)."""
+
+
 def run(args) -> int:
     from ..bptt.config import preset
     from ..bptt.trainer import train
     from ..evaluation.evaluate import format_table, write_json
+    from ..runfolder import atomic_write_text, holds_run
     from .evaluate import run_evaluation
 
     out = args.out
+    held = holds_run(out) if os.path.isdir(out) else []
+    if held and not os.path.exists(os.path.join(out, DEMO_MARK)):
+        print(f"taichi-quad demo: error: {out} holds a training run that demo did not write ({', '.join(held)}); "
+              f"choose another --out", file=sys.stderr)
+        return 2
     cfg = preset("quick")
     if args.iters is not None:
         cfg.iters = args.iters
@@ -47,6 +57,8 @@ def run(args) -> int:
           f"{cfg.horizon} steps, into {out}", flush=True)
     t0 = time.time()
     try:
+        os.makedirs(out, exist_ok=True)
+        atomic_write_text(os.path.join(out, DEMO_MARK), "written by taichi-quad demo\n")
         train(cfg, out, progress=not args.quiet, force=True)
     except ValueError as exc:  # the run folder is in use by another run
         print(f"taichi-quad demo: error: {exc}", file=sys.stderr)
