@@ -28,10 +28,16 @@ from .network import CRNNPolicy
 from .observation import clip_speed, policy_state, target_velocity, yaw_frame
 from .rollout import policy_action
 
+ROTATION_TOLERANCE = 1e-3
+"""An attitude R is a rotation matrix when |R^T R - I| and |det R - 1| stay below this."""
+
 
 def _vector(name: str, x, shape: tuple, dtype: torch.dtype) -> torch.Tensor:
     """`x` as a float tensor of `shape`; ValueError naming `name` otherwise."""
-    t = torch.as_tensor(x, dtype=dtype)
+    try:
+        t = torch.as_tensor(x, dtype=dtype)
+    except (TypeError, ValueError, RuntimeError):
+        raise ValueError(f"{name} must be an array of numbers (shape {list(shape)}), got {type(x).__name__}") from None
     if tuple(t.shape) != shape:
         raise ValueError(f"{name} must have shape {list(shape)}, got {list(t.shape)}")
     if not torch.isfinite(t).all():
@@ -45,8 +51,10 @@ class Pilot:
     controller, to be sent now; the velocity estimate of that step is `last_velocity_estimate`."""
 
     def __init__(self, policy: CRNNPolicy, cfg, max_speed: float, margin: float | None = None):
-        if max_speed <= 0:
-            raise ValueError(f"max_speed must be > 0 m/s, got {max_speed}")
+        if isinstance(max_speed, bool) or not isinstance(max_speed, (int, float)) or not 0 < max_speed <= 50:
+            raise ValueError(f"max_speed must be a number in (0, 50] m/s, got {max_speed!r}")
+        if margin is not None:
+            _check_margin(margin)
         self.policy = policy.eval()
         self.cfg = cfg
         self.dtype = torch.float32
@@ -80,7 +88,13 @@ class Pilot:
         Returns u [3] (world, m/s^2)."""
         c = self.cfg.sim
         depth = _vector("depth", depth, (c.depth_height, c.depth_width), self.dtype)
-        R = _vector("R", R, (3, 3), self.dtype)[None]
+        if bool((depth < 0).any()):
+            raise ValueError("depth must be >= 0 m (a planar depth image in metres)")
+        R = _vector("R", R, (3, 3), self.dtype)
+        if (float((R.T @ R - torch.eye(3)).abs().max()) > ROTATION_TOLERANCE
+                or abs(float(torch.linalg.det(R)) - 1.0) > ROTATION_TOLERANCE):
+            raise ValueError("R must be a rotation matrix (orthonormal columns forward, left, up; det +1)")
+        R = R[None]
         if self.policy.use_velocity and velocity is None:
             raise ValueError("this policy flies with odometry: give the velocity")
         v = _vector("velocity", velocity, (3,), self.dtype)[None] if velocity is not None else None
@@ -93,7 +107,7 @@ class Pilot:
                                     _vector("goal", goal, (3,), self.dtype)[None], self.max_speed)
         else:
             raise ValueError("give the target: target, or goal and position")
-        margin = torch.full((1,), self.margin if margin is None else float(margin), dtype=self.dtype)
+        margin = torch.full((1,), self.margin if margin is None else _check_margin(margin), dtype=self.dtype)
         with torch.no_grad():
             depth_input = depth_to_policy_input(depth[None].contiguous(), noise_std=0.0)
             feature = self.policy.encode_depth(depth_input)
@@ -101,5 +115,14 @@ class Pilot:
             state = policy_state(SimpleNamespace(R=R, v=v), frame, v_set, margin, self.policy.use_velocity)
             action, v_estimate, self.hidden = policy_action(self.policy, feature, state, self.hidden, frame,
                                                             c.gravity, self.cfg.damped_command)
+        if not bool(torch.isfinite(action).all()):
+            raise ValueError(f"the policy produced a non-finite command {action[0].tolist()}; none is sent "
+                             f"(call reset() before flying on)")
         self.last_velocity_estimate = v_estimate[0]
         return action[0]
+
+
+def _check_margin(margin) -> float:
+    if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not 0 <= margin <= 10:
+        raise ValueError(f"margin must be a number in [0, 10] m, got {margin!r}")
+    return float(margin)

@@ -74,3 +74,27 @@ def test_pilot_rejects_missing_or_malformed_measurements(noise_free):
         pilot.step(depth, R, [0.0, 0.0, 0.0], goal=[10.0, 0.0, 0.0])
     with pytest.raises(ValueError, match="NaN"):
         pilot.step(depth, R, [float("nan"), 0.0, 0.0], target=[10.0, 0.0, 0.0])
+
+
+def test_pilot_names_every_bad_argument_and_sends_no_nan_command(noise_free):
+    policy, cfg, *_ = noise_free
+    for speed in (float("nan"), -1.0, 0.0, "7"):
+        with pytest.raises(ValueError, match="max_speed must be"):
+            Pilot(policy, cfg, max_speed=speed)
+    with pytest.raises(ValueError, match="margin must be"):
+        Pilot(policy, cfg, max_speed=SPEED, margin=float("nan"))
+    pilot = Pilot(policy, cfg, max_speed=SPEED)
+    depth, R, v, target = torch.full((48, 64), 30.0), torch.eye(3), [0.0, 0.0, 0.0], [10.0, 0.0, 0.0]
+    with pytest.raises(ValueError, match="rotation matrix"):
+        pilot.step(depth, 2 * torch.eye(3), v, target=target)
+    with pytest.raises(ValueError, match="rotation matrix"):
+        pilot.step(depth, torch.diag(torch.tensor([1.0, 1.0, -1.0])), v, target=target)  # a reflection
+    with pytest.raises(ValueError, match="depth must be an array of numbers"):
+        pilot.step("depth.png", R, v, target=target)
+    with pytest.raises(ValueError, match="depth must be >= 0"):
+        pilot.step(-depth, R, v, target=target)
+    with pytest.raises(ValueError, match="margin must be"):
+        pilot.step(depth, R, v, target=target, margin=-0.1)
+    pilot.hidden = torch.full_like(pilot.hidden, float("nan"))  # a corrupted hidden state
+    with pytest.raises(ValueError, match="non-finite command"):
+        pilot.step(depth, R, v, target=target)
