@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -205,13 +206,20 @@ class QuadVectorEnv(VectorEnv):
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
         if not isinstance(max_steps, int) or max_steps < 2:
             raise ValueError(f"max_steps must be an integer >= 2, got {max_steps!r}")
-        if collision_radius < 0 or goal_radius <= 0:
-            raise ValueError(f"need collision_radius >= 0 and goal_radius > 0, got {collision_radius}, {goal_radius}")
+        for name, value, low in (("collision_radius", collision_radius, 0.0), ("goal_radius", goal_radius, None),
+                                 ("speed_multiplier", speed_multiplier, None)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
+                    or (value < low if low is not None else value <= 0):
+                bound = f">= {low:g}" if low is not None else "> 0"
+                raise ValueError(f"{name} must be a finite number {bound}, got {value!r}")
+        if sim is not None and not isinstance(sim, SimConfig):
+            raise ValueError(f"sim must be a SimConfig (or None for the defaults), got {type(sim).__name__}")
         if substeps < 1:
             raise ValueError(f"substeps must be >= 1, got {substeps}")
         if distance_sampling not in DISTANCE_SAMPLINGS:
             raise ValueError(f"distance_sampling must be one of {DISTANCE_SAMPLINGS}, got {distance_sampling!r}")
-        if not 0 <= margin_range[0] <= margin_range[1]:
+        if (len(margin_range) != 2 or not all(isinstance(x, (int, float)) and math.isfinite(x) for x in margin_range)
+                or not 0 <= margin_range[0] <= margin_range[1]):
             raise ValueError(f"margin_range must be (low, high) with 0 <= low <= high, got {margin_range}")
         scene_options = check_scene_options(scene_options)
         self.num_envs = num_envs
@@ -316,6 +324,8 @@ class QuadVectorEnv(VectorEnv):
                 mask = np.asarray(mask)
                 if mask.shape != (self.num_envs,) or mask.dtype != np.bool_:
                     raise ValueError(f"reset_mask must be a bool array of shape ({self.num_envs},)")
+                if not mask.any():
+                    raise ValueError("reset_mask marks no environment: give at least one True (or no mask: all)")
                 rows = torch.from_numpy(np.flatnonzero(mask))
                 depth = self.env.depth_input(self.generator)
                 depth[rows] = self._reset_rows(rows)

@@ -137,3 +137,22 @@ def test_scene_options_refuse_unknown_keywords_and_the_scaffold():
         QuadVectorEnv(2, 10, scene_options={"groud_voxels": True}, **RADII)
     with pytest.raises(ValueError, match="scaffold"):
         QuadVectorEnv(2, 10, scene_options={"scaffold": True}, **RADII)
+
+
+def test_vector_env_names_every_bad_argument():
+    import numpy as np
+
+    from taichi_quad.gym import QuadVectorEnv
+
+    for kwargs, name in (({"collision_radius": float("nan")}, "collision_radius"),
+                         ({"collision_radius": -0.1}, "collision_radius"),
+                         ({"goal_radius": 0.0}, "goal_radius"),
+                         ({"speed_multiplier": -1.0}, "speed_multiplier"),
+                         ({"margin_range": (0.1, float("nan"))}, "margin_range"),
+                         ({"sim": {"batch_size": 2}}, "sim must be a SimConfig")):
+        with pytest.raises(ValueError, match=name):
+            QuadVectorEnv(2, **kwargs)
+    env = QuadVectorEnv(2, max_steps=4)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="marks no environment"):
+        env.reset(options={"reset_mask": np.zeros(2, dtype=bool)})
