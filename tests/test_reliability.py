@@ -428,3 +428,18 @@ def test_demo_refuses_a_folder_holding_a_run_it_did_not_write(tmp_path, capsys):
     assert exit_status(lambda: cli_main(["demo", "--out", str(out), "--iters", "1", "--quiet"])) == 2
     assert "demo did not write" in capsys.readouterr().err
     assert snapshot(out) == before
+
+
+def test_a_full_disk_ends_eval_with_one_line_and_exit_4(tmp_path, monkeypatch, capsys):
+    from policies import runfolder
+
+    def full(path, text):
+        raise OSError(errno.ENOSPC, "No space left on device", path)
+
+    monkeypatch.setattr(runfolder, "atomic_write_text", full)
+    out = tmp_path / "eval.json"
+    status = exit_status(lambda: cli_main(["eval", "single_agent", "--scenes", "forest", "--speeds", "4",
+                                           "--episodes", "2", "--quiet", "--json", str(out)]))
+    assert status == 4
+    err = capsys.readouterr().err
+    assert "No space left on device" in err and "Traceback" not in err and not out.exists()

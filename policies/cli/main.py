@@ -66,8 +66,9 @@ def main(argv=None) -> int:
 def run_command(args) -> int:
     """Run the parsed command. Ctrl-C or SIGTERM that the command does not handle itself
     (`train` stops after the iteration and writes its checkpoint) ends it with one line
-    on stderr and exit status 130 or 143, never a traceback; outputs are written
-    atomically, so none is left half written."""
+    on stderr and exit status 130 or 143, never a traceback; so does a write failure,
+    with exit status 4. JSON reports and exported models are written atomically, so
+    none is left half written."""
     import signal
     import threading
 
@@ -79,6 +80,11 @@ def run_command(args) -> int:
         status, name = INTERRUPTED_STATUS[type(exc)]
         print(f"taichi-quad {args.command}: stopped by {name}", file=sys.stderr)
         return status
+    except OSError as exc:  # an output that could not be written (a full disk, a vanished folder)
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"taichi-quad {args.command}: error: {where}{exc.strerror or exc}; outputs are written whole or "
+              f"not at all", file=sys.stderr)
+        return 4
     finally:
         if main_thread:
             signal.signal(signal.SIGTERM, previous)
