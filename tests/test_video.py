@@ -97,3 +97,12 @@ def test_single_drone_flight_draws(tmp_path):
     frame = next(video.frames(flight))
     assert frame.shape == (*video.layout(64, 48).size, 3) and frame.dtype == np.uint8
     assert torch.is_tensor(start)
+
+
+def test_render_flies_the_full_quadrotor_on_request(tmp_path, capsys):
+    from policies.cli.main import main
+
+    out = tmp_path / "rigid.gif"
+    assert main(["render", "single_agent", "--scene", "random", "--speed", "4", "--time-limit", "0.3",
+                 "--width", "64", "--height", "48", "--out", str(out), "--quiet", "--dynamics", "rigid"]) == 0
+    assert len(video.read_video(str(out))) == int(np.ceil(0.3 / (1 / 15)))

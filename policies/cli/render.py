@@ -7,6 +7,7 @@ import os
 import sys
 
 from taichi_quad import scene_family_names
+from taichi_quad.config import DYNAMICS_MODELS
 
 from .checks import int_in_range, writable_file_path
 from .evaluate import MAX_SPEED, add_episode_options, speed
@@ -70,6 +71,9 @@ def add_parser(sub) -> None:
                    help=f"first-person view width in pixels, even, in [{IMAGE_LIMITS[0]}, {IMAGE_LIMITS[1]}]")
     p.add_argument("--height", type=even_size(IMAGE_LIMITS[0] * 3 // 4, IMAGE_LIMITS[1]), default=240, metavar="PX",
                    help="first-person view height in pixels, even, in [24, 1920]")
+    p.add_argument("--dynamics", choices=DYNAMICS_MODELS, default=None,
+                   help="the simulator model to fly in: the point mass or the full quadrotor (default: the "
+                        "checkpoint's own)")
     add_quiet(p)
     p.set_defaults(func=run)
 
@@ -108,6 +112,8 @@ def run(args) -> int:
 
     try:
         policy, cfg = load_policy(args.checkpoint)
+        if args.dynamics is not None:
+            cfg = cfg.replace(sim=cfg.sim.replace(dynamics=args.dynamics))
         scene, start, goal, name = episode_starts(args.scene, args.drones, args.speed, args.seed)
         if not args.quiet:
             print(f"flying {args.drones} drone(s) in {name} at {args.speed:g} m/s ...", file=sys.stderr, flush=True)
