@@ -39,7 +39,6 @@ import numpy as np
 import taichi as ti
 import torch
 
-from . import _ti
 from . import dynamics as dyn
 from .dynamics import load3, normalize, store3, vec3
 
@@ -201,7 +200,9 @@ def substep(inputs: ti.template(), trace: ti.template(), b, s):
                airframe(inputs, b, AF_ATTITUDE_GAIN + 1))
     k_w = vec3(airframe(inputs, b, AF_RATE_GAIN), airframe(inputs, b, AF_RATE_GAIN),
                airframe(inputs, b, AF_RATE_GAIN + 1))
-    # The desired attitude, from the control step's first attitude (the same every substep).
+    # The desired attitude, from the control step's first attitude: the same every substep,
+    # recomputed in each rather than carried in as a local of the outer loop, which Taichi's
+    # reverse mode would keep on its autodiff stack (that crashes on the CPU, see the kernel).
     R_0 = load_rotation(inputs, b)
     w_yaw = 1.0 - ti.exp(-param(inputs, b, dyn.PARAM_YAW_RATE) * dt)
     R_d = desired_attitude(u, vec3(R_0[0, 0], R_0[1, 0], R_0[2, 0]),
@@ -294,7 +295,6 @@ class RigidStep(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, state, action, params, airframe_params, substeps: int, decay_alpha: float, decay_mode: int):
-        _ti.init()
         inputs = torch.cat([state.detach(), action.detach(), params.detach(), airframe_params.detach()], dim=1)
         B = inputs.shape[0]
         trace = torch.empty(B, int(substeps) + 1, TRACE_DIM, dtype=inputs.dtype, device=inputs.device)

@@ -20,9 +20,15 @@ def run(script, *args, cwd):
     return result.stdout
 
 
+EXTRAS = {"stable_baselines3": "gym", "onnxruntime": "deploy"}
+"""The optional extra of pyproject.toml that installs each module (`make install` installs
+both, so CI runs these tests; a bare `pip install taichi-quad` skips them)."""
+
+
 def needs(module):
     if importlib.util.find_spec(module) is None:
-        pytest.skip(f"needs {module}")
+        pytest.skip(f"{module} is not installed: it comes with the optional [{EXTRAS[module]}] extra "
+                    f"(pip install 'taichi-quad[{EXTRAS[module]}]'; make install has it)")
 
 
 def test_every_example_is_tested():
