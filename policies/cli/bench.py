@@ -375,6 +375,35 @@ def bench_rigid(batch_size: int = 64) -> dict:
     return rows
 
 
+SWARM_BATCHES = (32, 64, 128, 256)
+
+
+def bench_swarm() -> dict:
+    """The `swarm` preset's training iteration (groups of 4 or 8 drones per scene, gates,
+    the published 180 steps) at each B in SWARM_BATCHES on the running device
+    (`swarm_iter_s_b<B>`, median of 2 after one warm-up) and its throughput in simulated
+    drone-steps per second, B x 180 / iteration time (`swarm_drone_steps_per_s_b<B>`):
+    the batch size that pays most on this machine."""
+    from ..bptt.config import preset
+    from ..bptt.iteration import make_optimizer, train_iteration
+    from ..network import policy_for
+
+    rows = {}
+    iteration = iter(range(10**6))
+    for B in SWARM_BATCHES:
+        cfg = preset("swarm").replace(batch_size=B)
+        policy = policy_for(cfg)
+        optimizer, _ = make_optimizer(cfg, policy)
+
+        def one_iteration(cfg=cfg, policy=policy, optimizer=optimizer):
+            train_iteration(cfg, policy, optimizer, next(iteration))
+
+        seconds = _timeit(one_iteration, 2, warmup=1)
+        rows[f"swarm_iter_s_b{B}"] = seconds
+        rows[f"swarm_drone_steps_per_s_b{B}"] = B * cfg.horizon / seconds
+    return rows
+
+
 BENCHMARKS = {
     "step": bench_step,
     "rigid": bench_rigid,
@@ -382,6 +411,7 @@ BENCHMARKS = {
     "render": bench_render,
     "policy": bench_policy,
     "scaling": bench_scaling,
+    "swarm": bench_swarm,
 }
 CUDA_BENCHMARKS = ("step", "render", "scaling")
 """The benchmarks that run on CUDA (`--device cuda`); the others time the trainer and the
