@@ -34,12 +34,12 @@ def save_checkpoint(path: str, cfg: TrainConfig, policy, optimizer=None, schedul
         "format": CHECKPOINT_FORMAT,
         "config": json.dumps(cfg.to_dict()),
         "iteration": iteration,
-        "model": policy.state_dict(),
-        "optimizer": optimizer.state_dict() if optimizer is not None else {},
+        "model": on_cpu(policy.state_dict()),
+        "optimizer": on_cpu(optimizer.state_dict()) if optimizer is not None else {},
         "scheduler": scheduler.state_dict() if scheduler is not None else {},
         "torch_rng": torch.get_rng_state(),
         "extra": json.dumps(extra or {}),
-        "trainer_state": trainer_state or {},
+        "trainer_state": on_cpu(trainer_state or {}),
     }
     buffer = io.BytesIO()
     torch.save(payload, buffer)
@@ -55,6 +55,18 @@ def save_checkpoint(path: str, cfg: TrainConfig, policy, optimizer=None, schedul
     except BaseException:
         _remove(tmp)
         raise
+
+
+def on_cpu(tree):
+    """A state dict (nested dicts, lists, tuples) with every tensor copied to the CPU:
+    a checkpoint written on a GPU loads on any machine, as one written on the CPU."""
+    if isinstance(tree, torch.Tensor):
+        return tree.detach().cpu()
+    if isinstance(tree, dict):
+        return {k: on_cpu(v) for k, v in tree.items()}
+    if isinstance(tree, (list, tuple)):
+        return type(tree)(on_cpu(v) for v in tree)
+    return tree
 
 
 def _write_file(path: str, data) -> None:

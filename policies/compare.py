@@ -25,11 +25,13 @@ import time
 
 import torch
 
+from taichi_quad import device as tq_device
 from taichi_quad import scene_family
 
 from .bptt.config import TrainConfig
 from .bptt.iteration import initial_policy, make_optimizer, train_iteration
 from .checkpoint import save_checkpoint
+from .device import use_device
 from .evaluation.evaluate import DEFAULT_SPEEDS, evaluate_batch, summarize
 from .evaluation.protocol import PROTOCOL
 from .runfolder import atomic_write_text
@@ -46,6 +48,7 @@ def evaluate_policy(policy, cfg: TrainConfig, speed: float, episodes: int, seed:
     `random` scenes at target `speed`, the same scenes at every call."""
     g = torch.Generator().manual_seed(HELD_OUT_SEED + seed)
     scene, start, goal, _ = scene_family("random", episodes, g, max_speed=speed)
+    policy.to(tq_device())  # in place (the BPTT policy is there already; PPO's exported actor moves)
     was_training = policy.training
     policy.eval()
     _, outcome, _ = evaluate_batch(policy, cfg, scene, start, goal, speed, HELD_OUT_SEED + seed,
@@ -111,7 +114,7 @@ def run_bptt(cfg: TrainConfig, iters: int, eval_at, evaluate_fn, out_dir: str, p
     from .checkpoint import load_checkpoint, restore_training_state
 
     cfg = cfg.replace(iters=iters)
-    policy = initial_policy(cfg)
+    policy = initial_policy(cfg).to(tq_device())
     optimizer, scheduler = make_optimizer(cfg, policy)
     samples_per_iter = cfg.batch_size * cfg.horizon
     ckpt_path = os.path.join(out_dir, "checkpoint.pt")
@@ -172,7 +175,8 @@ def run_ppo(cfg: TrainConfig, ppo, iters: int, eval_at, evaluate_fn, out_dir: st
 
     resume = os.path.join(out_dir, "checkpoint.pt") if start else None
     try:
-        train_ppo(cfg, ppo, out_dir, progress=False, on_iteration=on_iteration, resume=resume, force=not start)
+        train_ppo(cfg, ppo, out_dir, progress=False, on_iteration=on_iteration, resume=resume, force=not start,
+                  device=tq_device().type)
     except TrainingInterrupted as exc:   # its advice (train --resume) is not the comparison's
         name = signal.Signals(exc.signum).name
         raise TrainingInterrupted(f"stopped by {name} after PPO iteration {finished[0] - 1} of {out_dir}; "
@@ -279,7 +283,7 @@ def _drop_new_defaults(current: dict, saved: dict, defaults: dict) -> dict:
 
 
 def compare(cfg: TrainConfig, budget: int, out_dir: str, eval_every: int, episodes: int = 32,
-            speed: float = DEFAULT_SPEEDS[0], methods=METHODS, ppo=None, progress=print) -> dict:
+            speed: float = DEFAULT_SPEEDS[0], methods=METHODS, ppo=None, progress=print, device: str = "cpu") -> dict:
     """Train every method of `methods` for `budget` samples from `cfg` (its seed, batch,
     horizon; decay from `cfg.sim.decay_alpha`, which must be > 0; PPO's hyperparameters from
     `ppo`, a PPOConfig, Table S2 by default); write `out_dir/compare.json`,
@@ -287,7 +291,9 @@ def compare(cfg: TrainConfig, budget: int, out_dir: str, eval_every: int, episod
     `out_dir/METHOD/curve.json` holds a finished curve of the same setup is not trained
     again but read; one interrupted (SIGINT/SIGTERM: TrainingInterrupted, or killed) with
     a partial curve of the same setup continues from its last checkpoint (`resume_point`).
-    Returns the JSON."""
+    Returns the JSON. `device` ("cpu" or "cuda"): where every method trains and is
+    evaluated."""
+    use_device(device)
     samples_per_iter = cfg.batch_size * cfg.horizon
     if budget < samples_per_iter:
         raise ValueError(f"budget {budget} is below one iteration ({samples_per_iter} samples: "

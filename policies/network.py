@@ -65,7 +65,8 @@ class CRNNPolicy(nn.Module):
         self.register_load_state_dict_pre_hook(_zero_state_proj_bias_if_missing)
 
     def initial_hidden(self, batch_size: int) -> torch.Tensor:
-        return torch.zeros(batch_size, FEATURE_DIM)
+        """The GRU's zero state [B, 192], on the policy's device."""
+        return torch.zeros(batch_size, FEATURE_DIM, device=self.head.weight.device)
 
     def encode_depth(self, depth_input: torch.Tensor) -> torch.Tensor:
         return self.stem(depth_input)

@@ -83,4 +83,4 @@ def policy_state(env, frame: torch.Tensor, v_set: torch.Tensor, margin: torch.Te
 def thrust_action(frame: torch.Tensor, acceleration_command: torch.Tensor, gravity: float) -> torch.Tensor:
     """u = Y c + (0, 0, g): the environment's action from the head's output."""
     u = from_frame(frame, acceleration_command)
-    return (u + torch.tensor([0.0, 0.0, gravity], dtype=u.dtype)).contiguous()
+    return (u + torch.tensor([0.0, 0.0, gravity], dtype=u.dtype, device=u.device)).contiguous()

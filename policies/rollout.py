@@ -12,6 +12,7 @@ with the published training loop's timing (`depth_timing="previous"`):
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from types import SimpleNamespace
@@ -53,6 +54,17 @@ class Trajectory:
     depth: list = field(default_factory=list)   # per step [B, 12, 16] (when recorded)
     stem_inputs: list = field(default_factory=list)
     stem_features: list = field(default_factory=list)
+
+    def to(self, device) -> Trajectory:
+        """The trajectory with every tensor on `device`, detached (the evaluator reads its
+        statistics on the CPU: one copy per rollout, none per step)."""
+        def move(x):
+            if isinstance(x, torch.Tensor):
+                return x.detach().to(device)
+            if isinstance(x, list):
+                return [move(v) for v in x]
+            return x
+        return dataclasses.replace(self, **{f.name: move(getattr(self, f.name)) for f in dataclasses.fields(self)})
 
     @property
     def approach_speed(self) -> torch.Tensor:
@@ -117,8 +129,11 @@ def rollout(policy: CRNNPolicy, env, horizon: int, max_speed: torch.Tensor, marg
         raise ValueError(f"depth_timing must be one of {DEPTH_TIMINGS}, got {depth_timing!r}")
     if distance_sampling not in DISTANCE_SAMPLINGS:
         raise ValueError(f"distance_sampling must be one of {DISTANCE_SAMPLINGS}, got {distance_sampling!r}")
-    B, dtype = env.batch_size, env.dtype
-    hidden = policy.initial_hidden(B).to(dtype)
+    B, dtype, device = env.batch_size, env.dtype, env.device
+    env.draw_ahead(horizon)  # the steps' randomness on the device in one copy
+    max_speed, margin = max_speed.to(device), margin.to(device)
+    yaw_drift = None if yaw_drift is None else yaw_drift.to(device)
+    hidden = policy.initial_hidden(B).to(device, dtype)
     start = env.p.detach().clone()
     names = ("p", "v", "a", "action", "command", "v_estimate", "v_observed", "v_set", "sample_distance", "dt",
              "v_loss")
@@ -126,12 +141,12 @@ def rollout(policy: CRNNPolicy, env, horizon: int, max_speed: torch.Tensor, marg
     traj_extra = {"depth": [], "stem_inputs": [], "stem_features": []}
     sample_dt = env.config.dt / max(substeps - 1, 1)
     if distance_sampling == "velocity":
-        offsets = torch.arange(substeps, dtype=dtype) * sample_dt               # tau_i, evenly in [0, dt]
+        offsets = torch.arange(substeps, dtype=dtype, device=device) * sample_dt        # tau_i, evenly in [0, dt]
     else:
-        offsets = torch.arange(1, substeps + 1, dtype=dtype) / substeps         # fractions of the segment
-    gravity = torch.tensor([0.0, 0.0, env.config.gravity], dtype=dtype)
+        offsets = torch.arange(1, substeps + 1, dtype=dtype, device=device) / substeps  # fractions of the segment
+    gravity = torch.tensor([0.0, 0.0, env.config.gravity], dtype=dtype, device=device)
     target = (env.goal - env.p).detach() if yaw_drift is not None else None
-    done = torch.zeros(B, dtype=torch.bool)
+    done = torch.zeros(B, dtype=torch.bool, device=device)
     older_depth = depth_timing == "previous"
     previous_depth = None
     for k in range(horizon):

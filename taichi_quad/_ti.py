@@ -115,6 +115,8 @@ def _start_on_first_kernel_call() -> None:
     def call(self, *args, **kwargs):
         if _arch is None:
             init()
+        if _arch == "cuda":
+            check_stream()
         return launch(self, *args, **kwargs)
 
     kernel.__call__ = call
@@ -122,6 +124,19 @@ def _start_on_first_kernel_call() -> None:
 
 _start_on_first_kernel_call()
 _requested_arch(None)  # a TAICHI_QUAD_ARCH that names no arch is refused at import; the runtime starts later
+
+
+def check_stream(cuda=torch.cuda) -> None:
+    """RuntimeError unless torch's current CUDA stream is the default one. Taichi 1.7
+    launches its kernels on the legacy default stream, torch's own unless a
+    `torch.cuda.stream(...)` block says otherwise: on that one stream the two run in
+    program order, with no synchronisation; on another, torch's work would race with
+    the kernels reading and writing its tensors. (`cuda`: the module to ask, for tests.)"""
+    current = cuda.current_stream()
+    if current != cuda.default_stream(current.device):
+        raise RuntimeError(f"taichi_quad's kernels run on CUDA's default stream, but torch's current stream is "
+                           f"{current}: leave the torch.cuda.stream(...) block before calling the simulator "
+                           f"(or synchronise the streams yourself)")
 
 
 def check_device(name: str, x: torch.Tensor) -> None:

@@ -97,8 +97,9 @@ def detour_target(scene: Scene, p: torch.Tensor, goal: torch.Tensor, velocity: t
         n_box = boxes.shape[1]
 
         # Candidate edge points of each env's blocker: 4 corners, or 2 tangent points.
-        rows = torch.arange(B)
-        corner_signs = torch.tensor([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]], dtype=torch.float64)
+        rows = torch.arange(B, device=p2.device)
+        corner_signs = torch.tensor([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]], dtype=torch.float64,
+                                    device=p2.device)
         if n_box:
             b_idx = first.clamp(max=n_box - 1)
             centre = boxes[rows, b_idx, 0:2]
@@ -138,7 +139,7 @@ def detour_target(scene: Scene, p: torch.Tensor, goal: torch.Tensor, velocity: t
         edge = torch.where(prefer_left[:, None], left_edge, right_edge)
         bent = edge - p2
         bent = bent / bent.norm(dim=1, keepdim=True).clamp(min=1e-9) * to_goal.norm(dim=1, keepdim=True)
-        bent3 = torch.cat([bent, torch.zeros(B, 1, dtype=torch.float64)], dim=1)
+        bent3 = torch.cat([bent, bent.new_zeros(B, 1)], dim=1)
         # Keep the plain target's climb: the detour is horizontal, the height still goes to the goal's.
         bent3[:, 2] = to_goal[:, 2]
         clear = to_goal if plain is None else plain.detach().double()

@@ -11,8 +11,9 @@ FAR_DISTANCE = 100.0
 """Distance reported in empty space (no scene)."""
 
 
-def check_tensor(name: str, x, shape: tuple, dtype: torch.dtype) -> torch.Tensor:
-    """Raise ValueError naming what is wrong with a user-supplied tensor."""
+def check_tensor(name: str, x, shape: tuple, dtype: torch.dtype, finite: bool = True) -> torch.Tensor:
+    """Raise ValueError naming what is wrong with a user-supplied tensor (`finite=False`:
+    all but NaN and inf, which the caller checks later in one synchronisation)."""
     if not isinstance(x, torch.Tensor):
         raise ValueError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
     _ti.check_device(name, x)
@@ -22,7 +23,7 @@ def check_tensor(name: str, x, shape: tuple, dtype: torch.dtype) -> torch.Tensor
         raise ValueError(f"{name} must have shape {list(shape)}, got {list(x.shape)}")
     if not x.is_contiguous():
         raise ValueError(f"{name} must be contiguous (call .contiguous() first)")
-    if not torch.isfinite(x).all():
+    if finite and not torch.isfinite(x).all():
         raise ValueError(f"{name} contains NaN or inf")
     return x
 
@@ -97,11 +98,13 @@ class QuadEnv:
         self.drag_quadratic = (c.drag_quadratic + on * c.drag_quadratic_spread * (2 * self._rand(B) - 1)).clamp(min=0.0)
         self.drag_linear = c.drag_linear + on * c.drag_linear_spread * (2 * self._rand(B) - 1)
         self.wind = on * self._randn(B, 3) * torch.tensor(c.wind_std, dtype=torch.float64)
-        self.disturbance = on * c.disturbance_std * self._randn(B, 3)
+        self.disturbance = (on * c.disturbance_std * self._randn(B, 3)).to(self.device)
         self.yaw_rate = (c.yaw_rate + on * c.yaw_rate_std * self._randn(B)).clamp(min=0.25 * c.yaw_rate)
-        self.camera_pitch_deg = c.camera_pitch_deg + on * c.camera_pitch_std_deg * self._randn(B)
+        # The camera's parameters live on the device: every depth image reads them.
+        self.camera_pitch_deg = (c.camera_pitch_deg + on * c.camera_pitch_std_deg * self._randn(B)).to(self.device)
         fov_factor = 2 * self._rand(B if c.camera_fov_draw == "environment" else 1) - 1
-        self.camera_fov_x_half_tan = (c.camera_fov_x_half_tan * (1 + on * c.camera_fov_spread * fov_factor)).expand(B)
+        self.camera_fov_x_half_tan = (c.camera_fov_x_half_tan * (1 + on * c.camera_fov_spread * fov_factor)).expand(
+            B).to(self.device)
         # The episode's parameter block; `step` writes its per-step columns (dt,
         # disturbance, heading) into a copy.
         self._params = dyn.pack_params(
@@ -157,6 +160,8 @@ class QuadEnv:
             if scene is None:  # empty space: the drones still see each other
                 from .scene import Scene
                 scene = Scene.create(batch_size=1, dtype=dt)
+        if scene is not None:
+            scene = scene.to(device=self.device)  # once per episode: no copy inside a step
         if scene is not None and scene.has_motion and scene.batch_size == 1 and groups > 1:
             scene = scene.repeat(groups)  # each group's dt differs: its obstacles move on their own
         self.scene = scene
@@ -191,62 +196,93 @@ class QuadEnv:
             columns += [torch.zeros(B, 3, dtype=dt, device=self.device), share.expand(B, 4)]
         self.state = torch.cat(columns, dim=1).contiguous()
         self.step_count = 0
-        self.time = torch.zeros(B, dtype=torch.float64)
-        self.last_dt = torch.full((B,), self.config.dt, dtype=torch.float64)
+        self.time = torch.zeros(B, dtype=torch.float64, device=self.device)
+        self.last_dt = torch.full((B,), self.config.dt, dtype=torch.float64, device=self.device)
+        self._ahead = None
         return self
 
     def heading_to_goal(self, p: torch.Tensor) -> torch.Tensor:
         """The heading target t = goal - p, the raw target vector (no gradient)."""
         return (self.goal - p.detach()).contiguous()
 
-    def _draw_dt(self) -> torch.Tensor:
+    def _draw_step(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The per-step randomness of one step, from the env's generator: the time step's
+        draw (one for the batch, or one per environment with `dt_draw="environment"`) and
+        the disturbance's N(0, 1) push [B, 3]."""
+        return self._randn(1 if self.config.dt_draw == "batch" else self.batch_size), self._randn(self.batch_size, 3)
+
+    def draw_ahead(self, steps: int) -> QuadEnv:
+        """Draw the per-step randomness of the next `steps` steps now, in the order `step`
+        draws it (so the same numbers), and move it to the device in one copy: on a GPU
+        no step then copies between host and device. A rollout of known length calls it
+        once (`policies.rollout`); steps beyond it draw as they go."""
+        self._require_reset("draw_ahead()")
+        if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+            raise ValueError(f"steps must be a positive integer, got {steps!r}")
+        draws = [self._draw_step() for _ in range(steps)]
+        dt_draws = torch.stack([d for d, _ in draws]).expand(steps, self.batch_size)
+        pushes = torch.stack([x for _, x in draws])
+        packed = torch.cat([dt_draws[..., None], pushes], dim=2).to(self.device)  # [steps, B, 4]
+        self._ahead = [packed, 0]
+        return self
+
+    def _next_draws(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(dt draw [B], push [B, 3]) of this step on the device: from `draw_ahead` while
+        it lasts, else drawn now."""
+        if self._ahead is not None:
+            packed, k = self._ahead
+            if k < packed.shape[0]:
+                self._ahead[1] = k + 1
+                return packed[k, :, 0], packed[k, :, 1:]
+            self._ahead = None
+        dt_draw, push = self._draw_step()
+        return dt_draw.expand(self.batch_size).to(self.device), push.to(self.device)
+
+    def _step_dt(self, dt_draw: torch.Tensor) -> torch.Tensor:
+        """dt [B] = dt + jitter x draw; with a swarm and per-environment draws, one clock
+        per group (the draw of its first drone)."""
         c = self.config
-        if c.dt_draw == "batch":
-            return (c.dt + c.dt_jitter * self._randn(1)).expand(self.batch_size).clone()
-        dt = c.dt + c.dt_jitter * self._randn(self.batch_size)
-        if self.swarm is not None:  # one clock per group: the draw of its first drone
+        dt = c.dt + c.dt_jitter * dt_draw
+        if c.dt_draw == "environment" and self.swarm is not None:
             dt = dt[::self.swarm.group_size].repeat_interleave(self.swarm.group_size)
         return dt
 
-    def _advance_disturbance(self, dt: torch.Tensor) -> None:
+    def _advance_disturbance(self, dt: torch.Tensor, push: torch.Tensor) -> None:
         """d <- d keep + sigma push xi, xi ~ N(0, 1) per axis (stationary std sigma):
         "code": keep = sqrt(1 - dt/tau), push = sqrt(dt/tau) (the published code);
         "ou":   keep = e^{-dt/tau},      push = sqrt(1 - e^{-2 dt/tau})."""
         c = self.config
-        noise = self._randn(self.batch_size, 3)
         if not c.randomize:
             return
         ratio = (dt / c.disturbance_tau).clamp(0.0, 1.0)[:, None]
         if c.disturbance_process == "code":
-            keep, push = torch.sqrt(1 - ratio), torch.sqrt(ratio)
+            keep, spread = torch.sqrt(1 - ratio), torch.sqrt(ratio)
         else:
             keep = torch.exp(-ratio)
-            push = torch.sqrt(1 - keep ** 2)
-        self.disturbance = self.disturbance * keep + c.disturbance_std * push * noise
+            spread = torch.sqrt(1 - keep ** 2)
+        self.disturbance = self.disturbance * keep + c.disturbance_std * spread * push
 
     def step(self, action: torch.Tensor, heading: torch.Tensor | None = None) -> QuadEnv:
         """Advance every environment one control step with thrust command `action [B, 3]`.
         `heading [B, 3]` is the target vector t the forward axis turns towards (any
-        length: the heading is n(yaw_inertia f + t); default goal - p)."""
+        length: the heading is n(yaw_inertia f + t); default goal - p).
+
+        On the device, a step copies nothing between host and device (with `draw_ahead`)
+        and synchronises once: the NaN/inf check of the action, the heading and the new
+        state together."""
         if self.state is None:
             raise RuntimeError("call reset() before step()")
-        B = self.batch_size
-        on_device = isinstance(action, torch.Tensor) and action.device.type == self.device.type
-        if on_device and tuple(action.shape) == (B, 3):
-            i = _first_nonfinite_row(action)
-            if i is not None:
-                raise NonFiniteStateError(f"step {self.step_count}: the action of environment {i} contains "
-                                          f"NaN or inf: {action[i].detach().tolist()}")
-        check_tensor("action", action, (B, 3), self.dtype)
+        check_tensor("action", action, (self.batch_size, 3), self.dtype, finite=False)
         if heading is None:
             heading = self.heading_to_goal(self.p)
         else:
-            heading = check_tensor("heading", heading, (B, 3), self.dtype)
-        dt = self._draw_dt()
-        self._advance_disturbance(dt)
+            heading = check_tensor("heading", heading, (self.batch_size, 3), self.dtype, finite=False)
+        dt_draw, push = self._next_draws()
+        dt = self._step_dt(dt_draw)
+        self._advance_disturbance(dt, push)
         params = self._params.clone()
-        params[:, dyn.PARAM_DT] = dt.to(params.device)
-        params[:, dyn.PARAM_DISTURBANCE:dyn.PARAM_DISTURBANCE + 3] = self.disturbance.to(params.device)
+        params[:, dyn.PARAM_DT] = dt
+        params[:, dyn.PARAM_DISTURBANCE:dyn.PARAM_DISTURBANCE + 3] = self.disturbance
         params[:, dyn.PARAM_HEADING:dyn.PARAM_HEADING + 3] = heading.detach()
         c = self.config
         if self._airframe is None:
@@ -254,14 +290,10 @@ class QuadEnv:
         else:
             state = rigid.rigid_step(self.state, action, params, self._airframe, c.rigid_substeps,
                                      c.decay_alpha, c.decay_mode)
-        i = _first_nonfinite_row(state)
-        if i is not None:
-            parts = [name for name, lo in (("position", dyn.P), ("velocity", dyn.V), ("acceleration", dyn.A),
-                                           ("filtered command", dyn.U_HAT), ("attitude", dyn.ROT))
-                     if not bool(torch.isfinite(state[i, lo:lo + (9 if lo == dyn.ROT else 3)].detach()).all())]
-            raise NonFiniteStateError(
-                f"step {self.step_count}: the state of environment {i} became NaN or inf "
-                f"({', '.join(parts) or 'state'}) from its input action {action[i].detach().tolist()}")
+        finite = torch.isfinite(action.detach()).all() & torch.isfinite(heading.detach()).all() \
+            & torch.isfinite(state.detach()).all()
+        if not bool(finite):  # the step's one synchronisation
+            self._raise_nonfinite(action, heading, state)
         self.state = state
         self.step_count += 1
         if self.scene is not None and self.scene.has_motion:
@@ -269,6 +301,23 @@ class QuadEnv:
         self.time = self.time + dt
         self.last_dt = dt
         return self
+
+    def _raise_nonfinite(self, action: torch.Tensor, heading: torch.Tensor, state: torch.Tensor) -> None:
+        """NonFiniteStateError naming the environment, the step and the input; the
+        action first, then the heading, then the state it led to."""
+        i = _first_nonfinite_row(action)
+        if i is not None:
+            raise NonFiniteStateError(f"step {self.step_count}: the action of environment {i} contains "
+                                      f"NaN or inf: {action[i].detach().tolist()}")
+        if _first_nonfinite_row(heading) is not None:
+            raise ValueError("heading contains NaN or inf")
+        i = _first_nonfinite_row(state)
+        parts = [name for name, lo in (("position", dyn.P), ("velocity", dyn.V), ("acceleration", dyn.A),
+                                       ("filtered command", dyn.U_HAT), ("attitude", dyn.ROT))
+                 if not bool(torch.isfinite(state[i, lo:lo + (9 if lo == dyn.ROT else 3)].detach()).all())]
+        raise NonFiniteStateError(
+            f"step {self.step_count}: the state of environment {i} became NaN or inf "
+            f"({', '.join(parts) or 'state'}) from its input action {action[i].detach().tolist()}")
 
     def _require_reset(self, what: str) -> None:
         if self.state is None:

@@ -54,6 +54,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from . import _ti
 from .config import SimConfig
 from .env import QuadEnv
 from .render import POLICY_POOL, render_depth, shade_depth
@@ -129,11 +130,11 @@ def goal_task() -> FlightTask:
         return torch.cat([env.goal - env.p, env.v, env.R[:, :, 2]], dim=1)
 
     def command_to_thrust(venv, command):
-        gravity = torch.tensor([0.0, 0.0, venv.env.config.gravity], dtype=command.dtype)
+        gravity = torch.tensor([0.0, 0.0, venv.env.config.gravity], dtype=command.dtype, device=command.device)
         return (command + gravity).contiguous()
 
     def reward(venv):
-        rows, cols = venv.episode_step - 1, torch.arange(venv.num_envs)
+        rows, cols = venv.episode_step - 1, torch.arange(venv.num_envs, device=venv.device)
         goal = venv.env.goal
         before, after = venv.history["p_observed"][rows, cols], venv.history["p"][rows, cols]
         return (goal - before).norm(dim=1) - (goal - after).norm(dim=1)
@@ -148,7 +149,7 @@ def _rows(x, idx):
 def _splice_rows(full, part, rows: torch.Tensor):
     """`full` with `part`'s rows written at `rows`; both tensors with a leading batch axis."""
     out = full.clone()
-    out[rows] = part.to(full.dtype)
+    out[rows] = part.to(full.device, full.dtype)
     return out
 
 
@@ -158,7 +159,7 @@ def first_person_frame(env: QuadEnv, view: int = 0, width: int = FRAME_SIZE[0],
     policy camera's ray caster (its pitch and field of view) and depth-shaded
     (`shade_depth`: near = bright, no hit = dark blue)."""
     scene = env.scene.index(view) if env.scene.batch_size > 1 else env.scene
-    fov = torch.as_tensor(env.camera_fov_x_half_tan, dtype=env.dtype).expand(env.batch_size)
+    fov = torch.as_tensor(env.camera_fov_x_half_tan, dtype=env.dtype, device=env.device).expand(env.batch_size)
     depth = render_depth(scene, env.p.detach()[view:view + 1].contiguous(),
                          env.camera_rotation()[view:view + 1].contiguous(), width=width, height=height,
                          fov_x_half_tan=fov[view:view + 1].contiguous())
@@ -247,9 +248,10 @@ class QuadVectorEnv(VectorEnv):
         self.action_space = batch_space(self.single_action_space, num_envs)
         self.env: QuadEnv | None = None
         self.generator: torch.Generator | None = None
-        self._needs_reset = torch.zeros(num_envs, dtype=torch.bool)
-        self.collided = torch.zeros(num_envs, dtype=torch.bool)
-        self.arrived = torch.zeros(num_envs, dtype=torch.bool)
+        self.device = _ti.device()  # the simulator's: every tensor here lives there, numpy at the API
+        self._needs_reset = torch.zeros(num_envs, dtype=torch.bool, device=self.device)
+        self.collided = torch.zeros(num_envs, dtype=torch.bool, device=self.device)
+        self.arrived = torch.zeros(num_envs, dtype=torch.bool, device=self.device)
 
     # -- episodes ------------------------------------------------------------------------
     def _draw(self, n: int):
@@ -269,16 +271,18 @@ class QuadVectorEnv(VectorEnv):
         low, high = self.margin_range
         margin = low + (high - low) * torch.rand(n, generator=g)
         env = QuadEnv(self.sim.replace(batch_size=n), seed=int(torch.randint(0, 2**62, (1,), generator=g)))
-        env.reset(start=start.float().contiguous(), goal=goal.float().contiguous(), scene=scene)
-        return env, max_speed.float(), margin.float()
+        dev = env.device
+        env.reset(start=start.float().to(dev).contiguous(), goal=goal.float().to(dev).contiguous(), scene=scene)
+        return env, max_speed.float().to(dev), margin.float().to(dev)
 
     def _reset_all(self) -> torch.Tensor:
         self.env, self.max_speed, self.margin = self._draw(self.num_envs)
         B, T = self.num_envs, self.max_steps
-        self.history = {name: torch.zeros(T, B, 3) for name in VECTOR_FIELDS}
-        self.history["sample_distance"] = torch.zeros(T, B, self.substeps)
-        self.history["dt"] = torch.zeros(T, B)
-        self.episode_step = torch.zeros(B, dtype=torch.long)
+        dev = self.device
+        self.history = {name: torch.zeros(T, B, 3, device=dev) for name in VECTOR_FIELDS}
+        self.history["sample_distance"] = torch.zeros(T, B, self.substeps, device=dev)
+        self.history["dt"] = torch.zeros(T, B, device=dev)
+        self.episode_step = torch.zeros(B, dtype=torch.long, device=dev)
         self._needs_reset[:] = False
         return self.env.depth_input(self.generator)
 
@@ -306,8 +310,8 @@ class QuadVectorEnv(VectorEnv):
 
     def _observation(self, depth: torch.Tensor) -> dict:
         state = self.task.observe_state(self)
-        return {"depth": depth.detach().numpy().astype(np.float32),
-                "state": state.detach().numpy().astype(np.float32)}
+        return {"depth": depth.detach().cpu().numpy().astype(np.float32),
+                "state": state.detach().cpu().numpy().astype(np.float32)}
 
     # -- the Gymnasium API ---------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -326,7 +330,7 @@ class QuadVectorEnv(VectorEnv):
                     raise ValueError(f"reset_mask must be a bool array of shape ({self.num_envs},)")
                 if not mask.any():
                     raise ValueError("reset_mask marks no environment: give at least one True (or no mask: all)")
-                rows = torch.from_numpy(np.flatnonzero(mask))
+                rows = torch.from_numpy(np.flatnonzero(mask)).to(self.device)
                 depth = self.env.depth_input(self.generator)
                 depth[rows] = self._reset_rows(rows)
             return self._observation(depth), {}
@@ -347,22 +351,22 @@ class QuadVectorEnv(VectorEnv):
         if actions.shape != (self.num_envs, 3):
             raise ValueError(f"actions must have shape ({self.num_envs}, 3), got {actions.shape}")
         limit = self.task.command_limit
-        command = torch.from_numpy(np.clip(actions, -limit, limit))
+        command = torch.from_numpy(np.clip(actions, -limit, limit)).to(self.device)
         with torch.no_grad():
             return self._step(command)
 
     def _step(self, command: torch.Tensor):
         B, env = self.num_envs, self.env
-        cols = torch.arange(B)
+        cols = torch.arange(B, device=self.device)
         restart = self._needs_reset.clone() if self.autoreset_mode == AutoresetMode.NEXT_STEP else None
         thrust = self.task.command_to_thrust(self, command)
         p_prev, v_prev = env.p.clone(), env.v.clone()
         env.step(thrust)
         if self.distance_sampling == "chord":
-            fractions = torch.arange(1, self.substeps + 1, dtype=env.dtype) / self.substeps
+            fractions = torch.arange(1, self.substeps + 1, dtype=env.dtype, device=self.device) / self.substeps
             points = p_prev[:, None, :] + (env.p - p_prev)[:, None, :] * fractions[None, :, None]
         else:
-            tau = torch.arange(self.substeps, dtype=env.dtype) * self.sample_dt
+            tau = torch.arange(self.substeps, dtype=env.dtype, device=self.device) * self.sample_dt
             points = env.p[:, None, :] + env.v[:, None, :] * tau[None, :, None]
         sample_distance = env.obstacle_distance(points.contiguous())
         # The collision test reads where the drone has been: the flown segment, or p_k.
@@ -393,13 +397,14 @@ class QuadVectorEnv(VectorEnv):
                 final_obs[b] = {k: v[b] for k, v in final.items()}
                 final_info[b] = {"collided": bool(self.collided[b]), "arrived": bool(self.arrived[b]),
                                  "episode_steps": int(self.episode_step[b])}
-            mask = done.numpy().copy()
+            mask = done.cpu().numpy().copy()
             infos = {"final_obs": final_obs, "_final_obs": mask, "final_info": final_info, "_final_info": mask}
             depth[done] = self._reset_rows(torch.nonzero(done)[:, 0])
         elif self.autoreset_mode == AutoresetMode.NEXT_STEP:
             self._needs_reset = done
         obs = self._observation(depth)
-        return obs, reward.numpy().astype(np.float64), terminated.numpy(), truncated.numpy(), infos
+        return (obs, reward.cpu().numpy().astype(np.float64), terminated.cpu().numpy(), truncated.cpu().numpy(),
+                infos)
 
 
 class QuadSingleEnv(gymnasium.Env):

@@ -208,14 +208,32 @@ class Scene:
         return sum(x.shape[1] for x in (self.spheres, self.cylinders, self.cylinders_h, self.boxes))
 
     @property
-    def has_motion(self) -> bool:
-        """True if any sphere or vertical cylinder has a non-zero velocity."""
-        return bool(self.sphere_velocities.any()) or bool(self.cylinder_velocities.any())
+    def device(self) -> torch.device:
+        return self.spheres.device
 
-    def to(self, dtype: torch.dtype) -> Scene:
-        conv = lambda x: None if x is None else x.to(dtype)
-        return dataclasses.replace(self, **{f.name: conv(getattr(self, f.name))
-                                            for f in dataclasses.fields(self) if f.name != "name"})
+    @property
+    def has_motion(self) -> bool:
+        """True if any sphere or vertical cylinder has a non-zero velocity (computed once:
+        scenes are immutable, and on a GPU the answer costs a synchronisation)."""
+        cached = self.__dict__.get("_has_motion")
+        if cached is None:
+            cached = bool(self.sphere_velocities.any()) or bool(self.cylinder_velocities.any())
+            object.__setattr__(self, "_has_motion", cached)
+        return cached
+
+    def to(self, dtype: torch.dtype | None = None, device: torch.device | str | None = None) -> Scene:
+        """The scene in `dtype` and/or on `device` (itself when nothing changes); an
+        environment moves its scene to its device once per episode (`QuadEnv.reset`)."""
+        dtype = self.dtype if dtype is None else dtype
+        device = self.device if device is None else torch.device(device)
+        if dtype == self.dtype and device.type == self.device.type:
+            return self
+        conv = lambda x: None if x is None else x.to(device=device, dtype=dtype)
+        moved = dataclasses.replace(self, **{f.name: conv(getattr(self, f.name))
+                                             for f in dataclasses.fields(self) if f.name != "name"})
+        if "_has_motion" in self.__dict__:
+            object.__setattr__(moved, "_has_motion", self.__dict__["_has_motion"])
+        return moved
 
     def index(self, i: int) -> Scene:
         """Scene i of the batch, as a batch of one."""
@@ -235,7 +253,7 @@ class Scene:
     def advance(self, dt: TensorOrFloat) -> Scene:
         """The scene dt seconds later: sphere centres += sphere_velocities * dt, vertical
         cylinder axes += cylinder_velocities * dt. dt: a float or a [B] tensor."""
-        dt = torch.as_tensor(dt, dtype=self.dtype)
+        dt = torch.as_tensor(dt, dtype=self.dtype, device=self.device)
         if dt.dim() == 0:
             dt = dt.expand(self.batch_size)
         if tuple(dt.shape) != (self.batch_size,):
@@ -245,7 +263,10 @@ class Scene:
         spheres[..., :3] += self.sphere_velocities * dt
         cylinders = self.cylinders.clone()
         cylinders[..., :2] += self.cylinder_velocities * dt
-        return dataclasses.replace(self, spheres=spheres, cylinders=cylinders)
+        moved = dataclasses.replace(self, spheres=spheres, cylinders=cylinders)
+        if "_has_motion" in self.__dict__:  # the velocities are the same
+            object.__setattr__(moved, "_has_motion", self.__dict__["_has_motion"])
+        return moved
 
     # -- the packed form the kernels read -----------------------------------------------------
     def packed(self) -> torch.Tensor:
@@ -254,15 +275,15 @@ class Scene:
         cached = self.__dict__.get("_packed")
         if cached is not None:
             return cached
-        B, dtype = self.batch_size, self.dtype
-        header = torch.zeros(B, 1, PACK_WIDTH, dtype=dtype)
+        B, dtype, device = self.batch_size, self.dtype, self.device
+        header = torch.zeros(B, 1, PACK_WIDTH, dtype=dtype, device=device)
         header[:, 0, HEADER_GROUND] = self.ground_z
         header[:, 0, HEADER_CEILING] = self.ceiling_z
         blocks = [header]
         for prim_type, rows in ((PRIM_SPHERE, self.spheres), (PRIM_CYLINDER, self.cylinders),
                                 (PRIM_CYLINDER_H, self.cylinders_h), (PRIM_BOX, self.boxes)):
             n = rows.shape[1]
-            block = torch.zeros(B, n, PACK_WIDTH, dtype=dtype)
+            block = torch.zeros(B, n, PACK_WIDTH, dtype=dtype, device=device)
             block[..., 1:1 + rows.shape[2]] = rows
             if prim_type == PRIM_BOX:
                 valid = (rows[..., 3:6] > 0).all(dim=-1)

@@ -133,5 +133,5 @@ def pairwise_distances(p: torch.Tensor, group_size: int) -> torch.Tensor:
     G = int(group_size)
     grouped = p.reshape(*p.shape[:-2], B // G, G, 3)
     d = (grouped[..., :, None, :] - grouped[..., None, :, :]).norm(dim=-1)      # [..., B/G, G, G]
-    d = d + torch.diag(torch.full((G,), math.inf, dtype=p.dtype))
+    d = d + torch.diag(torch.full((G,), math.inf, dtype=p.dtype, device=p.device))
     return d.reshape(*p.shape[:-2], B, G)

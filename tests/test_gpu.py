@@ -44,10 +44,41 @@ def scenario() -> dict:
     return {"devices": devices, **{name: x.detach().cpu() for name, x in out.items()}}
 
 
-def _run_on_cuda(tmp_path) -> dict:
+TRAINING_ITERATIONS = 3
+
+
+def training_scenario(checkpoint: str | None = None) -> dict:
+    """TRAINING_ITERATIONS BPTT iterations (B 8, 24 steps, the `tiny` preset's random
+    scenes and dynamics) with the policy, its optimiser, the rollout and the loss on the
+    running device: each iteration's loss terms and gradient norm, and the final
+    weights, on the CPU; `checkpoint`: also written there. TF32 is off, so that the
+    GPU's float32 convolutions and products round as the CPU's do."""
+    from policies.bptt.config import preset
+    from policies.bptt.iteration import initial_policy, make_optimizer, train_iteration
+    from policies.checkpoint import save_checkpoint
+
+    torch.backends.cudnn.allow_tf32 = False
+    torch.backends.cuda.matmul.allow_tf32 = False
+    cfg = preset("tiny").replace(batch_size=8, horizon=24, iters=TRAINING_ITERATIONS)
+    policy = initial_policy(cfg).to(tq.device())
+    optimizer, scheduler = make_optimizer(cfg, policy)
+    losses, norms = [], []
+    for it in range(TRAINING_ITERATIONS):
+        metrics, _ = train_iteration(cfg, policy, optimizer, it)
+        scheduler.step()
+        losses.append([metrics[k] for k in sorted(metrics) if k.startswith("loss")])
+        norms.append(metrics["grad_norm"])
+    if checkpoint:
+        save_checkpoint(checkpoint, cfg, policy, optimizer, scheduler, iteration=TRAINING_ITERATIONS)
+    return {"losses": torch.tensor(losses, dtype=torch.float64), "grad_norms": torch.tensor(norms),
+            "weights": {k: v.detach().cpu() for k, v in policy.state_dict().items()},
+            "device": str(next(policy.parameters()).device)}
+
+
+def _run_on_cuda(tmp_path, what: str = "kernels") -> dict:
     out = tmp_path / "cuda.pt"
     env = dict(os.environ, TAICHI_QUAD_ARCH="cuda")
-    proc = subprocess.run([sys.executable, __file__, str(out)], cwd=ROOT, env=env, capture_output=True,
+    proc = subprocess.run([sys.executable, __file__, str(out), what], cwd=ROOT, env=env, capture_output=True,
                           text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return torch.load(out)
@@ -146,5 +177,29 @@ def test_bench_runs_on_cuda(tmp_path):
     assert rows["device"] == "cuda" and rows["render_mrays_per_s"] > 0
 
 
+@needs_cuda
+def test_training_on_cuda_matches_the_cpu(tmp_path):
+    """Three training iterations on the GPU against the same on the CPU: the same
+    episodes, so the loss terms agree to 1e-3 relative, the gradient norms to 1e-2, and
+    99.9 % of the weights to 3e-4 (an AdamW step moves a weight by at most lr = 1e-3, a
+    sign flip of a near-zero gradient's update included); the GPU's checkpoint holds
+    CPU tensors and flies on the CPU."""
+    from policies.checkpoint import load_policy
+
+    cuda = _run_on_cuda(tmp_path, "train")
+    assert cuda["device"].startswith("cuda")
+    cpu = training_scenario()
+    torch.testing.assert_close(cuda["losses"], cpu["losses"], rtol=1e-3, atol=1e-6)
+    torch.testing.assert_close(cuda["grad_norms"], cpu["grad_norms"], rtol=1e-2, atol=1e-6)
+    for name, w in cpu["weights"].items():
+        close = ((cuda["weights"][name] - w).abs() <= 3e-4).double().mean().item()
+        assert close >= 0.999, (name, close)
+    policy, _ = load_policy(str(tmp_path / "cuda.pt.ckpt"))
+    assert all(p.device.type == "cpu" for p in policy.parameters())
+
+
 if __name__ == "__main__":
-    torch.save(scenario(), sys.argv[1])
+    if sys.argv[2:] == ["train"]:
+        torch.save(training_scenario(checkpoint=sys.argv[1] + ".ckpt"), sys.argv[1])
+    else:
+        torch.save(scenario(), sys.argv[1])

@@ -32,8 +32,8 @@ would already have reduced the buckets without them (or waited forever for them)
 flat all-reduce after `replay_stem` covers every parameter, once per iteration.
 
 A rank that fails (divergence, a bad state, a full disk) exits with its status and
-torchrun stops the other ranks. Backend: gloo for CPU tensors (the trainer's), NCCL for
-CUDA ones.
+torchrun stops the other ranks. Backend: gloo on the CPU, NCCL with `--device cuda`,
+where each rank sees only the GPU of its LOCAL_RANK (`policies.device.use_device`).
 """
 from __future__ import annotations
 
@@ -60,6 +60,8 @@ class Share:
     rank: int
     world_size: int
     size: int = 0
+    device: torch.device = torch.device("cpu")
+    """Where the collectives' tensors live (NCCL takes CUDA tensors only)."""
 
     @property
     def is_main(self) -> bool:
@@ -112,12 +114,13 @@ class Share:
         """The ranks' metrics as one run's: means over all B environments (each rank's
         weighted by its share), `max_speed` the maximum; `grad_norm` is already global."""
         keys = sorted(k for k in metrics if k not in ("max_speed", "grad_norm"))
-        values = torch.tensor([metrics[k] for k in keys], dtype=torch.float64) * self.weight(batch_size)
+        values = torch.tensor([metrics[k] for k in keys], dtype=torch.float64,
+                              device=self.device) * self.weight(batch_size)
         dist.all_reduce(values, op=dist.ReduceOp.SUM)
         out = dict(metrics)
         out.update(zip(keys, values.tolist(), strict=True))
         if "max_speed" in metrics:
-            top = torch.tensor([metrics["max_speed"]], dtype=torch.float64)
+            top = torch.tensor([metrics["max_speed"]], dtype=torch.float64, device=self.device)
             dist.all_reduce(top, op=dist.ReduceOp.MAX)
             out["max_speed"] = top.item()
         return out
@@ -125,7 +128,7 @@ class Share:
     def agreed_signal(self, signals) -> int | None:
         """The stop signal any rank has received (the same answer on every rank; it is
         also recorded in `signals`), or None."""
-        signum = torch.tensor([signals.signum or 0], dtype=torch.int64)
+        signum = torch.tensor([signals.signum or 0], dtype=torch.int64, device=self.device)
         dist.all_reduce(signum, op=dist.ReduceOp.MAX)
         if signum.item() == 0:
             return None
@@ -133,17 +136,22 @@ class Share:
         return int(signum.item())
 
 
-def setup(cfg) -> Share | None:
+def setup(cfg, device: torch.device | None = None) -> Share | None:
     """This process's Share when it runs as one of several ranks (torchrun's WORLD_SIZE > 1,
     or a process group initialised by the caller), else None. Initialises the default
-    process group from torchrun's variables (env://) when none is; ValueError if the
-    iteration's environments cannot give every rank at least one."""
+    process group from torchrun's variables (env://) when none is, with the backend of
+    `device` (default the CPU: gloo; CUDA: NCCL, each rank on the GPU that
+    `policies.device.use_device` gave it); ValueError if the iteration's environments
+    cannot give every rank at least one."""
+    device = torch.device("cpu") if device is None else torch.device(device)
     if dist.is_available() and dist.is_initialized():
         rank, world = dist.get_rank(), dist.get_world_size()
     elif int(os.environ.get("WORLD_SIZE", "1")) > 1:
         if not dist.is_available():
             raise RuntimeError("WORLD_SIZE > 1 but this torch build has no torch.distributed")
-        dist.init_process_group(backend_for(torch.device("cpu")), init_method="env://")
+        if device.type == "cuda":
+            torch.cuda.set_device(0)  # the rank's own GPU, the only one it sees
+        dist.init_process_group(backend_for(device), init_method="env://")
         global _OWN_GROUP
         _OWN_GROUP = True
         atexit.register(_destroy_own_group)   # runs that end by an exception
@@ -156,7 +164,7 @@ def setup(cfg) -> Share | None:
     if groups < world:
         raise ValueError(f"batch_size {cfg.batch_size} in groups of up to {max(cfg.group_sizes)} gives some of the "
                          f"{world} ranks no environment (it needs at least one group per rank)")
-    return Share(rank, world)
+    return Share(rank, world, device=device)
 
 
 _OWN_GROUP = False

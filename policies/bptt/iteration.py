@@ -144,8 +144,10 @@ def episode_env(cfg: TrainConfig, iteration: int, env_type=QuadEnv, share=None) 
         max_speed, margin = max_speed[lo:hi], margin[lo:hi]
         drift = None if drift is None else drift[lo:hi]
     env = env_type(sim, seed=env_seed)
-    env.reset(start=start, goal=goal, scene=scene, swarm=swarm)
-    return Episodes(env, max_speed, margin, drift, generator)
+    device = env.device  # drawn on the CPU (the same episodes on every device), moved once
+    env.reset(start=start.to(device), goal=goal.to(device), scene=scene, swarm=swarm)
+    drift = None if drift is None else drift.to(device)
+    return Episodes(env, max_speed.to(device), margin.to(device), drift, generator)
 
 
 def scene_rows(scene, lo: int, hi: int):

@@ -25,7 +25,7 @@ def moving_average(v: torch.Tensor, window: int) -> torch.Tensor:
     """v_bar_k = mean(v_{k-window+1} .. v_k), over the steps available at the start."""
     csum = torch.cumsum(v, dim=0)
     shifted = torch.cat([torch.zeros_like(csum[:window]), csum[:-window]], dim=0)[: v.shape[0]]
-    count = torch.arange(1, v.shape[0] + 1, dtype=v.dtype).clamp(max=window)
+    count = torch.arange(1, v.shape[0] + 1, dtype=v.dtype, device=v.device).clamp(max=window)
     return (csum - shifted) / count.view(-1, *([1] * (v.dim() - 1)))
 
 

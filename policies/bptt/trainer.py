@@ -22,6 +22,7 @@ import time
 
 from .. import runfolder
 from ..checkpoint import load_checkpoint, restore_training_state, save_checkpoint
+from ..device import use_device
 from ..runloop import (  # noqa: F401 - TrainingDiverged, TrainingInterrupted: the trainer's errors, as callers name them
     Checkpointer,
     MetricsLog,
@@ -51,7 +52,8 @@ from .iteration import (  # noqa: F401 - one iteration's pieces, also reached th
 
 
 def train(cfg: TrainConfig, out_dir: str, resume: str | None = None, progress: bool = True,
-          stop_at: int | None = None, force: bool = False, preset: str | None = None) -> dict:
+          stop_at: int | None = None, force: bool = False, preset: str | None = None,
+          device: str = "cpu") -> dict:
     """Train and write metrics.jsonl, TensorBoard events and checkpoint.pt to `out_dir`
     (and config.json, recording `preset`, the package version and git commit).
     `stop_at` ends this run after that iteration (as if interrupted; the learning-rate
@@ -62,9 +64,14 @@ def train(cfg: TrainConfig, out_dir: str, resume: str | None = None, progress: b
     RunFolderError or ValueError (bad folder, checkpoint or `stop_at`; nothing written),
     TrainingDiverged (loss, gradient, weights or simulated state; the last checkpoint
     from before is kept), TrainingInterrupted (SIGINT/SIGTERM; a final checkpoint is
-    written) and OutputWriteError (full disk; the previous checkpoint is kept)."""
+    written) and OutputWriteError (full disk; the previous checkpoint is kept).
+
+    `device` ("cpu" or "cuda", `policies.device`): where the simulator, the policy, its
+    optimiser, the rollout and the loss live; the episodes are the same on either, and
+    the checkpoint loads on any device."""
     cfg.validate()
-    share = distributed.setup(cfg)  # None unless run as one of several ranks (torchrun)
+    torch_device = use_device(device)
+    share = distributed.setup(cfg, torch_device)  # None unless run as one of several ranks (torchrun)
     start_iter, payload, warm = 0, None, None
     if resume:
         payload = distributed.load_shared(lambda: load_checkpoint(resume, for_resume=True), share)
@@ -85,19 +92,19 @@ def train(cfg: TrainConfig, out_dir: str, resume: str | None = None, progress: b
     with (runfolder.prepare(out_dir, resume, force) if main else contextlib.nullcontext()), \
             StopSignals() as signals:
         metrics = _train_locked(cfg, out_dir if main else None, payload, resume, start_iter, end_iter,
-                                progress and main, signals, share, warm, preset)
+                                progress and main, signals, share, warm, preset, torch_device)
     distributed.finish(share)
     return metrics
 
 
 def _train_locked(cfg, out_dir, payload, resume, start_iter, end_iter, progress, signals, share=None,
-                  warm=None, preset=None) -> dict:
+                  warm=None, preset=None, device=None) -> dict:
     """The iterations start_iter .. end_iter - 1 of `train` in the locked `out_dir`; with
     no `out_dir`, a data-parallel rank other than 0: the same iterations in step with
     rank 0, writing nothing."""
     from ..evaluation.figures import trajectory_figures
 
-    policy = initial_policy(cfg, warm)
+    policy = initial_policy(cfg, warm).to(device)
     optimizer, scheduler = make_optimizer(cfg, policy)
     if payload is not None:
         restore_training_state(payload, resume, policy, optimizer, scheduler)

@@ -375,6 +375,39 @@ def bench_rigid(batch_size: int = 64) -> dict:
     return rows
 
 
+TRAIN_BATCHES = (64, 256, 1024)
+
+
+def bench_train_scaling() -> dict:
+    """The `paper` preset's training iteration (T = 150; rollout, loss, backward, AdamW
+    step) at each B in TRAIN_BATCHES on the running device, the policy there too
+    (`train_iter_s_b<B>`, median of 2 after one warm-up), and its throughput in
+    simulated drone-steps per second, B x 150 / iteration time
+    (`train_drone_steps_per_s_b<B>`): the same samples in fewer, larger batches.
+    `train_iter_s` is the B 64 row (the `train` benchmark's name for it on the CPU)."""
+    from taichi_quad import device
+
+    from ..bptt.config import preset
+    from ..bptt.iteration import make_optimizer, train_iteration
+    from ..network import policy_for
+
+    rows = {}
+    iteration = iter(range(10**6))
+    for B in TRAIN_BATCHES:
+        cfg = preset("paper").replace(batch_size=B)
+        policy = policy_for(cfg).to(device())
+        optimizer, _ = make_optimizer(cfg, policy)
+
+        def one_iteration(cfg=cfg, policy=policy, optimizer=optimizer):
+            train_iteration(cfg, policy, optimizer, next(iteration))
+
+        seconds = _timeit(one_iteration, 2, warmup=1)
+        rows[f"train_iter_s_b{B}"] = seconds
+        rows[f"train_drone_steps_per_s_b{B}"] = B * cfg.horizon / seconds
+    rows["train_iter_s"] = rows[f"train_iter_s_b{TRAIN_BATCHES[0]}"]
+    return rows
+
+
 SWARM_BATCHES = (32, 64, 128, 256)
 
 
@@ -384,6 +417,8 @@ def bench_swarm() -> dict:
     (`swarm_iter_s_b<B>`, median of 2 after one warm-up) and its throughput in simulated
     drone-steps per second, B x 180 / iteration time (`swarm_drone_steps_per_s_b<B>`):
     the batch size that pays most on this machine."""
+    from taichi_quad import device
+
     from ..bptt.config import preset
     from ..bptt.iteration import make_optimizer, train_iteration
     from ..network import policy_for
@@ -392,7 +427,7 @@ def bench_swarm() -> dict:
     iteration = iter(range(10**6))
     for B in SWARM_BATCHES:
         cfg = preset("swarm").replace(batch_size=B)
-        policy = policy_for(cfg)
+        policy = policy_for(cfg).to(device())
         optimizer, _ = make_optimizer(cfg, policy)
 
         def one_iteration(cfg=cfg, policy=policy, optimizer=optimizer):
@@ -412,10 +447,12 @@ BENCHMARKS = {
     "policy": bench_policy,
     "scaling": bench_scaling,
     "swarm": bench_swarm,
+    "train_scaling": bench_train_scaling,
 }
-CUDA_BENCHMARKS = ("step", "render", "scaling")
-"""The benchmarks that run on CUDA (`--device cuda`); the others time the trainer and the
-deployed policy, which run on the CPU."""
+CUDA_BENCHMARKS = ("step", "render", "scaling", "train_scaling", "swarm")
+"""The benchmarks that run on CUDA (`--device cuda`, the policy and the trainer there
+too); the others time parts of the CPU trainer (its breakdown, the rigid model's ratio)
+and the deployed policy, which runs on the CPU."""
 
 
 def add_parser(sub) -> None:
@@ -450,8 +487,7 @@ def run_bench(json_out: str | None = None, only=None, quiet: bool = True, device
     a tqdm bar over the benchmarks unless quiet. `device="cuda"` re-initialises
     taichi_quad on the GPU (RuntimeError without one; ValueError for a benchmark that
     runs on the CPU only)."""
-    import taichi_quad
-
+    from ..device import use_device
     from ..progress import progress_bar
 
     if isinstance(only, str):
@@ -465,7 +501,7 @@ def run_bench(json_out: str | None = None, only=None, quiet: bool = True, device
         if cpu_only:
             raise ValueError(f"--device cuda runs {', '.join(CUDA_BENCHMARKS)}; {', '.join(cpu_only)} "
                              f"run on the CPU only")
-    taichi_quad.init(arch=device)
+    use_device(device)
     rows: dict = {"torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count(), "device": device}
     if device == "cuda":
         rows["cuda_device"] = torch.cuda.get_device_name()

@@ -9,6 +9,7 @@ from ..bptt.config import PRESETS, preset
 def add_parser(sub) -> None:
     from ..compare import METHODS
     from .checks import float_in_range, int_in_range, name_list, positive_int, seed
+    from .options import add_device
 
     p = sub.add_parser("compare", help="BPTT with decay, BPTT without decay and PPO under the same sample budget")
     p.add_argument("--budget", type=positive_int, required=True, metavar="SAMPLES",
@@ -33,6 +34,7 @@ def add_parser(sub) -> None:
                    help="PPO's learning rate, in (0, 10] (default: PPOConfig's, SB3's 3e-4)")
     p.add_argument("--ppo-minibatches", type=positive_int,
                    help="PPO minibatches per epoch (default: PPOConfig's 1, the whole rollout as in Table S2)")
+    add_device(p)
     p.set_defaults(func=run)
 
 
@@ -60,7 +62,7 @@ def run(args) -> int:
             if args.ppo_minibatches is not None:
                 ppo = ppo.replace(minibatches=args.ppo_minibatches)
         result = compare(cfg, args.budget, args.out, eval_every, episodes=args.episodes, speed=speed,
-                         methods=methods, ppo=ppo)
+                         methods=methods, ppo=ppo, device=args.device)
     except TrainingInterrupted as exc:
         print(f"taichi-quad compare: {exc}", file=sys.stderr)
         return exc.exit_status

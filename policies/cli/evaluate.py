@@ -14,7 +14,7 @@ from ..evaluation.state_estimate import BIAS_WALK_STD, SCALE_STD, VELOCITY_INPUT
 from ..evaluation.swarm import SWAP_GATE_SIDE, SWAP_GATE_SIDE_RANGE, SWAP_REFERENCES, SwapOptions
 from ..evaluation.swarm import TASKS as SWARM_TASKS
 from .checks import float_in_range, float_list, int_in_range, name_list, writable_dir_path, writable_file_path
-from .options import add_command, add_quiet
+from .options import add_command, add_device, add_quiet, device_refused
 from .pretrained import checkpoint_argument
 
 # The ranges every command that flies episodes accepts.
@@ -112,6 +112,7 @@ def add_parser(sub) -> None:
                         "with its flight controller (taichi_quad.rigid) (default: the checkpoint's own)")
     p.add_argument("--json", metavar="OUT", type=writable_file_path, help="write the results as JSON")
     p.add_argument("--plots", metavar="DIR", type=writable_dir_path, help="write figures into DIR")
+    add_device(p)
     add_quiet(p)
     p.set_defaults(func=run)
 
@@ -156,6 +157,8 @@ def run_evaluation(checkpoint, scenes, scene_files, speeds, episodes, seed, plot
 def run(args) -> int:
     from ..evaluation.evaluate import DEFAULT_SCENES, DEFAULT_SPEEDS, format_table
 
+    if device_refused(args, "eval"):
+        return 2
     for flag, value in (("--gate-side", args.gate_side), ("--swap-reference", args.swap_reference)):
         if value is not None and args.task != "swap":
             print(f"taichi-quad eval: error: {flag} applies to --task swap, not {args.task}", file=sys.stderr)
@@ -181,7 +184,7 @@ def run(args) -> int:
         report = run_evaluation(args.checkpoint, scenes, args.scene_file or [], args.speeds or list(DEFAULT_SPEEDS),
                                 args.episodes, args.seed, args.plots, args.quiet, drone_radius=args.drone_radius,
                                 time_limit=args.time_limit, velocity_input=args.velocity_input,
-                                drift=drift_model(args), dynamics=args.dynamics, **radius)
+                                drift=drift_model(args), dynamics=args.dynamics, device=args.device, **radius)
     except ValueError as exc:
         print(f"taichi-quad eval: error: {exc}", file=sys.stderr)
         return 2
@@ -219,7 +222,7 @@ def run_swarm(args) -> int:
         with RowBar(len(speeds), args.episodes, bool(args.plots), args.quiet, desc=f"eval {args.task}") as bar:
             report = evaluate_swarm(args.checkpoint, args.task, speeds=speeds, episodes=args.episodes,
                                     seed=args.seed, drone_radius=args.drone_radius, time_limit=args.time_limit,
-                                    plots_dir=args.plots, progress=bar, **options)
+                                    plots_dir=args.plots, progress=bar, device=args.device, **options)
     except ValueError as exc:
         print(f"taichi-quad eval: error: {exc}", file=sys.stderr)
         return 2

@@ -7,7 +7,7 @@ import sys
 from ..evaluation.odometry import DEFAULT_COMPARE_SCENES, DEFAULT_COMPARE_SPEEDS, SITE_HALF_WIDTH
 from .checks import float_in_range, writable_dir_path
 from .evaluate import add_drift_options, add_episode_options, drift_model, episodes, scene_names, speeds
-from .options import add_command, add_quiet
+from .options import add_command, add_device, add_quiet, device_refused
 from .pretrained import checkpoint_argument
 
 
@@ -36,6 +36,7 @@ def add_parser(sub) -> None:
                                      "behind the obstacles (reached_behind_rate): a drone farther than this from "
                                      "the start-goal line has left the site; in (0, 1000]")
     p.add_argument("--out", required=True, metavar="DIR", type=writable_dir_path, help="output folder")
+    add_device(p)
     add_quiet(p)
     p.set_defaults(func=run)
 
@@ -44,6 +45,8 @@ def run(args) -> int:
     from ..evaluation.odometry import compare_odometry, format_compare_table, load_compared
     from .evaluate import RowBar
 
+    if device_refused(args, "odometry-compare"):
+        return 2
     try:
         load_compared(args.odometry, args.no_odometry)
     except ValueError as exc:
@@ -57,7 +60,7 @@ def run(args) -> int:
                                       episodes=args.episodes, scenes=args.scenes, seed=args.seed,
                                       drone_radius=args.drone_radius, goal_radius=args.goal_radius,
                                       time_limit=args.time_limit, drift=drift_model(args),
-                                      site_half_width=args.site_half_width, progress=bar)
+                                      site_half_width=args.site_half_width, progress=bar, device=args.device)
     except ValueError as exc:
         print(f"taichi-quad odometry-compare: error: {exc}", file=sys.stderr)
         return 2

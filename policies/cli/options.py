@@ -70,6 +70,31 @@ def add_command(sub, name: str, help: str, description: str | None = None) -> ar
     return sub.add_parser(name, help=help, description=description or help, formatter_class=HelpFormatter)
 
 
+def add_device(parser: argparse.ArgumentParser) -> None:
+    """`--device cpu|cuda`: where the simulator's kernels, the policy and everything
+    between them run (`policies.device`)."""
+    from ..device import DEVICES
+
+    parser.add_argument("--device", choices=DEVICES, default="cpu",
+                        help="where the simulator's kernels, the policy, the rollout and the loss run: cpu "
+                             "(default) or cuda (a GPU; the same episodes; checkpoints load on either)")
+
+
+def device_refused(args, command: str) -> bool:
+    """Start `args.device` (`policies.device.use_device`) before a command's progress bar
+    or outputs; True, with its one line printed, when this machine does not have it."""
+    import sys
+
+    from ..device import DeviceError, use_device
+
+    try:
+        use_device(args.device)
+    except DeviceError as exc:
+        print(f"taichi-quad {command}: error: {exc}", file=sys.stderr)
+        return True
+    return False
+
+
 def add_quiet(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", "-q", action="store_true",
                         help="no progress bar (the results are still printed)")

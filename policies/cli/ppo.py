@@ -30,7 +30,8 @@ def run_ppo(args, fail) -> int:
             cfg, ppo = apply_config_options(preset(args.preset), args), PPOConfig()
         ppo = ppo.replace(total_steps=cfg.iters * cfg.batch_size * cfg.horizon)
         metrics = train_ppo(cfg, ppo, args.out, progress=not args.no_progress, resume=args.resume,
-                            stop_at=args.stop_at, force=args.force, preset=run_preset(args))
+                            stop_at=args.stop_at, force=args.force, preset=run_preset(args),
+                            device=args.device)
     except TrainingInterrupted as exc:
         return fail(str(exc), exc.exit_status)
     except OutputWriteError as exc:

@@ -11,7 +11,7 @@ from taichi_quad.config import DYNAMICS_MODELS
 
 from .checks import int_in_range, writable_file_path
 from .evaluate import MAX_SPEED, add_episode_options, speed
-from .options import add_command, add_quiet
+from .options import add_command, add_device, add_quiet
 from .pretrained import checkpoint_argument
 
 MAX_DRONES = 16
@@ -74,6 +74,7 @@ def add_parser(sub) -> None:
     p.add_argument("--dynamics", choices=DYNAMICS_MODELS, default=None,
                    help="the simulator model to fly in: the point mass or the full quadrotor (default: the "
                         "checkpoint's own)")
+    add_device(p)
     add_quiet(p)
     p.set_defaults(func=run)
 
@@ -107,11 +108,14 @@ def episode_starts(name_or_file: str, drones: int, speed: float, seed: int):
 
 def run(args) -> int:
     from ..checkpoint import load_policy
+    from ..device import use_device
     from ..evaluation.video import fly, write_video
     from ..progress import progress_bar
 
     try:
+        device = use_device(args.device)
         policy, cfg = load_policy(args.checkpoint)
+        policy = policy.to(device)
         if args.dynamics is not None:
             cfg = cfg.replace(sim=cfg.sim.replace(dynamics=args.dynamics))
         scene, start, goal, name = episode_starts(args.scene, args.drones, args.speed, args.seed)

@@ -8,7 +8,7 @@ import threading
 from ..bptt.config import preset
 from ..checkpoint import load_checkpoint
 from .checks import positive_int, writable_dir_path
-from .options import add_command, add_config_options, add_preset_option, apply_config_options, run_preset
+from .options import add_command, add_config_options, add_device, add_preset_option, apply_config_options, run_preset
 
 
 def add_parser(sub) -> None:
@@ -28,6 +28,7 @@ def add_parser(sub) -> None:
     p.add_argument("--no-progress", "--quiet", action="store_true", help="no progress bar (or log lines)")
     p.add_argument("--algo", choices=("bptt", "ppo"), default="bptt",
                    help="bptt (default) or ppo: the PPO baseline on the same simulator (policies/cli/ppo.py)")
+    add_device(p)
     add_config_options(p)
     p.set_defaults(func=run)
 
@@ -65,7 +66,7 @@ def _run(args) -> int:
         return _fail(f"error: {exc}", 2)
     try:
         metrics = train(cfg, args.out, resume=args.resume, progress=not args.no_progress,
-                        stop_at=args.stop_at, force=args.force, preset=run_preset(args))
+                        stop_at=args.stop_at, force=args.force, preset=run_preset(args), device=args.device)
     except TrainingDiverged as exc:
         return _fail(f"diverged: {exc}", 3)
     except TrainingInterrupted as exc:

@@ -21,10 +21,12 @@ from dataclasses import dataclass
 import torch
 
 from taichi_quad import QuadEnv, load_scene, obstacle_distance, scene_family, scene_family_names
+from taichi_quad import device as tq_device
 
 from .. import runfolder
 from ..bptt.config import TrainConfig
 from ..checkpoint import load_policy
+from ..device import use_device
 from ..rollout import Trajectory, rollout
 from .protocol import PROTOCOL, EvalProtocol, family_generator, scene_file_generator
 from .state_estimate import DriftModel, observer_for, resolve_velocity_input
@@ -105,8 +107,10 @@ def evaluate_batch(policy, cfg: TrainConfig, scene, start, goal, speed: float, s
     B = start.shape[0]
     sim = cfg.sim.replace(batch_size=B)
     generator = torch.Generator().manual_seed(seed)
-    env = env_type(sim, seed=seed).reset(start=start.float().contiguous(), goal=goal.float().contiguous(), scene=scene,
-                                         swarm=swarm)
+    env = env_type(sim, seed=seed)
+    device = env.device  # the episodes are drawn on the CPU and moved once
+    start, goal = start.to(device), goal.to(device)
+    env.reset(start=start.float().contiguous(), goal=goal.float().contiguous(), scene=scene, swarm=swarm)
     margin_value = 0.5 * (cfg.margin_min + cfg.margin_max) if margin is None else margin
     T = EvalProtocol(drone_radius, goal_radius, time_limit).steps(start, goal, speed, sim.dt)
     goal_f = goal.to(env.dtype)
@@ -115,7 +119,7 @@ def evaluate_batch(policy, cfg: TrainConfig, scene, start, goal, speed: float, s
         raise ValueError(f"an odometry observer needs velocity input drift, got {velocity_input}")
     own_odometry, frozen_target = observer_for(velocity_input, B, sim.dt, seed, drift)
     odometry = own_odometry if odometry is None else odometry
-    yaw_drift = torch.zeros(B, dtype=env.dtype) if frozen_target else None  # target frozen at goal - p_0
+    yaw_drift = torch.zeros(B, dtype=env.dtype, device=device) if frozen_target else None  # frozen at goal - p_0
 
     def done(p, distance):
         return ((p - goal_f).norm(dim=1) < goal_radius) | (distance < drone_radius)
@@ -125,6 +129,7 @@ def evaluate_batch(policy, cfg: TrainConfig, scene, start, goal, speed: float, s
                        generator, substeps=cfg.substeps, distance_sampling="chord", depth_timing=cfg.depth_timing,
                        damped_command=cfg.damped_command, record_depth=record_depth, done_fn=done,
                        yaw_drift=yaw_drift, odometry=odometry, reference=reference)
+    traj = traj.to("cpu")  # the statistics and figures read it on the CPU
     return traj, classify(traj, drone_radius, goal_radius), env
 
 
@@ -151,7 +156,9 @@ def check_episodes(name: str, scene, start, goal, drone_radius: float, goal_radi
         i = int(near_goal.nonzero()[0, 0])
         raise ValueError(f"{name}: the start of episode {i} lies within the goal radius {goal_radius:g} m of its "
                          f"goal ({(start[i] - goal[i]).norm():.2f} m away); move the goal or pass --goal-radius")
-    clearance = obstacle_distance(scene.to(start.dtype), start[:, None, :].contiguous(), signed=True)[:, 0]
+    device = tq_device()
+    clearance = obstacle_distance(scene.to(start.dtype, device), start[:, None, :].to(device).contiguous(),
+                                  signed=True)[:, 0].cpu()
     blocked = clearance < drone_radius
     if bool(blocked.any()):
         i = int(blocked.nonzero()[0, 0])
@@ -180,10 +187,14 @@ def evaluate(checkpoint: str, scenes=DEFAULT_SCENES, scene_files=(), speeds=DEFA
              goal_radius: float = PROTOCOL.goal_radius,
              time_limit: float | None = None, plots_dir: str | None = None, progress=print,
              velocity_input: str | None = None, drift: DriftModel | None = None,
-             dynamics: str | None = None) -> dict:
+             dynamics: str | None = None, device: str = "cpu") -> dict:
     """Fly `checkpoint` over the families and speeds; `dynamics` ("point-mass" or
-    "rigid"; None: the checkpoint's own) is the simulator model the episodes fly in."""
+    "rigid"; None: the checkpoint's own) is the simulator model the episodes fly in;
+    `device` ("cpu" or "cuda") where the simulator and the policy run (the episodes are
+    the same on either)."""
+    torch_device = use_device(device)
     policy, cfg = load_policy(checkpoint)
+    policy = policy.to(torch_device)
     if dynamics is not None:
         cfg = cfg.replace(sim=cfg.sim.replace(dynamics=dynamics))
     feed = {"velocity_input": resolve_velocity_input(policy.use_velocity, velocity_input), "drift": drift}

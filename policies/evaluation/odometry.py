@@ -85,7 +85,7 @@ def compare_odometry(odometry_checkpoint: str | None, no_odometry_checkpoint: st
                      seed: int = 0, drone_radius: float = PROTOCOL.collision_radius,
                      goal_radius: float = PROTOCOL.goal_radius,
                      time_limit: float | None = None, drift: DriftModel | None = None,
-                     site_half_width: float = SITE_HALF_WIDTH, progress=print) -> dict:
+                     site_half_width: float = SITE_HALF_WIDTH, progress=print, device: str = "cpu") -> dict:
     """Fly the odometry policy with true and drifting state and the odometry-free policy
     on the same episodes (the evaluator's scene batches) at each target speed; write
     `out_dir/odometry.json` and the figures; return the report. Per row: success,
@@ -94,12 +94,16 @@ def compare_odometry(odometry_checkpoint: str | None, no_odometry_checkpoint: st
     successful ones); `reached_behind_rate` the paper's criterion (`reached_behind`), as
     against ours (`success_rate`: the goal within `goal_radius`); `velocity_estimate_rmse`
     the head's v_pred against the true velocity and `fed_velocity_rmse` the fed
-    velocity's (0 true, null odometry-free)."""
+    velocity's (0 true, null odometry-free). `device`: where the simulator and the
+    policies run."""
+    from ..device import use_device
     from . import figures
 
+    torch_device = use_device(device)
     drift = drift or DriftModel()
     checkpoints = {"odometry": odometry_checkpoint, "no_odometry": no_odometry_checkpoint}
-    policies = load_compared(odometry_checkpoint, no_odometry_checkpoint)
+    policies = {role: (policy.to(torch_device), cfg)
+                for role, (policy, cfg) in load_compared(odometry_checkpoint, no_odometry_checkpoint).items()}
     os.makedirs(out_dir, exist_ok=True)
     results, flights = [], {}
     for velocity_input, role in MODES:

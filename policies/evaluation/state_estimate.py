@@ -62,7 +62,7 @@ def draw_scale_error(model: DriftModel, batch_size: int, generator: torch.Genera
 
 def bias_step(bias: torch.Tensor, model: DriftModel, dt: float, generator: torch.Generator) -> torch.Tensor:
     """beta_{k+1} = beta_k + sigma_b sqrt(dt) xi_k, xi_k ~ N(0, I_3); bias [B, 3] float64."""
-    xi = torch.randn(bias.shape, generator=generator, dtype=torch.float64)
+    xi = torch.randn(bias.shape, generator=generator, dtype=torch.float64).to(bias.device)
     return bias + model.bias_walk_std * math.sqrt(dt) * xi
 
 
@@ -82,6 +82,9 @@ class DriftingOdometry:
         if k != self.steps:
             raise ValueError(f"DriftingOdometry is called once per step in order: expected step {self.steps}, got {k}")
         v64 = v.detach().to(torch.float64)
+        if self.bias.device != v64.device:  # the drift lives where the state does (drawn on the CPU)
+            self.scale_error, self.bias = self.scale_error.to(v64.device), self.bias.to(v64.device)
+            self.position_error = self.position_error.to(v64.device)
         error = self.scale_error[:, None] * v64 + self.bias                  # v^_k - v_k
         p_fed = p.detach() + self.position_error.to(p.dtype)
         self.velocity_error.append(error.to(v.dtype))
@@ -91,8 +94,8 @@ class DriftingOdometry:
         return p_fed, (v64 + error).to(v.dtype)
 
     def errors(self) -> torch.Tensor:
-        """v^ - v of every step so far, [T, B, 3]."""
-        return torch.stack(self.velocity_error)
+        """v^ - v of every step so far, [T, B, 3], on the CPU (as the evaluator's trajectory)."""
+        return torch.stack(self.velocity_error).cpu()
 
 
 def resolve_velocity_input(use_velocity: bool, velocity_input: str | None) -> str:

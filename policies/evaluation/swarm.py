@@ -30,10 +30,12 @@ from dataclasses import dataclass
 import torch
 
 from taichi_quad import Scene, obstacle_distance, scene_family
+from taichi_quad import device as tq_device
 from taichi_quad.swarm import Swarm, pairwise_distances
 from taichi_quad.training_scenes import GROUND_Z, gate_wall_boxes
 
 from ..checkpoint import load_policy
+from ..device import use_device
 from .evaluate import evaluate_batch, first_step
 from .protocol import PROTOCOL
 
@@ -170,7 +172,9 @@ def classify_swarm(p: torch.Tensor, start: torch.Tensor, goal: torch.Tensor, dt:
     samples = before[:, None] + (p - before)[:, None] * frac[None, :, None, None]       # [T, S, B, 3]
     # Scene distance: the points of a run's drones against the run's scene.
     per_run = samples.permute(2, 0, 1, 3).reshape(R, G * T * substeps, 3).contiguous()
-    scene_d = obstacle_distance(scene.to(torch.float64), per_run).reshape(B, T, substeps).amin(-1).T   # [T, B]
+    device = tq_device()  # the kernels' device; the statistics stay on the CPU
+    scene_d = obstacle_distance(scene.to(torch.float64, device), per_run.to(device)).cpu()
+    scene_d = scene_d.reshape(B, T, substeps).amin(-1).T   # [T, B]
     pair = pairwise_distances(samples, G).amin(-1).amin(1)                                           # [T, B]
     scene_hit = scene_d < drone_radius
     drone_hit = pair < 2 * drone_radius
@@ -225,7 +229,9 @@ def fly_task(policy, cfg, task: str, runs: int, speed: float, seed: int, drone_r
              swap: SwapOptions = SwapOptions()):
     """Fly `runs` runs of a task; returns (scene, Trajectory, SwarmOutcome, env)."""
     scene, start, goal, gate = task_batch(task, runs, speed, seed, swap)
-    reference = gate_reference(start, goal, gate) if task == "swap" and swap.reference == "gate" else None
+    device = tq_device()  # the reference is evaluated where the rollout runs
+    reference = (gate_reference(start.to(device), goal.to(device), gate.to(device))
+                 if task == "swap" and swap.reference == "gate" else None)
     kwargs = {} if env_type is None else {"env_type": env_type}
     traj, _, env = evaluate_batch(policy, cfg, scene, start, goal, speed, seed, drone_radius, goal_radius,
                                   time_limit=time_limit, record_depth=env_type is not None,
@@ -243,13 +249,16 @@ def _mean_where(x: torch.Tensor, ok: torch.Tensor) -> float | None:
 def evaluate_swarm(checkpoint: str, task: str, speeds=DEFAULT_SWARM_SPEEDS, episodes: int = 50, seed: int = 0,
                    drone_radius: float = PROTOCOL.collision_radius, goal_radius: float = SWARM_GOAL_RADIUS,
                    time_limit: float | None = None, plots_dir: str | None = None, progress=print,
-                   swap: SwapOptions | None = None) -> dict:
+                   swap: SwapOptions | None = None, device: str = "cpu") -> dict:
     """The task's rows (one per target speed, `episodes` runs each) in the layout of
-    `evaluate.evaluate`'s report, plus the swarm columns; `swap`: swap only."""
+    `evaluate.evaluate`'s report, plus the swarm columns; `swap`: swap only; `device`
+    where the simulator and the policy run."""
     if task != "swap" and swap is not None:
         raise ValueError(f"swap options (gate side, reference) apply to the swap task, not {task}")
     swap = swap or SwapOptions()
+    torch_device = use_device(device)
     policy, cfg = load_policy(checkpoint)
+    policy = policy.to(torch_device)
     if task == "swap" and swap.reference == "gate" and not getattr(policy, "use_velocity", True):
         raise ValueError("--swap-reference gate steers by the drone's position; an odometry-free policy flies its "
                          "target frozen at the start and never sees a reference (use the default, goal)")
@@ -323,7 +332,7 @@ def swarm_flight(policy, cfg, task: str, speed: float, seed: int, drone_radius: 
                                          time_limit, env_type=SwarmRecordingEnv, swap=swap)
     rec = env.record
     K = traj.p.shape[0]
-    stack = lambda xs: torch.stack(xs[:K]).double().numpy()  # noqa: E731
+    stack = lambda xs: torch.stack(xs[:K]).double().cpu().numpy()  # noqa: E731
     dt = traj.dt.double().numpy()
     import numpy as np
     clock = np.concatenate([np.zeros((1, dt.shape[1])), np.cumsum(dt, axis=0)[:-1]], axis=0)

@@ -83,14 +83,14 @@ def camera_fov(env) -> torch.Tensor:
     fov = getattr(env, "camera_fov_x_half_tan", None)
     if fov is None:
         fov = env.config.camera_fov_x_half_tan
-    return torch.as_tensor(fov, dtype=env.dtype).expand(env.batch_size).contiguous()
+    return torch.as_tensor(fov, dtype=env.dtype, device=env.device).expand(env.batch_size).contiguous()
 
 
 def first_person_depth(env, width: int = FPV_SIZE[0], height: int = FPV_SIZE[1], view: int = 0) -> torch.Tensor:
     """Planar depth [height, width] (m) that drone `view` of `env` sees now, with its
     camera's pitch and field of view: `QuadEnv.render_depth` at another resolution."""
     if env.scene is None:
-        return torch.full((height, width), NO_HIT_DEPTH, dtype=env.dtype)
+        return torch.full((height, width), NO_HIT_DEPTH, dtype=env.dtype, device=env.device)
     scene = env.scene.index(view) if env.scene.batch_size > 1 else env.scene
     pos = env.p.detach()[view:view + 1].contiguous()
     R = env.camera_rotation()[view:view + 1].contiguous()
@@ -133,7 +133,7 @@ def fly(policy, cfg, scene, start, goal, speed: float, seed: int = 0, drone_radi
                                         env_type=recording_env_type(width, height, view))
     rec = env.record
     K = traj.p.shape[0]
-    stack = lambda xs: torch.stack(xs[:K]).double().numpy()
+    stack = lambda xs: torch.stack(xs[:K]).double().cpu().numpy()
     dt = traj.dt.double().numpy()
     time = np.concatenate([np.zeros((1, dt.shape[1])), np.cumsum(dt, axis=0)[:-1]], axis=0)
     return Flight(scene=scene, p=stack(rec["p"]), v=stack(rec["v"]), clearance=stack(rec["clearance"]),

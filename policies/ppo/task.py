@@ -39,7 +39,7 @@ def history_trajectory(venv: QuadVectorEnv, steps: int) -> Trajectory:
     (rows past an environment's own episode length hold stale values that no earlier
     row's loss reads)."""
     h = {k: v[:steps] for k, v in venv.history.items()}
-    gravity = torch.tensor([0.0, 0.0, venv.env.config.gravity])
+    gravity = torch.tensor([0.0, 0.0, venv.env.config.gravity], device=venv.device)
     v_set = target_velocity(h["p_observed"], venv.env.goal, venv.max_speed)
     return Trajectory(p=h["p"], v=h["v"], a=h["a"], action=h["action"], command=h["action"] - gravity,
                       v_estimate=torch.zeros_like(h["v"]), v_observed=h["v_observed"], v_set=v_set,
@@ -52,7 +52,7 @@ def physics_reward(cfg: TrainConfig, venv: QuadVectorEnv) -> torch.Tensor:
     """-l_k [B] of the step each environment just flew."""
     last = venv.episode_step - 1
     traj = history_trajectory(venv, int(last.max()) + 1)
-    return -step_loss(cfg, traj, horizon=venv.max_steps)[last, torch.arange(venv.num_envs)]
+    return -step_loss(cfg, traj, horizon=venv.max_steps)[last, torch.arange(venv.num_envs, device=venv.device)]
 
 
 def contract_task(cfg: TrainConfig) -> FlightTask:

@@ -25,6 +25,7 @@ from taichi_quad.gym import SB3VecEnv
 from .. import runfolder
 from ..bptt.config import TrainConfig
 from ..checkpoint import save_checkpoint
+from ..device import use_device
 from ..network import FEATURE_DIM
 from ..runloop import Checkpointer, MetricsLog, RunLoop, StopSignals
 from .config import PPOConfig
@@ -70,9 +71,10 @@ class RolloutStats(BaseCallback):
                 "episodes": self.ended, "success": self.arrived / n, "collision": self.collided / n}
 
 
-def make_model(cfg: TrainConfig, ppo: PPOConfig, env_seed: int | None = None):
+def make_model(cfg: TrainConfig, ppo: PPOConfig, env_seed: int | None = None, device: str = "cpu"):
     """(SB3 PPO model, its QuadVectorEnv) for a PPO TrainConfig (see `ppo_train_config`);
-    the environments' first episodes are drawn from `env_seed` (default cfg.seed)."""
+    the environments' first episodes are drawn from `env_seed` (default cfg.seed); SB3's
+    networks on `device` (the simulator runs on Taichi's, set by `policies.device`)."""
     venv = make_vector_env(cfg, ppo)
     rollout_steps = cfg.batch_size * cfg.horizon
     ppo.validate(rollout_steps)
@@ -87,7 +89,7 @@ def make_model(cfg: TrainConfig, ppo: PPOConfig, env_seed: int | None = None):
     model = PPO("MultiInputPolicy", env, learning_rate=ppo.lr, n_steps=cfg.horizon,
                 batch_size=rollout_steps // ppo.minibatches, n_epochs=ppo.n_epochs, gamma=ppo.gamma,
                 gae_lambda=ppo.gae_lambda, clip_range=ppo.clip_range, ent_coef=ppo.ent_coef,
-                policy_kwargs=policy_kwargs, seed=cfg.seed, device="cpu", verbose=0)
+                policy_kwargs=policy_kwargs, seed=cfg.seed, device=device, verbose=0)
     return model, venv
 
 
@@ -166,7 +168,7 @@ def load_ppo_checkpoint(path: str) -> tuple[dict, PPOConfig]:
 
 def train_ppo(cfg: TrainConfig, ppo: PPOConfig, out_dir: str, progress: bool = True, on_iteration=None,
               resume: str | None = None, stop_at: int | None = None, force: bool = False,
-              preset: str | None = None) -> dict:
+              preset: str | None = None, device: str = "cpu") -> dict:
     """Train and write metrics.jsonl, TensorBoard events, config.json (recording `preset`,
     the package version and git commit) and checkpoint.pt
     (the exported actor, which `eval` flies, and the training state) to `out_dir`.
@@ -177,7 +179,12 @@ def train_ppo(cfg: TrainConfig, ppo: PPOConfig, out_dir: str, progress: bool = T
     (its own checkpoint.pt) or `force`; a checkpoint is written every
     `cfg.checkpoint_every_s`, at the end, at `stop_at` and after the iteration in which
     a SIGINT/SIGTERM came (then TrainingInterrupted). A resumed run continues the
-    weights, optimiser, reward scaling and RNG states, with fresh episodes."""
+    weights, optimiser, reward scaling and RNG states, with fresh episodes.
+
+    `device` ("cpu" or "cuda"): the simulator and SB3's networks; SB3 exchanges numpy
+    observations and actions with its environment, so on a GPU each step copies them
+    between host and device (SB3's design; the BPTT trainer copies nothing per step)."""
+    torch_device = use_device(device)
     cfg = ppo_train_config(cfg)
     cfg.validate()
     ppo.validate()
@@ -204,14 +211,14 @@ def train_ppo(cfg: TrainConfig, ppo: PPOConfig, out_dir: str, progress: bool = T
         raise ValueError(f"--stop-at {stop_at} is outside the iteration range [{start_iter}, {iters}]")
     with runfolder.prepare(out_dir, resume, force), StopSignals() as signals:
         return _train_ppo_locked(cfg, ppo, out_dir, payload, resume, start_iter, end_iter, progress,
-                                 on_iteration, signals, preset)
+                                 on_iteration, signals, preset, torch_device)
 
 
 def _train_ppo_locked(cfg, ppo, out_dir, payload, resume, start_iter, end_iter, progress, on_iteration,
-                      signals, preset=None) -> dict:
+                      signals, preset=None, device="cpu") -> dict:
     rollout_steps = cfg.batch_size * cfg.horizon
     torch.manual_seed(cfg.seed)
-    model, venv = make_model(cfg, ppo, env_seed=cfg.seed + RESUME_SEED_STRIDE * start_iter)
+    model, venv = make_model(cfg, ppo, env_seed=cfg.seed + RESUME_SEED_STRIDE * start_iter, device=str(device))
     if payload is not None:
         restore_ppo_training_state(model, payload["trainer_state"], resume)
         torch.set_rng_state(payload["torch_rng"])
