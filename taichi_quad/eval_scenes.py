@@ -1,6 +1,7 @@
 """Evaluation scene families: scenes that differ from the training distribution on
-purpose (forest, urban, dynamic, gate), plus "random" (the training distribution). The
-registry `SCENE_FAMILIES` is the one list of family names."""
+purpose (forest, urban, dynamic, gate), "random" (the training distribution) and "fig5"
+(the paper's odometry-free test site). The registry `SCENE_FAMILIES` is the one list of
+family names; `EVALUATION_FAMILIES`, the README's evaluation protocol, is all but fig5."""
 from __future__ import annotations
 
 import dataclasses
@@ -20,6 +21,7 @@ from .training_scenes import (
     OBSTACLE_TOP_Z,
     ROOF_PROBABILITY,
     START_CLEARANCE,
+    START_Z,
     _corridor_xy,
     _draw_max_speed,
     _start_goal,
@@ -49,6 +51,21 @@ DYNAMIC_MOVER_SPEED = (0.5, 1.5)
 DYNAMIC_CROSSING_TIME = (0.3, 1.0)
 """A mover crosses the start-goal line at this fraction of the nominal flight time
 distance / v_max."""
+FIG5_RUN_UP = 20.0
+"""Open ground (m) from the start to the obstacles: room to reach 10 m/s."""
+FIG5_BAND = 15.0
+"""Depth (m) of the band of trunks and blocks."""
+FIG5_BEHIND = 10.0
+"""From the band's far edge to the goal (m): the area behind the obstacles."""
+FIG5_HALF_WIDTH = 6.0
+"""Half-width (m) of the site, obstacles and all; a drone farther than this from the
+start-goal line has left it (`policies.evaluation.odometry.reached_behind`)."""
+FIG5_TRUNKS = 16
+FIG5_TRUNK_RADIUS = (0.15, 0.35)
+FIG5_BLOCKS = 6
+FIG5_BLOCK_HALF_XY = (0.4, 0.9)
+FIG5_BLOCK_HALF_Z = (1.0, 2.0)
+FIG5_START_Y = (-1.0, 1.0)
 
 
 def _forest(B, g, v_max, dtype):
@@ -146,6 +163,31 @@ def _gate(B, g, v_max, dtype):
     return scene, start, goal
 
 
+def _fig5(B, g, v_max, dtype):
+    """The paper's Fig. 5 site ("a relatively open area at the front designed to enable
+    the drone to achieve high speeds, along with obstacles of cubes and trees at the
+    rear"): 20 m of open ground, then a 15 m band 12 m wide of 16 trunks (r 0.15-0.35)
+    and 6 blocks standing on the ground (half extents 0.4-0.9 m, 2-4 m tall), the goal
+    10 m behind it; the same site at every speed (the corridors of the other families
+    lengthen with it)."""
+    start = torch.stack([torch.zeros(B, dtype=torch.float64), _uniform(g, (B,), *FIG5_START_Y),
+                         _uniform(g, (B,), *START_Z)], dim=1)
+    goal = torch.stack([torch.full((B,), FIG5_RUN_UP + FIG5_BAND + FIG5_BEHIND, dtype=torch.float64),
+                        _uniform(g, (B,), *FIG5_START_Y), _uniform(g, (B,), *START_Z)], dim=1)
+    x = FIG5_RUN_UP + FIG5_BAND * torch.rand(B, FIG5_TRUNKS, generator=g, dtype=torch.float64)
+    y = _uniform(g, (B, FIG5_TRUNKS), -FIG5_HALF_WIDTH, FIG5_HALF_WIDTH)
+    cylinders = torch.stack([x, y, _uniform(g, (B, FIG5_TRUNKS), *FIG5_TRUNK_RADIUS)], -1)
+    half_xy = _uniform(g, (B, FIG5_BLOCKS, 2), *FIG5_BLOCK_HALF_XY)
+    half_z = _uniform(g, (B, FIG5_BLOCKS, 1), *FIG5_BLOCK_HALF_Z)
+    bx = FIG5_RUN_UP + half_xy[..., 0] + (FIG5_BAND - 2 * half_xy[..., 0]) * torch.rand(
+        B, FIG5_BLOCKS, generator=g, dtype=torch.float64)
+    by = _uniform(g, (B, FIG5_BLOCKS), -FIG5_HALF_WIDTH, FIG5_HALF_WIDTH)
+    boxes = torch.cat([torch.stack([bx, by], -1), GROUND_Z + half_z, half_xy, half_z], -1)
+    scene = Scene.create(boxes=boxes, cylinders=cylinders, ground_z=GROUND_Z, start=start, goal=goal,
+                         name="fig5", batch_size=B, dtype=dtype)
+    return scene, start, goal
+
+
 def _random_family(B, g, v_max, dtype):
     """The training distribution (`random_scenes`' defaults)."""
     scene, start, goal, _ = random_scenes(B, g, max_speed=v_max, dtype=dtype)
@@ -153,9 +195,12 @@ def _random_family(B, g, v_max, dtype):
 
 
 SCENE_FAMILIES = {"random": _random_family, "forest": _forest, "urban": _urban,
-                  "dynamic": _dynamic, "gate": _gate}
+                  "dynamic": _dynamic, "gate": _gate, "fig5": _fig5}
 """Family name -> generator (B, generator, v_max [B], dtype) -> (scene, start, goal).
 The one list of family names: the CLI and the evaluator read it via `scene_family_names`."""
+EVALUATION_FAMILIES = ("random", "forest", "urban", "dynamic", "gate")
+"""`taichi-quad eval`'s default families (the README's protocol, the shipped tables);
+fig5 is `odometry-compare`'s site."""
 
 
 def scene_family_names() -> tuple[str, ...]:

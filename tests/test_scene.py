@@ -12,7 +12,7 @@ import taichi_quad
 from taichi_quad import Scene, load_scene, obstacle_distance, random_scenes, scene_family
 from taichi_quad import scene as sc
 from taichi_quad import training_scenes as tsc
-from taichi_quad.eval_scenes import SCENE_FAMILIES, scene_family_names
+from taichi_quad.eval_scenes import EVALUATION_FAMILIES, SCENE_FAMILIES, scene_family_names
 
 SCENE_DIR = os.path.join(os.path.dirname(taichi_quad.__file__), "scenes")
 
@@ -190,6 +190,33 @@ def test_families_differ_from_training_as_documented():
     assert dynamic.has_motion and not random_scenes(4, g())[0].has_motion
     gate = scene_family("gate", 4, g(), dtype=torch.float64)[0]
     assert gate.boxes.shape[1] == 4 and gate.spheres.shape[1] == 0
+
+
+def test_fig5_is_the_papers_site_an_open_run_up_then_trunks_and_blocks():
+    """The odometry-free test site: nothing in the first 20 m, every obstacle in the band
+    x 20..35 m within 6 m of the axis, blocks standing on the ground, the goal 10 m
+    behind the band; the same site at every speed."""
+    from taichi_quad import eval_scenes as es
+
+    slow = scene_family("fig5", 32, torch.Generator().manual_seed(5), max_speed=4.0, dtype=torch.float64)
+    fast = scene_family("fig5", 32, torch.Generator().manual_seed(5), max_speed=10.0, dtype=torch.float64)
+    assert torch.equal(slow[0].packed(), fast[0].packed()) and torch.equal(slow[2], fast[2])
+    scene, start, goal, _ = slow
+    band = (es.FIG5_RUN_UP, es.FIG5_RUN_UP + es.FIG5_BAND)
+    trunks, blocks = scene.cylinders, scene.boxes
+    assert trunks.shape[1] == es.FIG5_TRUNKS and blocks.shape[1] == es.FIG5_BLOCKS
+    assert scene.spheres.shape[1] == 0 and scene.cylinders_h.shape[1] == 0
+    near_x = torch.cat([trunks[..., 0] - trunks[..., 2], blocks[..., 0] - blocks[..., 3]], 1)
+    far_x = torch.cat([trunks[..., 0] + trunks[..., 2], blocks[..., 0] + blocks[..., 3]], 1)
+    assert near_x.min() >= band[0] - es.FIG5_TRUNK_RADIUS[1] and far_x.max() <= band[1] + es.FIG5_TRUNK_RADIUS[1]
+    assert torch.cat([trunks[..., 1], blocks[..., 1]], 1).abs().max() <= es.FIG5_HALF_WIDTH
+    torch.testing.assert_close(blocks[..., 2] - blocks[..., 5], torch.full_like(blocks[..., 2], tsc.GROUND_Z))
+    assert torch.equal(goal[:, 0], torch.full((32,), band[1] + es.FIG5_BEHIND, dtype=torch.float64))
+    run_up = torch.stack([torch.linspace(0, band[0] - 1, 50), torch.zeros(50), torch.zeros(50)], -1)
+    clear = obstacle_distance(obstacles_only(scene), (start[:, None, :] * torch.tensor([0, 1, 1]) +
+                                                      run_up[None]).contiguous())
+    assert clear.min() > 0.5
+    assert "fig5" not in EVALUATION_FAMILIES and set(EVALUATION_FAMILIES) == set(SCENE_FAMILIES) - {"fig5"}
 
 
 def test_unknown_family_lists_the_known_ones():

@@ -28,7 +28,8 @@ def add_parser(sub) -> None:
                    help="comma-separated target speeds in m/s")
     p.add_argument("--episodes", type=episodes, default=32, metavar="N", help="episodes per mode, scene and speed")
     p.add_argument("--scenes", type=scene_names, default=list(DEFAULT_COMPARE_SCENES), metavar="NAMES",
-                   help="comma-separated evaluation scene families")
+                   help="comma-separated evaluation scene families (default fig5: the paper's Fig. 5 site, an "
+                        "open run-up then trunks and blocks; forest and the others are options)")
     add_episode_options(p)
     add_drift_options(p)
     p.add_argument("--site-half-width", type=float_in_range(0.0, 1000.0, low_open=True), default=SITE_HALF_WIDTH,

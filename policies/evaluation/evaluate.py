@@ -20,8 +20,9 @@ from dataclasses import dataclass
 
 import torch
 
-from taichi_quad import QuadEnv, load_scene, obstacle_distance, scene_family, scene_family_names
+from taichi_quad import QuadEnv, load_scene, obstacle_distance, scene_family
 from taichi_quad import device as tq_device
+from taichi_quad.eval_scenes import EVALUATION_FAMILIES
 
 from .. import runfolder
 from ..bptt.config import TrainConfig
@@ -31,8 +32,9 @@ from ..rollout import Trajectory, rollout
 from .protocol import PROTOCOL, EvalProtocol, family_generator, scene_file_generator
 from .state_estimate import DriftModel, observer_for, resolve_velocity_input
 
-DEFAULT_SCENES = scene_family_names()
-"""Every evaluation family of the registry."""
+DEFAULT_SCENES = EVALUATION_FAMILIES
+"""The evaluation protocol's families (every family of the registry but fig5, the
+odometry-free site of `odometry-compare`)."""
 DEFAULT_SPEEDS = (4.0, 7.0, 10.0, 13.0)
 STALL_WINDOW_S = 5.0
 STALL_SPEED = 0.5

@@ -11,6 +11,8 @@ from dataclasses import asdict
 
 import torch
 
+from taichi_quad.eval_scenes import FIG5_HALF_WIDTH
+
 from .. import runfolder
 from .evaluate import evaluate_batch, first_step, scene_batches, summarize
 from .protocol import PROTOCOL
@@ -22,10 +24,13 @@ MODES = (("true", "odometry"), ("drift", "odometry"), ("none", "no_odometry"))
 MODE_LABELS = {"true": "odometry, true state", "drift": "odometry with drift", "none": "odometry-free"}
 DEFAULT_COMPARE_SPEEDS = (4.0, 7.0, 10.0)
 """The paper's three target speeds (m/s)."""
-DEFAULT_COMPARE_SCENES = ("forest",)
-SITE_HALF_WIDTH = 6.0
+DEFAULT_COMPARE_SCENES = ("fig5",)
+"""The paper's Fig. 5 site (`taichi_quad.eval_scenes`' fig5: an open run-up, then trunks
+and blocks); `--scenes forest` (or any family) remains an option."""
+SITE_HALF_WIDTH = FIG5_HALF_WIDTH
 """Half-width (m) of the test site of the paper's criterion (`reached_behind`): the
-`forest` family's obstacles stand within 6 m of the start-goal line."""
+fig5 site's (and the `forest` family's) obstacles stand within 6 m of the start-goal
+line."""
 
 
 def reached_behind(p: torch.Tensor, start: torch.Tensor, goal: torch.Tensor, distance: torch.Tensor,
