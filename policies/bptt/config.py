@@ -13,8 +13,7 @@ from taichi_quad import SimConfig
 from taichi_quad.eval_scenes import scene_family_names
 from taichi_quad.swarm import DRONE_HEIGHT_RATIO, DRONE_RADIUS_RANGE, GROUP_SIZES, MAX_GROUP_SIZE
 
-MAX_SEED = 2**40
-"""Largest training seed: iteration seeds are seed * 1 000 003 + iteration."""
+from ..seeds import MAX_SEED  # noqa: F401 - the one bound (iteration seeds: seed * 1 000 003 + iteration)
 
 LOSS_TERMS = ("loss_velocity", "loss_obstacle", "loss_clearance", "loss_collision", "loss_acceleration",
               "loss_jerk", "loss_velocity_estimate", "loss_ground_affinity")

@@ -27,8 +27,7 @@ __all__ = [
     "MAX_SEED",
 ]
 
-MAX_SEED = 2**63 - 1
-"""Largest seed torch.Generator.manual_seed accepts without wrapping."""
+from ..seeds import MAX_SEED  # noqa: E402 - the one bound, re-exported for the options
 
 
 def _int(text) -> int:
@@ -94,7 +93,7 @@ def non_negative_int(text) -> int:
 
 
 def seed(text) -> int:
-    """A random seed: an integer in [0, 2**63 - 1]."""
+    """A random seed: an integer in [0, MAX_SEED] (2**40, `policies.seeds`)."""
     return int_in_range(0, MAX_SEED)(text)
 
 
