@@ -431,15 +431,18 @@ def calibrate(log_path: str, out_dir: str, grid_points: int = GRID_POINTS, grid_
                  for f in (grid, grad)},
         "gradient_runs_to_grid_rmse": runs_to_reach(grad, lambda h: h["rmse"], grid.rmse),
     }
-    os.makedirs(out_dir, exist_ok=True)
-    runfolder.atomic_write_text(os.path.join(out_dir, "calibration.json"), json.dumps(report, indent=2))
-    report["figure"] = velocity_figure(log, grid, grad, os.path.join(out_dir, "velocity_fit.png"), sim)
+    report["figure"] = os.path.join(out_dir, "velocity_fit.png")
+    with runfolder.atomic_folder(out_dir) as stage:  # the calibration and its figure, all or none
+        velocity_figure(log, grid, grad, os.path.join(stage, "velocity_fit.png"), sim)
+        runfolder.atomic_write_text(os.path.join(stage, "calibration.json"), json.dumps(report, indent=2))
     return report
 
 
 def velocity_figure(log: FlightLog, grid: Fit, grad: Fit, path: str, sim: SimConfig) -> str:
     """Logged velocity (dots) against the velocity simulated with each fit, per axis and speed."""
     import matplotlib.pyplot as plt
+
+    from .evaluation.figures import save_figure
 
     theta = torch.tensor([[f.parameters[n] for n in PARAMETERS] for f in (grid, grad)], dtype=torch.float64)
     with torch.no_grad():
@@ -457,9 +460,7 @@ def velocity_figure(log: FlightLog, grid: Fit, grad: Fit, path: str, sim: SimCon
     axes[-1].set_xlabel("time (s)")
     fig.suptitle("Simulated against logged velocity")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=110)
 
 
 if __name__ == "__main__":

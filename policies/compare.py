@@ -32,7 +32,7 @@ from .bptt.iteration import initial_policy, make_optimizer, train_iteration
 from .checkpoint import save_checkpoint
 from .evaluation.evaluate import DEFAULT_SPEEDS, evaluate_batch, summarize
 from .evaluation.protocol import PROTOCOL
-from .runfolder import atomic_write_text
+from .runfolder import atomic_folder, atomic_write_text
 from .runloop import Checkpointer, MetricsLog, RunLoop, StopSignals, TrainingInterrupted, check_divergence
 
 METHODS = ("bptt_decay", "bptt_no_decay", "ppo")
@@ -353,12 +353,13 @@ def compare(cfg: TrainConfig, budget: int, out_dir: str, eval_every: int, episod
         result["samples_to_reach_ppo_best"] = {m: samples_to_reach(c, best) for m, c in curves.items()}
         if len(rewards) >= 20:
             result["ppo_reward_plateau"] = reward_plateau(rewards)
-    atomic_json(os.path.join(out_dir, "compare.json"), result)
-    atomic_json(os.path.join(out_dir, "compare_setup.json"),
-                {"budget": budget, "eval_every": eval_every, "episodes": episodes, "speed": speed,
-                 "samples_per_iteration": samples_per_iter, "wall_s": wall, "config": cfg.to_dict(),
-                 **({"ppo": ppo.to_dict(), "ppo_scenes": ppo_scenes} if "ppo" in curves else {})})
-    figure(result, os.path.join(out_dir, "compare.png"), speed, rewards)
+    with atomic_folder(out_dir) as stage:  # the comparison, its setup and its figure, all or none
+        atomic_json(os.path.join(stage, "compare.json"), result)
+        atomic_json(os.path.join(stage, "compare_setup.json"),
+                    {"budget": budget, "eval_every": eval_every, "episodes": episodes, "speed": speed,
+                     "samples_per_iteration": samples_per_iter, "wall_s": wall, "config": cfg.to_dict(),
+                     **({"ppo": ppo.to_dict(), "ppo_scenes": ppo_scenes} if "ppo" in curves else {})})
+        figure(result, os.path.join(stage, "compare.png"), speed, rewards)
     return result
 
 
@@ -382,6 +383,8 @@ def figure(result: dict, path: str, speed: float, ppo_rewards: list | None = Non
     curve. Right, when `ppo_rewards` (per iteration) and the plateau are there: PPO's
     training reward per step and the means of its tenths, thick where they judge its plateau."""
     import matplotlib.pyplot as plt
+
+    from .evaluation.figures import save_figure
 
     plateau = result.get("ppo_reward_plateau")
     panels = 2 if plateau is not None and ppo_rewards else 1
@@ -424,5 +427,4 @@ def figure(result: dict, path: str, speed: float, ppo_rewards: list | None = Non
         ax.title.set_fontsize(8)
         ax.legend(fontsize=8, loc="lower right")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path, dpi=120)

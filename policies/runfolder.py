@@ -313,3 +313,70 @@ def write_config(out_dir: str, config: dict, preset: str | None = None) -> None:
     except (OSError, ValueError, AttributeError):
         pass
     atomic_write_text(path, json.dumps({**config, RUN_RECORD: run_record(preset, previous)}, indent=2))
+
+
+def partial_path(path: str) -> str:
+    """The temporary name under which the file `path` is written before it is renamed into
+    place: hidden, in the same folder (so that the rename is atomic), with the same suffix
+    (matplotlib and ffmpeg choose the format by it)."""
+    folder, name = os.path.split(os.path.abspath(path))
+    stem, suffix = os.path.splitext(name)
+    return os.path.join(folder, f".{stem}.partial-{os.getpid()}{suffix}")
+
+
+def _fsync(path: str) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def atomic_output(path: str):
+    """`with atomic_output(path) as tmp:` write the file at `tmp`; when the block ends
+    without an exception the file, which must exist and not be empty, is renamed to `path`;
+    otherwise (an error, Ctrl-C, SIGTERM) it is removed. A failed or interrupted write
+    leaves no partial file and never replaces a good one."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = partial_path(path)
+    try:
+        yield tmp
+        if not os.path.isfile(tmp) or os.path.getsize(tmp) == 0:
+            raise OSError(errno.EIO, "the writer produced no data", path)
+        _fsync(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
+        raise
+
+
+@contextlib.contextmanager
+def atomic_folder(path: str):
+    """`with atomic_folder(path) as stage:` write the files of the output folder `path`
+    into the folder `stage`; when the block ends without an exception they are moved into
+    `path` (a new folder appears whole, by one rename; an existing one receives each file
+    by a rename and keeps its other files), otherwise `stage` is removed. An interrupted
+    or failed command leaves no partial folder and replaces no file of an existing one."""
+    full = os.path.abspath(path)
+    existing = os.path.isdir(full)
+    if existing:
+        stage = os.path.join(full, f".staging-{os.getpid()}")
+    else:
+        parent, name = os.path.split(full)
+        os.makedirs(parent, exist_ok=True)
+        stage = os.path.join(parent, f".{name}.partial-{os.getpid()}")
+    shutil.rmtree(stage, ignore_errors=True)
+    os.mkdir(stage)
+    try:
+        yield stage
+        if existing:
+            for name in sorted(os.listdir(stage)):
+                os.replace(os.path.join(stage, name), os.path.join(full, name))
+            os.rmdir(stage)
+        else:
+            os.rename(stage, full)
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise

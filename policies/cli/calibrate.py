@@ -1,9 +1,13 @@
 """`taichi-quad calibrate`: drag, latency and thrust scale from a flight log (Supplementary S1)."""
 from __future__ import annotations
 
+import os
 import sys
 
-from .checks import int_in_range, writable_dir_path
+from .checks import int_in_range, overwrite_error, writable_dir_path
+
+OUTPUTS = ("calibration.json", "velocity_fit.png")
+"""The files calibrate writes into --out."""
 
 MAX_GRID_POINTS, MAX_GRID_LEVELS, MAX_RUNS = 12, 10, 1000
 """Bounds of the work options: N^4 simulator runs per grid level (12^4 = 20 736, about
@@ -31,6 +35,10 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     from ..calibrate import PARAMETERS, calibrate
 
+    why = overwrite_error({"--out": [os.path.join(args.out, name) for name in OUTPUTS]}, {"LOG.csv": args.log})
+    if why:
+        print(f"taichi-quad calibrate: error: {why}", file=sys.stderr)
+        return 2
     try:
         report = calibrate(args.log, args.out, args.grid_points, args.grid_levels, args.max_runs)
     except ValueError as exc:

@@ -10,13 +10,16 @@ prints one line, `taichi-quad CMD: error: argument --NAME: MESSAGE`, and exits 2
     p.add_argument("--speeds", type=float_list(positive_float))
 
 `output_path_error(path)` / `output_dir_error(path)` return a one-line reason why a
-file / folder cannot be written there (None when it can), without creating anything.
+file / folder cannot be written there (None when it can), leaving nothing behind;
+`overwrite_error(outputs, inputs)` why an output would replace an input.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
+import tempfile
 from collections.abc import Callable
 
 __all__ = [
@@ -24,7 +27,7 @@ __all__ = [
     "positive_float", "non_negative_float", "finite_float", "float_in_range",
     "fraction", "probability", "float_list", "int_list", "name_list",
     "writable_file_path", "writable_dir_path", "output_path_error", "output_dir_error",
-    "MAX_SEED",
+    "same_path", "overwrite_error", "MAX_SEED",
 ]
 
 MAX_SEED = 2**63 - 1
@@ -203,9 +206,24 @@ def _nearest_existing(path: str) -> str:
     return p
 
 
+def _creation_error(folder: str, path: str) -> str | None:
+    """Why no file can be created in the existing `folder` on the way to `path` (None when
+    one can): creates and removes an empty hidden file there, since permission bits do not
+    tell for root, a read-only mount or a folder such as /proc."""
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".taichi-quad-probe-", dir=folder)
+    except OSError as exc:
+        return f"cannot create {path}: {folder}: {exc.strerror or exc}"
+    os.close(fd)
+    with contextlib.suppress(OSError):
+        os.remove(probe)
+    return None
+
+
 def output_dir_error(path: str) -> str | None:
-    """Why a folder cannot be created/written at `path` (None when it can). Creates
-    nothing: checks the path itself or its nearest existing ancestor."""
+    """Why a folder cannot be created/written at `path` (None when it can). Leaves
+    nothing behind: checks the path itself or its nearest existing ancestor (with a file
+    created there and removed)."""
     if not isinstance(path, str) or not path.strip():
         return "the path is empty"
     if "\0" in path:
@@ -216,17 +234,19 @@ def output_dir_error(path: str) -> str | None:
             return f"{path} exists and is not a folder"
         if not os.access(full, os.W_OK | os.X_OK):
             return f"{path} is not writable"
-        return None
+        return _creation_error(full, path)
     base = _nearest_existing(full)
     if not os.path.isdir(base):
         return f"{base} is a file, so {path} cannot be created"
     if not os.access(base, os.W_OK | os.X_OK):
         return f"{path} cannot be created: {base} is not writable"
-    return None
+    return _creation_error(base, path)
 
 
 def output_path_error(path: str) -> str | None:
-    """Why a file cannot be written at `path` (None when it can). Creates nothing."""
+    """Why a file cannot be written at `path` (None when it can). Leaves nothing behind.
+    Outputs are written to a temporary file beside `path` and renamed, so its folder must
+    take a new file even when `path` exists."""
     if not isinstance(path, str) or not path.strip():
         return "the path is empty"
     if "\0" in path:
@@ -234,18 +254,44 @@ def output_path_error(path: str) -> str | None:
     full = os.path.abspath(path)
     if path.endswith(os.sep) or os.path.isdir(full):
         return f"{path} is a folder, expected a file name"
-    if os.path.exists(full):
-        if not os.access(full, os.W_OK):
-            return f"{path} exists and is not writable"
-        return None
+    if os.path.exists(full) and not os.access(full, os.W_OK):
+        return f"{path} exists and is not writable"
     parent = os.path.dirname(full)
     if os.path.exists(parent):
         if not os.path.isdir(parent):
             return f"{parent} is not a folder"
         if not os.access(parent, os.W_OK | os.X_OK):
             return f"cannot create {path}: {parent} is not writable"
-        return None
+        return _creation_error(parent, path)
     return output_dir_error(parent)
+
+
+def same_path(a: str, b: str) -> bool:
+    """Whether the paths `a` and `b` name the same file (links resolved; either may not
+    exist yet)."""
+    try:
+        if os.path.samefile(a, b):
+            return True
+    except OSError:
+        pass
+    return os.path.realpath(a) == os.path.realpath(b)
+
+
+def _paths(value) -> list:
+    return [p for p in (value if isinstance(value, (list, tuple)) else [value]) if p]
+
+
+def overwrite_error(outputs: dict, inputs: dict) -> str | None:
+    """Why an output would replace an input ({option: path or list of paths} each; None
+    when none would): `eval X.pt --json X.pt` would write its report over the checkpoint."""
+    for out_name, out_paths in outputs.items():
+        for in_name, in_paths in inputs.items():
+            for out_path in _paths(out_paths):
+                for in_path in _paths(in_paths):
+                    if same_path(out_path, in_path):
+                        return (f"{out_name} would write {out_path}, which is {in_name}; an output must not "
+                                f"replace an input")
+    return None
 
 
 def writable_file_path(text) -> str:

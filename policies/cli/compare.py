@@ -8,12 +8,13 @@ from ..bptt.config import PRESETS, preset
 
 def add_parser(sub) -> None:
     from ..compare import METHODS
-    from .checks import float_in_range, int_in_range, name_list, positive_int, seed
+    from .checks import float_in_range, int_in_range, name_list, positive_int, seed, writable_dir_path
 
     p = sub.add_parser("compare", help="BPTT with decay, BPTT without decay and PPO under the same sample budget")
     p.add_argument("--budget", type=positive_int, required=True, metavar="SAMPLES",
                    help="simulated environment steps per method")
-    p.add_argument("--out", required=True, metavar="DIR", help="output directory (compare.json, compare.png)")
+    p.add_argument("--out", required=True, metavar="DIR", type=writable_dir_path,
+                   help="output directory (compare.json, compare.png)")
     p.add_argument("--preset", default="quick", choices=list(PRESETS), help="batch, horizon, lr (default quick)")
     p.add_argument("--eval-every", type=positive_int, metavar="SAMPLES",
                    help="evaluate every this many samples (default: budget / 10)")

@@ -155,7 +155,15 @@ def run_evaluation(checkpoint, scenes, scene_files, speeds, episodes, seed, plot
 
 def run(args) -> int:
     from ..evaluation.evaluate import DEFAULT_SCENES, DEFAULT_SPEEDS, format_table
+    from .checks import overwrite_error, same_path
 
+    why = overwrite_error({"--json": args.json, "--plots": args.plots},
+                          {"CKPT": args.checkpoint, "--scene-file": args.scene_file})
+    if why is None and args.json and args.plots and same_path(args.json, args.plots):
+        why = f"--json {args.json} is also --plots; the report needs a file of its own"
+    if why:
+        print(f"taichi-quad eval: error: {why}", file=sys.stderr)
+        return 2
     for flag, value in (("--gate-side", args.gate_side), ("--swap-reference", args.swap_reference)):
         if value is not None and args.task != "swap":
             print(f"taichi-quad eval: error: {flag} applies to --task swap, not {args.task}", file=sys.stderr)

@@ -2,13 +2,17 @@
 state, odometry with drift and odometry-free flight (`policies.evaluation.odometry`)."""
 from __future__ import annotations
 
+import os
 import sys
 
 from ..evaluation.odometry import DEFAULT_COMPARE_SCENES, DEFAULT_COMPARE_SPEEDS, SITE_HALF_WIDTH
-from .checks import float_in_range, writable_dir_path
+from .checks import float_in_range, overwrite_error, writable_dir_path
 from .evaluate import add_drift_options, add_episode_options, drift_model, episodes, scene_names, speeds
 from .options import add_command, add_quiet
 from .pretrained import checkpoint_argument
+
+OUTPUTS = ("odometry.json", "odometry_success_speed.png", "velocity_error.png")
+"""The files odometry-compare writes into --out."""
 
 
 def add_parser(sub) -> None:
@@ -44,6 +48,11 @@ def run(args) -> int:
     from ..evaluation.odometry import compare_odometry, format_compare_table, load_compared
     from .evaluate import RowBar
 
+    why = overwrite_error({"--out": [os.path.join(args.out, name) for name in OUTPUTS]},
+                          {"--odometry": args.odometry, "--no-odometry": args.no_odometry})
+    if why:
+        print(f"taichi-quad odometry-compare: error: {why}", file=sys.stderr)
+        return 2
     try:
         load_compared(args.odometry, args.no_odometry)
     except ValueError as exc:

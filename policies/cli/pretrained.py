@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 
 from ..shipped import pretrained_dir, resolve_checkpoint, shipped_names, shipped_path
 
@@ -124,7 +125,14 @@ def run(args) -> int:
         print(f"{'':<{width}s}  {item['headline']}")
         print(f"{'':<{width}s}  {item['path']}")
     if args.json:
+        from ..runfolder import atomic_write_text
+        from .checks import overwrite_error
+
+        shipped_files = [os.fspath(entry) for entry in pretrained_dir().iterdir()]
+        why = overwrite_error({"--json": args.json}, {"a shipped policy's file": shipped_files})
+        if why:
+            print(f"taichi-quad list-pretrained: error: {why}", file=sys.stderr)
+            return 2
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as f:
-            json.dump(items, f, indent=2)
+        atomic_write_text(args.json, json.dumps(items, indent=2))
     return 0

@@ -9,7 +9,7 @@ import sys
 from taichi_quad import scene_family_names
 from taichi_quad.config import DYNAMICS_MODELS
 
-from .checks import int_in_range, writable_file_path
+from .checks import int_in_range, overwrite_error, writable_file_path
 from .evaluate import MAX_SPEED, add_episode_options, speed
 from .options import add_command, add_quiet
 from .pretrained import checkpoint_argument
@@ -110,6 +110,10 @@ def run(args) -> int:
     from ..evaluation.video import fly, write_video
     from ..progress import progress_bar
 
+    why = overwrite_error({"--out": args.out}, {"CKPT": args.checkpoint, "--scene": args.scene})
+    if why:
+        print(f"taichi-quad render: error: {why}", file=sys.stderr)
+        return 2
     try:
         policy, cfg = load_policy(args.checkpoint)
         if args.dynamics is not None:

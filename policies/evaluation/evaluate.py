@@ -216,17 +216,23 @@ MAP_EPISODES = 12
 def write_plots(plots_dir: str, report: dict, examples: dict, policy, cfg, seed: int,
                 drone_radius: float, goal_radius: float, **feed) -> list[str]:
     """Fly the episodes the figures show (with `feed`: evaluate_batch's velocity_input and
-    drift) and write them into `plots_dir`; returns the paths."""
+    drift) and write them into `plots_dir`, all or none (`runfolder.atomic_folder`);
+    returns the paths."""
+    with runfolder.atomic_folder(plots_dir) as stage:
+        names = _draw_plots(stage, report, examples, policy, cfg, seed, drone_radius, goal_radius, **feed)
+    return [os.path.join(plots_dir, name) for name in names]
+
+
+def _draw_plots(folder: str, report: dict, examples: dict, policy, cfg, seed: int,
+                drone_radius: float, goal_radius: float, **feed) -> list[str]:
+    """`write_plots` into `folder`; returns the file names."""
     from . import figures
 
-    os.makedirs(plots_dir, exist_ok=True)
     written = []
 
     def save(fig, name):
-        path = os.path.join(plots_dir, name)
-        fig.savefig(path, dpi=110, bbox_inches="tight")
-        figures.plt.close(fig)
-        written.append(path)
+        figures.save_figure(fig, os.path.join(folder, name), dpi=110, bbox_inches="tight")
+        written.append(name)
 
     save(figures.success_speed_figure(report), "success_speed.png")
     for (name, speed), (scene, traj, _) in examples.items():
@@ -248,8 +254,9 @@ def write_plots(plots_dir: str, report: dict, examples: dict, policy, cfg, seed:
     one = scene.index(0)
     traj, _, _ = evaluate_batch(policy, cfg, one, first.start[:1], first.goal[:1], speed, seed, drone_radius,
                                 goal_radius, record_depth=True, **feed)
-    gif = os.path.join(plots_dir, f"first_person_{name}_{speed:g}ms.gif")
-    written.append(figures.first_person_gif(gif, traj, one))
+    gif = f"first_person_{name}_{speed:g}ms.gif"
+    figures.first_person_gif(os.path.join(folder, gif), traj, one)
+    written.append(gif)
     save(figures.time_series_figure(traj), f"time_series_{name}_{speed:g}ms.png")
     return written
 

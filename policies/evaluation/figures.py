@@ -8,7 +8,19 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.patches import Circle, Rectangle
 
+from ..runfolder import atomic_output
 from .protocol import PROTOCOL
+
+
+def save_figure(fig, path: str, **savefig_kwargs) -> str:
+    """Write `fig` to `path` (the format from its suffix) through a temporary file that is
+    renamed into place when complete, and close it; returns the path."""
+    try:
+        with atomic_output(path) as tmp:
+            fig.savefig(tmp, **savefig_kwargs)
+    finally:
+        plt.close(fig)
+    return path
 
 
 def _np(x):
@@ -203,5 +215,6 @@ def first_person_gif(path: str, traj, scene, env_index: int = 0, fps: int = 15, 
         fig.canvas.draw()
         frames.append(Image.fromarray(np.asarray(fig.canvas.buffer_rgba())[..., :3]))
     plt.close(fig)
-    frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(1000 * step / fps), loop=0)
+    with atomic_output(path) as tmp:
+        frames[0].save(tmp, save_all=True, append_images=frames[1:], duration=int(1000 * step / fps), loop=0)
     return path

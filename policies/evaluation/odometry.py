@@ -88,7 +88,7 @@ def compare_odometry(odometry_checkpoint: str | None, no_odometry_checkpoint: st
                      site_half_width: float = SITE_HALF_WIDTH, progress=print) -> dict:
     """Fly the odometry policy with true and drifting state and the odometry-free policy
     on the same episodes (the evaluator's scene batches) at each target speed; write
-    `out_dir/odometry.json` and the figures; return the report. Per row: success,
+    `out_dir/odometry.json` and the figures (all or none); return the report. Per row: success,
     collision and timeout rates; `max_speed` the mean over all episodes of each one's
     peak speed until it ended (`max_speed_std` its std, `max_speed_successful` over the
     successful ones); `reached_behind_rate` the paper's criterion (`reached_behind`), as
@@ -100,7 +100,6 @@ def compare_odometry(odometry_checkpoint: str | None, no_odometry_checkpoint: st
     drift = drift or DriftModel()
     checkpoints = {"odometry": odometry_checkpoint, "no_odometry": no_odometry_checkpoint}
     policies = load_compared(odometry_checkpoint, no_odometry_checkpoint)
-    os.makedirs(out_dir, exist_ok=True)
     results, flights = [], {}
     for velocity_input, role in MODES:
         if role not in policies:
@@ -137,15 +136,13 @@ def compare_odometry(odometry_checkpoint: str | None, no_odometry_checkpoint: st
               "drone_radius": drone_radius, "goal_radius": goal_radius, "site_half_width": site_half_width,
               "control_period_s": dt,
               "drift": asdict(drift)}
-    written = []
-    for fig, file_name in ((compare_figure(report, flights), "odometry_success_speed.png"),
-                           (velocity_error_figure(report), "velocity_error.png")):
-        path = os.path.join(out_dir, file_name)
-        fig.savefig(path, dpi=110, bbox_inches="tight")
-        figures.plt.close(fig)
-        written.append(path)
-    report["figures"] = written
-    runfolder.atomic_write_text(os.path.join(out_dir, "odometry.json"), json.dumps(report, indent=2))
+    drawn = ((compare_figure(report, flights), "odometry_success_speed.png"),
+             (velocity_error_figure(report), "velocity_error.png"))
+    report["figures"] = [os.path.join(out_dir, file_name) for _, file_name in drawn]
+    with runfolder.atomic_folder(out_dir) as stage:  # the report and its figures, all or none
+        for fig, file_name in drawn:
+            figures.save_figure(fig, os.path.join(stage, file_name), dpi=110, bbox_inches="tight")
+        runfolder.atomic_write_text(os.path.join(stage, "odometry.json"), json.dumps(report, indent=2))
     return report
 
 

@@ -279,26 +279,26 @@ def evaluate_swarm(checkpoint: str, task: str, speeds=DEFAULT_SWARM_SPEEDS, epis
 def write_swarm_plots(plots_dir: str, task: str, examples: dict, policy, cfg, seed: int, drone_radius: float,
                       goal_radius: float, time_limit: float | None, swap: SwapOptions = SwapOptions()) -> list[str]:
     """Per speed: the top-down trajectories of run 0 coloured by drone and time; for the
-    lowest speed an animation (GIF) of one run."""
+    lowest speed an animation (GIF) of one run; all or none (`runfolder.atomic_folder`)."""
+    from ..runfolder import atomic_folder
     from . import figures, video
 
-    os.makedirs(plots_dir, exist_ok=True)
-    written = []
-    for speed, (scene, traj, outcome) in examples.items():
-        fig = figures.swarm_trajectories_figure(traj, scene, SWARM_DRONES, run=0,
-                                                end_step=int(outcome.end_step[0]), drone_radius=drone_radius)
-        verdict = "success" if bool(outcome.success[0]) else ("collision" if bool(outcome.collision[0]) else "timeout")
-        fig.axes[0].set_title(f"{task}, target {speed:g} m/s, run 0: {verdict}")
-        path = os.path.join(plots_dir, f"{task}_{speed:g}ms.png")
-        fig.savefig(path, dpi=110, bbox_inches="tight")
-        figures.plt.close(fig)
-        written.append(path)
-    speed = min(examples)
-    flight = swarm_flight(policy, cfg, task, speed, seed, drone_radius, goal_radius, time_limit,
-                          swap=swap)
-    gif = os.path.join(plots_dir, f"{task}_{speed:g}ms.gif")
-    written.append(video.write_video(gif, flight, cfg.sim.dt))
-    return written
+    names = []
+    with atomic_folder(plots_dir) as stage:
+        for speed, (scene, traj, outcome) in examples.items():
+            fig = figures.swarm_trajectories_figure(traj, scene, SWARM_DRONES, run=0,
+                                                    end_step=int(outcome.end_step[0]), drone_radius=drone_radius)
+            verdict = ("success" if bool(outcome.success[0])
+                       else "collision" if bool(outcome.collision[0]) else "timeout")
+            fig.axes[0].set_title(f"{task}, target {speed:g} m/s, run 0: {verdict}")
+            names.append(f"{task}_{speed:g}ms.png")
+            figures.save_figure(fig, os.path.join(stage, names[-1]), dpi=110, bbox_inches="tight")
+        speed = min(examples)
+        flight = swarm_flight(policy, cfg, task, speed, seed, drone_radius, goal_radius, time_limit,
+                              swap=swap)
+        names.append(f"{task}_{speed:g}ms.gif")
+        video.write_video(os.path.join(stage, names[-1]), flight, cfg.sim.dt)
+    return [os.path.join(plots_dir, name) for name in names]
 
 
 ANIMATION_FPV = (160, 120)

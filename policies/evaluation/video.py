@@ -27,6 +27,7 @@ import torch
 from taichi_quad import NO_HIT_DEPTH, QuadEnv, render_depth
 from taichi_quad.render import shade_depth
 
+from ..runfolder import atomic_output
 from . import figures
 from .protocol import PROTOCOL
 
@@ -306,12 +307,22 @@ def mp4_available() -> bool:
 
 
 def write_video(path: str, flight: Flight, nominal_dt: float, progress=None) -> str:
-    """Write the frames of `flight` to `path` (.mp4 or .gif); returns the path.
-    `progress`: called once per frame written."""
+    """Write the frames of `flight` to `path` (.mp4 or .gif) through a temporary file
+    renamed into place when complete (an interrupted or failed write leaves no partial
+    video and keeps an existing one); returns the path. `progress`: called once per
+    frame written."""
     suffix = os.path.splitext(path)[1].lower()
     if suffix not in VIDEO_SUFFIXES:
         raise ValueError(f"video file must end in {' or '.join(VIDEO_SUFFIXES)}, got {path!r}")
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    if suffix == ".mp4" and not mp4_available():
+        raise ValueError("MP4 needs imageio-ffmpeg: pip install 'taichi-quad[video]' (or write a .gif)")
+    with atomic_output(path) as tmp:
+        _write_frames(tmp, suffix, flight, nominal_dt, progress)
+    return path
+
+
+def _write_frames(path: str, suffix: str, flight: Flight, nominal_dt: float, progress) -> None:
+    """The frames of `flight` into the file `path`, as GIF or MP4 (`suffix`)."""
     if suffix == ".gif":
         from PIL import Image
 
@@ -323,9 +334,7 @@ def write_video(path: str, flight: Flight, nominal_dt: float, progress=None) -> 
         dt = np.diff(flight.time[:, flight.view], append=flight.time[-1, flight.view] + nominal_dt)
         durations = [max(10, int(round(1000 * x))) for x in dt]
         images[0].save(path, save_all=True, append_images=images[1:], duration=durations, loop=0)
-        return path
-    if not mp4_available():
-        raise ValueError("MP4 needs imageio-ffmpeg: pip install 'taichi-quad[video]' (or write a .gif)")
+        return
     import imageio_ffmpeg
 
     fh, fw = flight.fpv.shape[1:]
@@ -340,7 +349,6 @@ def write_video(path: str, flight: Flight, nominal_dt: float, progress=None) -> 
                 progress()
     finally:
         writer.close()
-    return path
 
 
 def read_video(path: str) -> list[np.ndarray]:
