@@ -113,12 +113,21 @@ def rotation_to_quaternion(R: torch.Tensor) -> torch.Tensor:
 def read_log(path: str, gravity: float = GRAVITY) -> FlightLog:
     """Read a flight log CSV (format in the module docstring); a bad file raises
     ValueError naming the file and the problem."""
+    if os.path.isdir(path):
+        raise ValueError(f"flight log {path!r} is a folder, not a CSV file")
     if not os.path.isfile(path):
         raise ValueError(f"flight log {path!r} does not exist")
-    with open(path, newline="") as f:
-        reader = csv.DictReader(f)
-        header = reader.fieldnames or []
-        rows = list(reader)
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as f:
+            reader = csv.DictReader(f)
+            header = reader.fieldnames or []
+            rows = list(reader)
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"flight log {path!r} is not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    except csv.Error as exc:
+        raise ValueError(f"flight log {path!r} is not a readable CSV file: {exc}") from None
+    except OSError as exc:
+        raise ValueError(f"flight log {path!r} cannot be read: {exc.strerror or exc}") from None
     if set(THRUST_COLUMNS) <= set(header):
         command_columns, offset = THRUST_COLUMNS, 0.0
     elif set(ACC_COLUMNS) <= set(header):

@@ -22,6 +22,7 @@ from types import SimpleNamespace
 import torch
 
 from taichi_quad import depth_to_policy_input
+from taichi_quad.render import DEPTH_CLAMP
 
 from .checkpoint import load_policy
 from .network import CRNNPolicy
@@ -32,17 +33,27 @@ ROTATION_TOLERANCE = 1e-3
 """An attitude R is a rotation matrix when |R^T R - I| and |det R - 1| stay below this."""
 
 
-def _vector(name: str, x, shape: tuple, dtype: torch.dtype) -> torch.Tensor:
-    """`x` as a float tensor of `shape`; ValueError naming `name` otherwise."""
+def _vector(name: str, x, shape: tuple, dtype: torch.dtype, allow_inf: bool = False) -> torch.Tensor:
+    """`x` as a float tensor of `shape`; ValueError naming `name` otherwise (NaN, and inf
+    unless `allow_inf`, included)."""
     try:
         t = torch.as_tensor(x, dtype=dtype)
     except (TypeError, ValueError, RuntimeError):
         raise ValueError(f"{name} must be an array of numbers (shape {list(shape)}), got {type(x).__name__}") from None
     if tuple(t.shape) != shape:
         raise ValueError(f"{name} must have shape {list(shape)}, got {list(t.shape)}")
-    if not torch.isfinite(t).all():
-        raise ValueError(f"{name} contains NaN or inf")
+    if bool(torch.isnan(t).any()) or (not allow_inf and not bool(torch.isfinite(t).all())):
+        raise ValueError(f"{name} contains NaN" + ("" if allow_inf else " or inf"))
     return t
+
+
+def _integer_array(x) -> bool:
+    """Whether `x` is a numpy array or tensor of integers or booleans (a depth image in
+    millimetres, say, as many depth cameras give it)."""
+    dtype = getattr(x, "dtype", None)
+    if isinstance(dtype, torch.dtype):
+        return not dtype.is_floating_point and not dtype.is_complex
+    return dtype is not None and getattr(dtype, "kind", "f") in "iub"
 
 
 class Pilot:
@@ -77,19 +88,25 @@ class Pilot:
 
     def step(self, depth, R, velocity=None, goal=None, position=None, target=None, margin: float | None = None):
         """One control step.
-        - `depth [H, W]`: the camera's planar depth image in metres (64 x 48 for the
-          shipped policy; beyond the sensor's range: any depth >= 24 m);
+        - `depth [H, W]`: the camera's planar depth image in metres, floats (64 x 48
+          for the shipped policy; beyond the sensor's range: any depth >= 24 m, inf
+          included);
         - `R [3, 3]`: attitude, columns forward, left, up of the body in the world;
-        - `velocity [3]` (world, m/s): required with odometry, None odometry-free;
+        - `velocity [3]` (world, m/s): required with odometry, None (refused otherwise)
+          odometry-free;
         - the target: `goal [3]` and `position [3]` (world, m), or `target [3]`, the
           vector from the drone to where it should fly (world, m; its norm clipped to
           the maximum speed gives the target velocity);
         - `margin`: r_q (m), the clearance asked for; default the Pilot's.
         Returns u [3] (world, m/s^2)."""
         c = self.cfg.sim
-        depth = _vector("depth", depth, (c.depth_height, c.depth_width), self.dtype)
+        if _integer_array(depth):
+            raise ValueError(f"depth must be a float image in metres, got {depth.dtype} (an integer image, "
+                             f"millimetres say, must be converted: depth_mm / 1000)")
+        depth = _vector("depth", depth, (c.depth_height, c.depth_width), self.dtype, allow_inf=True)
         if bool((depth < 0).any()):
             raise ValueError("depth must be >= 0 m (a planar depth image in metres)")
+        depth = depth.clamp(max=DEPTH_CLAMP[1])  # no return (inf) is any depth beyond the input's range
         R = _vector("R", R, (3, 3), self.dtype)
         if (float((R.T @ R - torch.eye(3)).abs().max()) > ROTATION_TOLERANCE
                 or abs(float(torch.linalg.det(R)) - 1.0) > ROTATION_TOLERANCE):
@@ -97,6 +114,8 @@ class Pilot:
         R = R[None]
         if self.policy.use_velocity and velocity is None:
             raise ValueError("this policy flies with odometry: give the velocity")
+        if not self.policy.use_velocity and velocity is not None:
+            raise ValueError("this policy is odometry-free: it takes no velocity (pass velocity=None)")
         v = _vector("velocity", velocity, (3,), self.dtype)[None] if velocity is not None else None
         if target is not None:
             if goal is not None or position is not None:

@@ -141,6 +141,12 @@ class QuadEnv:
         a = n and the up axis along u_hat; the forward axis n(goal - start) plus
         N(0, initial_heading_std^2) per axis, made orthogonal to up (`orthogonal_forward`)."""
         B, dt = self.batch_size, self.dtype
+        from .scene import Scene
+        from .swarm import Swarm
+        if not (scene is None or isinstance(scene, (str, Scene))):
+            raise ValueError(f"scene must be a Scene, None or 'random', got {type(scene).__name__}")
+        if swarm is not None and not isinstance(swarm, Swarm):
+            raise ValueError(f"swarm must be a taichi_quad.swarm.Swarm or None, got {type(swarm).__name__}")
         self.max_speed = None
         if isinstance(scene, str):
             if scene != "random":
@@ -155,8 +161,9 @@ class QuadEnv:
             self.swarm.check_batch(B, None if scene is None else scene.batch_size)
             groups = B // self.swarm.group_size
             if scene is None:  # empty space: the drones still see each other
-                from .scene import Scene
                 scene = Scene.create(batch_size=1, dtype=dt)
+        elif scene is not None and scene.batch_size not in (1, B):
+            raise ValueError(f"scene has a batch of {scene.batch_size}: must be 1 (shared) or B = {B}")
         if scene is not None and scene.has_motion and scene.batch_size == 1 and groups > 1:
             scene = scene.repeat(groups)  # each group's dt differs: its obstacles move on their own
         self.scene = scene
@@ -289,7 +296,10 @@ class QuadEnv:
         self._require_reset("render_depth()")
         from .render import NO_HIT_DEPTH, render_depth
         c = self.config
-        max_depth = NO_HIT_DEPTH if max_depth is None else min(max_depth, NO_HIT_DEPTH)
+        if max_depth is not None and (isinstance(max_depth, bool) or not isinstance(max_depth, (int, float))
+                                      or not max_depth > 0):
+            raise ValueError(f"max_depth must be a number > 0 (m) or None, got {max_depth!r}")
+        max_depth = NO_HIT_DEPTH if max_depth is None else min(float(max_depth), NO_HIT_DEPTH)
         if self.scene is None:
             return torch.full((self.batch_size, c.depth_height, c.depth_width), max_depth, dtype=self.dtype,
                               device=self.device)
@@ -302,6 +312,8 @@ class QuadEnv:
         """The policy's depth input `[B, 12, 16]`: normalised, noised, max-pooled. The
         input clamps depth at 24 m, so the image is rendered only that far (exact)."""
         from .render import DEPTH_CLAMP, depth_to_policy_input
+        if generator is not None and not isinstance(generator, torch.Generator):
+            raise ValueError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
         return depth_to_policy_input(self.render_depth(max_depth=DEPTH_CLAMP[1]), self.config.depth_noise_std,
                                      generator if generator is not None else self.generator)
 
@@ -310,6 +322,10 @@ class QuadEnv:
         `[B, K]` (negative inside an obstacle, so the avoidance loss pushes outwards),
         differentiable in the points (exact derivative)."""
         self._require_reset("obstacle_distance()")
+        if not isinstance(points, torch.Tensor) or points.dim() != 3 or points.shape[0] != self.batch_size \
+                or points.shape[2] != 3:
+            shape = list(points.shape) if isinstance(points, torch.Tensor) else type(points).__name__
+            raise ValueError(f"points must be a tensor of shape [B = {self.batch_size}, K, 3], got {shape}")
         if self.scene is None:
             return torch.full(points.shape[:2], FAR_DISTANCE, dtype=points.dtype, device=points.device)
         from .distance import obstacle_distance

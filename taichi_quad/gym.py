@@ -89,6 +89,9 @@ def check_scene_options(scene_options: dict | None) -> dict:
     """`scene_options` as a dict, or ValueError for an unknown `random_scenes` keyword or
     the scaffold (drawn in half of the draws, it changes the number of obstacles between
     the episodes one batched environment holds)."""
+    if scene_options is not None and not isinstance(scene_options, dict):
+        raise ValueError(f"scene_options must be a dict of random_scenes keywords or None, "
+                         f"got {type(scene_options).__name__}")
     scene_options = dict(scene_options or {})
     unknown = sorted(set(scene_options) - SCENE_OPTIONS)
     if unknown:
@@ -97,6 +100,22 @@ def check_scene_options(scene_options: dict | None) -> dict:
         raise ValueError("scene_options: scaffold is drawn in half of the draws and changes the number of "
                          "obstacles between them, which one batched environment cannot hold")
     return scene_options
+
+
+def check_reset_arguments(seed, options, mask: bool = True) -> None:
+    """ValueError naming the argument unless `seed` is None or an integer in [0, 2^63)
+    and `options` None or a dict of known keys ("reset_mask" where `mask`)."""
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))
+                             or not 0 <= int(seed) < 2**63):
+        raise ValueError(f"seed must be None or an integer in [0, 2^63), got {seed!r}")
+    if options is None:
+        return
+    if not isinstance(options, dict):
+        raise ValueError(f"options must be a dict or None, got {type(options).__name__}")
+    known = {"reset_mask"} if mask else set()
+    unknown = sorted(map(str, set(options) - known))
+    if unknown:
+        raise ValueError(f"options: unknown key(s) {unknown}; known: {sorted(known) or 'none'}")
 
 
 DISTANCE_SAMPLINGS = ("chord", "velocity")
@@ -214,14 +233,18 @@ class QuadVectorEnv(VectorEnv):
                 raise ValueError(f"{name} must be a finite number {bound}, got {value!r}")
         if sim is not None and not isinstance(sim, SimConfig):
             raise ValueError(f"sim must be a SimConfig (or None for the defaults), got {type(sim).__name__}")
-        if substeps < 1:
-            raise ValueError(f"substeps must be >= 1, got {substeps}")
+        if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1:
+            raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
         if distance_sampling not in DISTANCE_SAMPLINGS:
             raise ValueError(f"distance_sampling must be one of {DISTANCE_SAMPLINGS}, got {distance_sampling!r}")
-        if (len(margin_range) != 2 or not all(isinstance(x, (int, float)) and math.isfinite(x) for x in margin_range)
+        if (not isinstance(margin_range, (tuple, list)) or len(margin_range) != 2
+                or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+                           for x in margin_range)
                 or not 0 <= margin_range[0] <= margin_range[1]):
             raise ValueError(f"margin_range must be (low, high) with 0 <= low <= high, got {margin_range}")
         scene_options = check_scene_options(scene_options)
+        if task is not None and not isinstance(task, FlightTask):
+            raise ValueError(f"task must be a FlightTask (or None for goal_task()), got {type(task).__name__}")
         self.num_envs = num_envs
         self.max_steps = max_steps
         self.collision_radius = float(collision_radius)
@@ -313,6 +336,7 @@ class QuadVectorEnv(VectorEnv):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Reset every environment, or with `options={"reset_mask": bool array [B]}` only
         those marked. `seed` reseeds every random draw (scenes, dynamics, noise)."""
+        check_reset_arguments(seed, options)
         super().reset(seed=seed)
         if seed is not None or self.generator is None:
             self.generator = torch.Generator().manual_seed(int(self.np_random.integers(0, 2**62)))
@@ -435,6 +459,7 @@ class QuadSingleEnv(gymnasium.Env):
         return first_person_frame(self.vector.env)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        check_reset_arguments(seed, options, mask=False)
         super().reset(seed=seed)
         vector_seed = None if seed is None else int(self.np_random.integers(0, 2**62))
         obs, _ = self.vector.reset(seed=vector_seed)

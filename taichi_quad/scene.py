@@ -32,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import operator
 import os
 from dataclasses import dataclass
 
@@ -115,6 +116,8 @@ class Scene:
             for value in (start, goal):
                 if value is not None and torch.as_tensor(value).dim() == 2:
                     batch_size = torch.as_tensor(value).shape[0]
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 0:
+            raise ValueError(f"batch_size must be an integer >= 0, got {batch_size!r}")
         lists = {}
         for key, (value, width) in given.items():
             if value is None:
@@ -192,6 +195,11 @@ class Scene:
                 b = int(bad.nonzero()[0, 0])
                 raise ValueError(f"{key} of scene {b} is {t[b].item()}: must be a finite number within "
                                  f"+-{MAX_COORDINATE:g} or {allowed} (absent)")
+        inverted = self.ground_z >= self.ceiling_z
+        if bool(inverted.any()):
+            b = int(inverted.nonzero()[0, 0])
+            raise ValueError(f"scene {b}: ground_z {self.ground_z[b].item():g} is not below ceiling_z "
+                             f"{self.ceiling_z[b].item():g} (no room to fly)")
 
     # -- properties --------------------------------------------------------------------
     @property
@@ -219,6 +227,13 @@ class Scene:
 
     def index(self, i: int) -> Scene:
         """Scene i of the batch, as a batch of one."""
+        try:
+            k = None if isinstance(i, bool) else operator.index(i)
+        except TypeError:
+            k = None
+        if k is None or not -self.batch_size <= k < self.batch_size:
+            raise IndexError(f"scene index {i!r} is not an integer in [0, {self.batch_size}) (the batch size)")
+        i = k % self.batch_size
         sl = lambda x: None if x is None else x[i:i + 1].clone()
         return dataclasses.replace(self, **{f.name: sl(getattr(self, f.name))
                                             for f in dataclasses.fields(self) if f.name != "name"})
@@ -227,6 +242,8 @@ class Scene:
         """A batch of one repeated `batch_size` times (so each copy can move on its own)."""
         if self.batch_size != 1:
             raise ValueError(f"repeat needs a scene batch of 1, got {self.batch_size}")
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
         rep = lambda x: None if x is None else x.expand(batch_size, *x.shape[1:]).clone()
         return dataclasses.replace(self, **{f.name: rep(getattr(self, f.name))
                                             for f in dataclasses.fields(self) if f.name != "name"})
@@ -240,6 +257,8 @@ class Scene:
             dt = dt.expand(self.batch_size)
         if tuple(dt.shape) != (self.batch_size,):
             raise ValueError(f"dt must be a float or have shape [{self.batch_size}], got {list(dt.shape)}")
+        if not bool(torch.isfinite(dt).all()):
+            raise ValueError("dt must be finite, got NaN or inf")
         dt = dt[:, None, None]
         spheres = self.spheres.clone()
         spheres[..., :3] += self.sphere_velocities * dt

@@ -1,4 +1,7 @@
 """A Pilot flown from a QuadEnv's measurements gives the evaluator's commands bit for bit."""
+import math
+
+import numpy as np
 import pytest
 import torch
 
@@ -95,6 +98,21 @@ def test_pilot_names_every_bad_argument_and_sends_no_nan_command(noise_free):
         pilot.step(-depth, R, v, target=target)
     with pytest.raises(ValueError, match="margin must be"):
         pilot.step(depth, R, v, target=target, margin=-0.1)
+    with pytest.raises(ValueError, match="depth must be a float image in metres, got uint16"):
+        pilot.step(np.full((48, 64), 30_000, np.uint16), R, v, target=target)  # millimetres
+    with pytest.raises(ValueError, match="depth must be a float image"):
+        pilot.step(torch.full((48, 64), 30, dtype=torch.int32), R, v, target=target)
+    # No return (inf) is a depth beyond the input's range, as 30 m is.
+    assert torch.equal(Pilot(policy, cfg, max_speed=SPEED).step(torch.full((48, 64), math.inf), R, v, target=target),
+                       Pilot(policy, cfg, max_speed=SPEED).step(depth, R, v, target=target))
     pilot.hidden = torch.full_like(pilot.hidden, float("nan"))  # a corrupted hidden state
     with pytest.raises(ValueError, match="non-finite command"):
         pilot.step(depth, R, v, target=target)
+
+
+def test_an_odometry_free_pilot_refuses_a_velocity_it_would_ignore():
+    pilot = Pilot.from_checkpoint("no_odom", max_speed=SPEED)
+    depth, R, target = torch.full((48, 64), 30.0), torch.eye(3), [10.0, 0.0, 0.0]
+    with pytest.raises(ValueError, match="odometry-free: it takes no velocity"):
+        pilot.step(depth, R, velocity=[1.0, 0.0, 0.0], target=target)
+    assert torch.isfinite(pilot.step(depth, R, target=target)).all()

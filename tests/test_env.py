@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from taichi_quad import QuadEnv, SimConfig, camera_rotation, render_depth
+from taichi_quad import QuadEnv, Scene, SimConfig, camera_rotation, render_depth
 
 from reference.geometry import reference_depth
 from reference.render import render_depth_eager
@@ -357,3 +357,23 @@ def test_bad_constructor_arguments_and_use_before_reset_are_named():
                  lambda: env.obstacle_distance(torch.zeros(2, 1, 3))):
         with pytest.raises(RuntimeError, match=r"call reset\(\) before"):
             call()
+
+
+def test_reset_and_sensing_arguments_of_the_wrong_kind_are_named():
+    env = QuadEnv(SimConfig(batch_size=2))
+    for scene in (123, {"spheres": []}):
+        with pytest.raises(ValueError, match="scene must be a Scene"):
+            env.reset(scene=scene)
+    with pytest.raises(ValueError, match="scene has a batch of 3: must be 1"):
+        env.reset(scene=Scene.create(batch_size=3))
+    with pytest.raises(ValueError, match="swarm must be"):
+        env.reset(swarm="groups of 2")
+    env.reset(scene=None)
+    for max_depth in (-1.0, float("nan"), "far", True):
+        with pytest.raises(ValueError, match="max_depth must be"):
+            env.render_depth(max_depth=max_depth)
+    for points in (torch.zeros(2, 3), torch.zeros(3, 1, 3), [[0.0, 0.0, 0.0]]):
+        with pytest.raises(ValueError, match=r"points must be a tensor of shape \[B = 2, K, 3\]"):
+            env.obstacle_distance(points)
+    with pytest.raises(ValueError, match="generator must be"):
+        env.depth_input(generator=7)

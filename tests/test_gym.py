@@ -156,3 +156,22 @@ def test_vector_env_names_every_bad_argument():
     env.reset(seed=0)
     with pytest.raises(ValueError, match="marks no environment"):
         env.reset(options={"reset_mask": np.zeros(2, dtype=bool)})
+
+
+def test_vector_env_names_arguments_of_the_wrong_type_and_reset_checks_seed_and_options():
+    for kwargs, name in (({"substeps": 1.5}, "substeps"), ({"substeps": True}, "substeps"),
+                         ({"substeps": "2"}, "substeps"), ({"margin_range": None}, "margin_range"),
+                         ({"scene_options": [("ground_voxels", True)]}, "scene_options must be a dict"),
+                         ({"task": "goal"}, "task must be a FlightTask")):
+        with pytest.raises(ValueError, match=name):
+            QuadVectorEnv(2, **kwargs)
+    env = QuadVectorEnv(2, max_steps=4)
+    for seed in (-1, 1.5, "0", True):
+        with pytest.raises(ValueError, match="seed must be None or an integer"):
+            env.reset(seed=seed)
+    with pytest.raises(ValueError, match="options must be a dict"):
+        env.reset(seed=0, options=["reset_mask"])
+    with pytest.raises(ValueError, match=r"unknown key\(s\) \['rest_mask'\]"):
+        env.reset(seed=0, options={"rest_mask": np.ones(2, bool)})
+    with pytest.raises(ValueError, match="unknown key"):
+        QuadSingleEnv(max_steps=4).reset(seed=0, options={"reset_mask": np.ones(1, bool)})

@@ -443,3 +443,169 @@ def test_a_full_disk_ends_eval_with_one_line_and_exit_4(tmp_path, monkeypatch, c
     assert status == 4
     err = capsys.readouterr().err
     assert "No space left on device" in err and "Traceback" not in err and not out.exists()
+
+
+# -- outputs of every command: checked before work, whole or absent, never over an input ----------------
+CALIBRATION_LOG = os.path.join(ROOT, "policies", "calibration", "example_log.csv")
+
+
+def unwritable_place(tmp_path) -> str:
+    """A folder in which this user cannot create a file (root passes every permission
+    check, so for root one where the kernel refuses: /proc)."""
+    if os.geteuid() == 0:
+        if not os.path.isdir("/proc"):
+            pytest.skip("needs /proc to find a folder that root cannot write")
+        return "/proc/taichi-quad-test"
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o555)
+    return str(locked / "out")
+
+
+@pytest.mark.parametrize("argv", [
+    ["eval", "single_agent", "--json", "{U}/eval.json"],
+    ["eval", "single_agent", "--plots", "{U}/plots"],
+    ["render", "single_agent", "--out", "{U}/flight.gif"],
+    ["compare", "--budget", "100", "--out", "{U}/compare"],
+    ["odometry-compare", "--odometry", "single_agent", "--out", "{U}/odometry"],
+    ["calibrate", CALIBRATION_LOG, "--out", "{U}/calibration"],
+    ["export", "single_agent", "--format", "onnx", "--out", "{U}/policy.onnx"],
+    ["list-pretrained", "--json", "{U}/list.json"],
+    ["bench", "--json", "{U}/bench.json"],
+    ["demo", "--out", "{U}/demo"],
+], ids=lambda argv: " ".join(argv[:1] + argv[-2:-1]))
+def test_an_unwritable_output_is_refused_in_one_line_before_any_work(tmp_path, capsys, argv):
+    place = unwritable_place(tmp_path)
+    argv = [a.replace("{U}", place) for a in argv]
+    t0 = time.time()
+    assert exit_status(lambda: cli_main(argv)) == 2
+    line = one_line_error(capsys.readouterr().err)
+    assert f"argument {argv[-2]}: cannot write there" in line, line
+    assert time.time() - t0 < 10  # refused while the line is read: nothing flown or trained
+
+
+def test_an_output_that_is_also_an_input_is_refused_and_the_input_kept(tmp_path, capsys, monkeypatch):
+    from policies.cli import pretrained
+
+    ckpt = tmp_path / "policy.pt"
+    shutil.copy(C.checkpoint_path("single_agent"), ckpt)
+    scene = tmp_path / "scene.gif"  # a scene file whose name a video could take
+    scene.write_text(json.dumps({"start": [0, 0, 1.5], "goal": [20, 0, 1.5]}))
+    log = tmp_path / "cal" / "calibration.json"
+    log.parent.mkdir()
+    shutil.copy(CALIBRATION_LOG, log)
+    shipped = tmp_path / "shipped"
+    shipped.mkdir()
+    (shipped / "single_agent.eval.json").write_text("{}")
+    monkeypatch.setattr(pretrained, "pretrained_dir", lambda: shipped)
+    inputs = [ckpt, scene, log, shipped / "single_agent.eval.json"]
+    before = [p.read_bytes() for p in inputs]
+    for argv, named in (
+            (["eval", str(ckpt), "--json", str(ckpt)], "CKPT"),
+            (["eval", "single_agent", "--scene-file", str(scene), "--json", str(scene)], "--scene-file"),
+            (["eval", "single_agent", "--json", str(tmp_path / "x"), "--plots", str(tmp_path / "x")], "--plots"),
+            (["render", "single_agent", "--scene", str(scene), "--out", str(scene)], "--scene"),
+            (["calibrate", str(log), "--out", str(log.parent)], "LOG.csv"),
+            (["list-pretrained", "--json", str(shipped / "single_agent.eval.json")], "a shipped policy's file")):
+        assert exit_status(lambda argv=argv: cli_main(argv)) == 2, argv
+        line = one_line_error(capsys.readouterr().err)
+        assert named in line and ("must not replace an input" in line or "a file of its own" in line), line
+    assert [p.read_bytes() for p in inputs] == before
+
+
+@pytest.mark.parametrize("failure, status", [(OSError(errno.ENOSPC, "No space left on device"), 4),
+                                             (KeyboardInterrupt(), 130)])
+def test_a_failed_render_leaves_no_partial_video_and_keeps_the_previous_one(tmp_path, monkeypatch, capsys,
+                                                                           failure, status):
+    from PIL import Image
+
+    out = tmp_path / "flight.gif"
+    out.write_bytes(b"the previous video")
+
+    def torn_save(self, fp, *args, **kwargs):
+        with open(fp, "wb") as f:
+            f.write(b"GIF89a, half of it")
+        raise failure
+
+    monkeypatch.setattr(Image.Image, "save", torn_save)
+    status_seen = cli_main(["render", "single_agent", "--out", str(out), "--width", "32", "--height", "24",
+                            "--time-limit", "0.5", "--quiet"])
+    assert status_seen == status
+    one_line_error(capsys.readouterr().err)
+    assert out.read_bytes() == b"the previous video" and os.listdir(tmp_path) == ["flight.gif"]
+
+
+@pytest.mark.parametrize("failure, status", [(OSError(errno.ENOSPC, "No space left on device"), 4),
+                                             (KeyboardInterrupt(), 130)])
+def test_a_failed_eval_plots_folder_is_left_as_it_was(tmp_path, monkeypatch, capsys, failure, status):
+    """The animation, the last figure but one, fails: no new folder, no figure replaced in
+    an existing one, no staging left behind, and no --json (written after the plots)."""
+    from policies.evaluation import figures
+
+    def failing_gif(path, *args, **kwargs):
+        with open(path, "wb") as f:
+            f.write(b"GIF89a, half of it")
+        raise failure
+
+    monkeypatch.setattr(figures, "first_person_gif", failing_gif)
+    existing = tmp_path / "existing"
+    existing.mkdir()
+    (existing / "success_speed.png").write_bytes(b"the previous figure")
+    (existing / "notes.txt").write_text("mine")
+    for plots in (tmp_path / "new", existing):
+        before = sorted(os.listdir(tmp_path))
+        argv = ["eval", "single_agent", "--scenes", "forest", "--speeds", "4", "--episodes", "2", "--quiet",
+                "--plots", str(plots), "--json", str(tmp_path / "eval.json")]
+        assert cli_main(argv) == status
+        one_line_error(capsys.readouterr().err)
+        assert sorted(os.listdir(tmp_path)) == before
+    assert sorted(os.listdir(existing)) == ["notes.txt", "success_speed.png"]
+    assert (existing / "success_speed.png").read_bytes() == b"the previous figure"
+
+
+# -- inputs that cannot take effect ----------------------------------------------------------------
+@pytest.mark.parametrize("start, words", [([10, 0, 1.5], "inside an obstacle"),
+                                          ([19, 0, 1.5], "within the goal radius")])
+def test_render_refuses_a_start_in_an_obstacle_or_at_the_goal_as_eval_does(tmp_path, capsys, start, words):
+    scene = tmp_path / "scene.json"
+    scene.write_text(json.dumps({"start": start, "goal": [20, 0, 1.5], "spheres": [[10, 0, 1.5, 1.0]]}))
+    out = tmp_path / "flight.gif"
+    assert cli_main(["render", "single_agent", "--scene", str(scene), "--out", str(out), "--quiet"]) == 2
+    assert words in one_line_error(capsys.readouterr().err) and not out.exists()
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["eval", "single_agent", "--scenes", "forest,urban,forest"], "forest given more than once"),
+    (["eval", "single_agent", "--speeds", "4,7,4"], "4 given more than once"),
+    (["eval", "single_agent", "--task", "swap", "--drift-scale-std", "1"], "apply to --velocity-input drift"),
+    (["export", "single_agent", "--format", "torchscript", "--out", "{T}/policy.onnx"], "the other format"),
+    (["calibrate", "{T}", "--out", "{T}/cal"], "is a folder"),
+    (["calibrate", "{T}/binary.csv", "--out", "{T}/cal"], "binary.csv' is not UTF-8"),
+])
+def test_an_input_that_cannot_take_effect_is_refused_in_one_line(tmp_path, capsys, argv, words):
+    (tmp_path / "binary.csv").write_bytes(b"\xff\xfe\x00t,thrust_x")
+    argv = [a.replace("{T}", str(tmp_path)) for a in argv]
+    assert exit_status(lambda: cli_main(argv + ["--quiet"] * (argv[0] == "eval"))) == 2
+    assert words in one_line_error(capsys.readouterr().err)
+    assert sorted(os.listdir(tmp_path)) == ["binary.csv"]
+
+
+@pytest.mark.parametrize("raised, status, words", [
+    ("diverged", 3, "diverged: iteration 4: the loss is nan"),
+    ("interrupted", 130, "stopped by SIGINT before iteration 4"),
+])
+def test_a_training_inside_any_command_ends_with_trains_statuses(capsys, raised, status, words):
+    """`demo` and `compare` train too: their divergence is exit 3, their stop 130 / 143."""
+    import argparse
+
+    from policies.cli.main import run_command
+    from policies.runloop import TrainingDiverged, TrainingInterrupted
+
+    def command(args):
+        if raised == "diverged":
+            raise TrainingDiverged("iteration 4: the loss is nan")
+        raise TrainingInterrupted("stopped by SIGINT before iteration 4; checkpoint kept", signal.SIGINT)
+
+    assert run_command(argparse.Namespace(command="demo", func=command)) == status
+    line = one_line_error(capsys.readouterr().err)
+    assert line.startswith("taichi-quad demo: ") and words in line

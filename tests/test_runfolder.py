@@ -3,6 +3,7 @@ only trained into again on purpose, and the metrics log survives kills and full 
 import errno
 import json
 import os
+from pathlib import Path
 
 import pytest
 
@@ -87,3 +88,48 @@ def test_a_metrics_line_that_cannot_be_written_says_so_and_what_is_kept(tmp_path
     with pytest.raises(R.OutputWriteError, match="cannot write .*metrics.jsonl: .*; the checkpoint is kept"):
         R.append_metrics(str(tmp_path / "missing" / "metrics.jsonl"), {"iter": 0}, lambda: "the checkpoint is kept")
     assert "the disk is full" in R.write_error_message("m.jsonl", OSError(errno.ENOSPC, "No space left on device"))
+
+
+# -- outputs of every command: whole or absent ---------------------------------------------------
+@pytest.mark.parametrize("failure", [OSError(errno.ENOSPC, "No space left on device"), KeyboardInterrupt()])
+def test_a_failed_atomic_output_leaves_no_partial_file_and_keeps_the_good_one(tmp_path, failure):
+    good = tmp_path / "flight.gif"
+    good.write_bytes(b"good video")
+    with pytest.raises(type(failure)):
+        with R.atomic_output(str(good)) as tmp:
+            assert tmp.endswith(".gif") and os.path.dirname(tmp) == str(tmp_path)
+            with open(tmp, "wb") as f:
+                f.write(b"half a vid")
+            raise failure
+    assert good.read_bytes() == b"good video" and os.listdir(tmp_path) == ["flight.gif"]
+    with pytest.raises(OSError, match="no data"):  # a writer that wrote nothing replaces nothing
+        with R.atomic_output(str(good)):
+            pass
+    assert good.read_bytes() == b"good video" and os.listdir(tmp_path) == ["flight.gif"]
+    with R.atomic_output(str(good)) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(b"new video")
+    assert good.read_bytes() == b"new video" and os.listdir(tmp_path) == ["flight.gif"]
+
+
+def test_an_atomic_folder_appears_whole_or_not_at_all_and_an_existing_one_keeps_its_other_files(tmp_path):
+    new = tmp_path / "plots"
+    with pytest.raises(KeyboardInterrupt):
+        with R.atomic_folder(str(new)) as stage:
+            (Path(stage) / "a.png").write_bytes(b"a")
+            raise KeyboardInterrupt
+    assert os.listdir(tmp_path) == []
+    with R.atomic_folder(str(new)) as stage:
+        assert not new.exists()
+        (Path(stage) / "a.png").write_bytes(b"a")
+    assert sorted(os.listdir(new)) == ["a.png"] and os.listdir(tmp_path) == ["plots"]
+    (new / "notes.txt").write_text("mine")
+    with pytest.raises(OSError):
+        with R.atomic_folder(str(new)) as stage:
+            (Path(stage) / "a.png").write_bytes(b"half")
+            raise OSError(errno.ENOSPC, "No space left on device")
+    assert (new / "a.png").read_bytes() == b"a" and sorted(os.listdir(new)) == ["a.png", "notes.txt"]
+    with R.atomic_folder(str(new)) as stage:
+        (Path(stage) / "a.png").write_bytes(b"A")
+        (Path(stage) / "b.png").write_bytes(b"B")
+    assert sorted(os.listdir(new)) == ["a.png", "b.png", "notes.txt"] and (new / "a.png").read_bytes() == b"A"

@@ -410,3 +410,21 @@ def test_code_scenes_are_deterministic_and_legacy_differs():
     assert not torch.equal(a[0].packed(), c[0].packed())
     with pytest.raises(ValueError, match="unknown scene distribution"):
         random_scenes(2, distribution="paper")
+
+
+def test_batch_operations_refuse_what_would_give_an_empty_or_wrong_scene():
+    two = Scene.create(spheres=torch.ones(2, 1, 4), sphere_velocities=torch.ones(2, 1, 3))
+    assert torch.equal(two.index(-1).spheres, two.index(1).spheres)
+    for i in (2, -3, 1.0, True):
+        with pytest.raises(IndexError, match="scene index"):
+            two.index(i)
+    for n in (0, -1, 2.0):
+        with pytest.raises(ValueError, match="batch_size must be an integer >= 1"):
+            two.index(0).repeat(n)
+    for dt in (float("nan"), torch.tensor([0.1, float("inf")])):
+        with pytest.raises(ValueError, match="dt must be finite"):
+            two.advance(dt)
+    with pytest.raises(ValueError, match="batch_size must be an integer >= 0"):
+        Scene.create(batch_size=-1)
+    with pytest.raises(ValueError, match="ground_z 5 is not below ceiling_z 1"):
+        Scene.create(ground_z=5.0, ceiling_z=1.0)

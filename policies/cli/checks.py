@@ -154,8 +154,9 @@ def probability(text) -> float:
 
 
 # -- lists -----------------------------------------------------------------------------------
-def float_list(item: Callable = finite_float, min_items: int = 1) -> Callable[[str], list]:
-    """A comma-separated list whose every entry passes `item` ("4,7,10")."""
+def float_list(item: Callable = finite_float, min_items: int = 1, unique: bool = False) -> Callable[[str], list]:
+    """A comma-separated list whose every entry passes `item` ("4,7,10"); `unique`: no
+    value twice (each would be a row of its own, the same row twice)."""
     def check(text) -> list:
         parts = [s.strip() for s in str(text).split(",")]
         if any(p == "" for p in parts) and str(text).strip() != "":
@@ -169,13 +170,16 @@ def float_list(item: Callable = finite_float, min_items: int = 1) -> Callable[[s
                 out.append(item(p))
             except argparse.ArgumentTypeError as exc:
                 raise argparse.ArgumentTypeError(f"entry {p!r}: {exc}") from None
+        twice = sorted({x for x in out if out.count(x) > 1})
+        if unique and twice:
+            raise argparse.ArgumentTypeError(f"{', '.join(f'{x:g}' for x in twice)} given more than once")
         return out
     check.__name__ = "list"
     return check
 
 
-def int_list(item: Callable = positive_int, min_items: int = 1) -> Callable[[str], list]:
-    return float_list(item, min_items)
+def int_list(item: Callable = positive_int, min_items: int = 1, unique: bool = False) -> Callable[[str], list]:
+    return float_list(item, min_items, unique)
 
 
 def name_list(allowed, min_items: int = 1) -> Callable[[str], list]:
@@ -190,6 +194,9 @@ def name_list(allowed, min_items: int = 1) -> Callable[[str], list]:
         if unknown:
             raise argparse.ArgumentTypeError(
                 f"unknown name(s) {', '.join(unknown)}; choose from {', '.join(known)}")
+        twice = sorted({n for n in names if names.count(n) > 1})
+        if twice:
+            raise argparse.ArgumentTypeError(f"{', '.join(twice)} given more than once")
         return names
     check.__name__ = "names"
     return check

@@ -24,7 +24,7 @@ MAX_EPISODES = 65_536
 """Episodes of one (scene, speed) row are flown as one batch."""
 speed = float_in_range(0.0, MAX_SPEED, low_open=True)
 speed.__doc__ = f"A target speed in (0, {MAX_SPEED:g}] m/s."
-speeds = float_list(speed)
+speeds = float_list(speed, unique=True)
 episodes = int_in_range(1, MAX_EPISODES)
 seed = int_in_range(0, MAX_SEED)
 drone_radius = float_in_range(0.0, 5.0, low_open=True)
@@ -168,6 +168,10 @@ def run(args) -> int:
         if value is not None and args.task != "swap":
             print(f"taichi-quad eval: error: {flag} applies to --task swap, not {args.task}", file=sys.stderr)
             return 2
+    if args.velocity_input != "drift" and (args.drift_bias_walk is not None or args.drift_scale_std is not None):
+        print("taichi-quad eval: error: --drift-bias-walk and --drift-scale-std apply to --velocity-input drift",
+              file=sys.stderr)
+        return 2
     if args.task != "single":
         if args.dynamics is not None:
             print(f"taichi-quad eval: error: --dynamics applies to --task single, not {args.task}", file=sys.stderr)
@@ -177,10 +181,6 @@ def run(args) -> int:
                   file=sys.stderr)
             return 2
         return run_swarm(args)
-    if args.velocity_input != "drift" and (args.drift_bias_walk is not None or args.drift_scale_std is not None):
-        print("taichi-quad eval: error: --drift-bias-walk and --drift-scale-std apply to --velocity-input drift",
-              file=sys.stderr)
-        return 2
     scenes = list(args.scenes or [])
     if args.scenes is None and not args.scene_file:
         scenes = list(DEFAULT_SCENES)

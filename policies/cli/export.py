@@ -5,6 +5,9 @@ import sys
 
 MAX_CHECK_STEPS = 1000
 """The export check replays at most this many recorded steps (a rollout of that length)."""
+OTHER_FORMATS_SUFFIXES = {"onnx": (".pt", ".pth", ".ts", ".torchscript"), "torchscript": (".onnx",)}
+"""--out suffixes that name the other format: `--format torchscript --out policy.onnx`
+would write a file that every ONNX reader rejects."""
 
 
 def add_parser(sub) -> None:
@@ -43,6 +46,10 @@ def run(args) -> int:
         source = resolve_checkpoint(args.checkpoint)
         if os.path.realpath(source) == os.path.realpath(args.out):
             return fail(f"--out {args.out} is the checkpoint being exported; choose another file", 2)
+        suffix = os.path.splitext(args.out)[1].lower()
+        if suffix in OTHER_FORMATS_SUFFIXES[args.format]:
+            return fail(f"--out {args.out} ends in {suffix}, the suffix of the other format, but --format is "
+                        f"{args.format}; choose a matching name", 2)
         if is_ppo(load_checkpoint(source)):
             return fail(f"{args.checkpoint} is a PPO actor's checkpoint; export takes a CRNN policy's "
                         f"(a BPTT run's or a shipped policy)", 2)

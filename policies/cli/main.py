@@ -67,10 +67,13 @@ def run_command(args) -> int:
     """Run the parsed command. Ctrl-C or SIGTERM that the command does not handle itself
     (`train` stops after the iteration and writes its checkpoint) ends it with one line
     on stderr and exit status 130 or 143, never a traceback; so does a write failure,
-    with exit status 4. JSON reports and exported models are written atomically, so
-    none is left half written."""
+    with exit status 4, and a training that diverged inside any command (`demo`,
+    `compare`), with exit status 3. Every output is written atomically, so none is left
+    half written."""
     import signal
     import threading
+
+    from ..runloop import TrainingDiverged, TrainingInterrupted
 
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _raise_terminated) if main_thread else None
@@ -80,6 +83,12 @@ def run_command(args) -> int:
         status, name = INTERRUPTED_STATUS[type(exc)]
         print(f"taichi-quad {args.command}: stopped by {name}", file=sys.stderr)
         return status
+    except TrainingDiverged as exc:
+        print(f"taichi-quad {args.command}: diverged: {exc}", file=sys.stderr)
+        return 3
+    except TrainingInterrupted as exc:  # a training inside the command stopped by a signal, its checkpoint kept
+        print(f"taichi-quad {args.command}: {exc}", file=sys.stderr)
+        return exc.exit_status
     except OSError as exc:  # an output that could not be written (a full disk, a vanished folder)
         where = f"{exc.filename}: " if exc.filename else ""
         print(f"taichi-quad {args.command}: error: {where}{exc.strerror or exc}; outputs are written whole or "

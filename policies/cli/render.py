@@ -107,6 +107,7 @@ def episode_starts(name_or_file: str, drones: int, speed: float, seed: int):
 
 def run(args) -> int:
     from ..checkpoint import load_policy
+    from ..evaluation.evaluate import check_episodes
     from ..evaluation.video import fly, write_video
     from ..progress import progress_bar
 
@@ -119,6 +120,7 @@ def run(args) -> int:
         if args.dynamics is not None:
             cfg = cfg.replace(sim=cfg.sim.replace(dynamics=args.dynamics))
         scene, start, goal, name = episode_starts(args.scene, args.drones, args.speed, args.seed)
+        check_episodes(name, scene, start, goal, args.drone_radius, args.goal_radius, unit="drone")
         if not args.quiet:
             print(f"flying {args.drones} drone(s) in {name} at {args.speed:g} m/s ...", file=sys.stderr, flush=True)
         flight = fly(policy, cfg, scene, start, goal, args.speed, args.seed, args.drone_radius, args.goal_radius,

@@ -142,21 +142,22 @@ def summarize(outcome: EpisodeOutcome) -> dict:
             "height_above_line": float(outcome.height.mean())}
 
 
-def check_episodes(name: str, scene, start, goal, drone_radius: float, goal_radius: float) -> None:
+def check_episodes(name: str, scene, start, goal, drone_radius: float, goal_radius: float,
+                   unit: str = "episode") -> None:
     """ValueError if an episode could not be flown as asked: its start already within the
     goal radius (success at step 0) or within the drone radius of an obstacle (a
-    collision at step 0)."""
+    collision at step 0). `unit` names a row of `start` in the message."""
     near_goal = (start - goal).norm(dim=1) < goal_radius
     if bool(near_goal.any()):
         i = int(near_goal.nonzero()[0, 0])
-        raise ValueError(f"{name}: the start of episode {i} lies within the goal radius {goal_radius:g} m of its "
+        raise ValueError(f"{name}: the start of {unit} {i} lies within the goal radius {goal_radius:g} m of its "
                          f"goal ({(start[i] - goal[i]).norm():.2f} m away); move the goal or pass --goal-radius")
     clearance = obstacle_distance(scene.to(start.dtype), start[:, None, :].contiguous(), signed=True)[:, 0]
     blocked = clearance < drone_radius
     if bool(blocked.any()):
         i = int(blocked.nonzero()[0, 0])
         where = "inside an obstacle" if clearance[i] < 0 else f"{clearance[i]:.2f} m from an obstacle"
-        raise ValueError(f"{name}: the start of episode {i} lies {where} (the drone radius is {drone_radius:g} m)")
+        raise ValueError(f"{name}: the start of {unit} {i} lies {where} (the drone radius is {drone_radius:g} m)")
 
 
 def scene_batches(scenes, scene_files, episodes: int, speed: float, seed: int):
@@ -187,6 +188,9 @@ def evaluate(checkpoint: str, scenes=DEFAULT_SCENES, scene_files=(), speeds=DEFA
     if dynamics is not None:
         cfg = cfg.replace(sim=cfg.sim.replace(dynamics=dynamics))
     feed = {"velocity_input": resolve_velocity_input(policy.use_velocity, velocity_input), "drift": drift}
+    for speed in speeds:  # the scene files' episodes, before any is flown
+        for name, scene, start, goal in scene_batches((), scene_files, episodes, speed, seed):
+            check_episodes(name, scene, start, goal, drone_radius, goal_radius)
     results, examples = [], {}
     for speed in speeds:
         for name, scene, start, goal in scene_batches(scenes, scene_files, episodes, speed, seed):
