@@ -609,3 +609,13 @@ def test_a_training_inside_any_command_ends_with_trains_statuses(capsys, raised,
     assert run_command(argparse.Namespace(command="demo", func=command)) == status
     line = one_line_error(capsys.readouterr().err)
     assert line.startswith("taichi-quad demo: ") and words in line
+
+
+def test_the_exit_status_table_covers_every_command():
+    from policies.cli.main import build_parser
+
+    with open(os.path.join(ROOT, "docs", "exit-statuses.md")) as f:
+        rows = [line for line in f if line.startswith("| `")]
+    documented = {row.split("`")[1] for row in rows}
+    commands = set(build_parser()._subparsers._group_actions[0].choices)
+    assert commands == documented, (commands - documented, documented - commands)
