@@ -32,7 +32,7 @@ from .bptt.iteration import initial_policy, make_optimizer, train_iteration
 from .checkpoint import save_checkpoint
 from .evaluation.evaluate import DEFAULT_SPEEDS, evaluate_batch, summarize
 from .evaluation.protocol import PROTOCOL
-from .runfolder import atomic_folder, atomic_write_text
+from .runfolder import RunLock, atomic_folder, atomic_write_text
 from .runloop import Checkpointer, MetricsLog, RunLoop, StopSignals, TrainingInterrupted, check_divergence
 
 METHODS = ("bptt_decay", "bptt_no_decay", "ppo")
@@ -340,7 +340,8 @@ def compare(cfg: TrainConfig, budget: int, out_dir: str, eval_every: int, episod
             curves[method] = run_ppo(cfg, ppo, iters, eval_at, evaluate_fn, folder, progress, curve, start)
         else:
             run_cfg = cfg if method == "bptt_decay" else cfg.replace(sim=cfg.sim.replace(decay_alpha=0.0))
-            curves[method] = run_bptt(run_cfg, iters, eval_at, evaluate_fn, folder, progress, curve, start)
+            with RunLock(folder):  # a second compare training this method here is refused (PPO's run locks itself)
+                curves[method] = run_bptt(run_cfg, iters, eval_at, evaluate_fn, folder, progress, curve, start)
         wall[method] = curve.wall_s()
         atomic_json(os.path.join(folder, "curve.json"), {"curve": curves[method], "wall_s": wall[method],
                                                          "setup": setup})

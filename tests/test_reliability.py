@@ -619,3 +619,33 @@ def test_the_exit_status_table_covers_every_command():
     documented = {row.split("`")[1] for row in rows}
     commands = set(build_parser()._subparsers._group_actions[0].choices)
     assert commands == documented, (commands - documented, documented - commands)
+
+
+def test_compare_refuses_a_method_folder_that_another_run_holds(tmp_path, capsys):
+    from policies.runfolder import RunLock
+
+    folder = tmp_path / "cmp" / "bptt_decay"
+    folder.mkdir(parents=True)
+    with RunLock(str(folder)):
+        status = cli_main(["compare", "--budget", "48", "--preset", "tiny", "--methods", "bptt_decay",
+                           "--episodes", "1", "--out", str(tmp_path / "cmp")])
+        assert status == 2
+        assert "in use by another run" in one_line_error(capsys.readouterr().err)
+        assert sorted(os.listdir(folder)) == [LOCK_NAME]
+
+
+@pytest.mark.slow
+def test_sigterm_while_render_writes_its_video_leaves_the_previous_one_and_no_partial_file(tmp_path):
+    pytest.importorskip("imageio_ffmpeg")
+    out = tmp_path / "flight.mp4"
+    out.write_bytes(b"the previous video")
+    proc = popen(["render", "single_agent", "--out", out, "--width", "640", "--height", "480", "--quiet"])
+    t0 = time.time()
+    while not [n for n in os.listdir(tmp_path) if n != "flight.mp4"]:  # the partial video, being written
+        assert proc.poll() is None and time.time() - t0 < 120, proc.communicate()
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, err
+    assert "Traceback" not in err and err.strip().splitlines()[-1].endswith("stopped by SIGTERM")
+    assert out.read_bytes() == b"the previous video" and os.listdir(tmp_path) == ["flight.mp4"]
