@@ -56,6 +56,25 @@ def popen(args, **kw):
                             stderr=subprocess.PIPE, text=True, **kw)
 
 
+def wait_for_signal_handler(proc, sig, timeout=120):
+    """Wait until `proc` catches `sig` (Linux: its /proc status; elsewhere a fixed wait):
+    a command installs its SIGTERM handler when it starts its work, past the imports,
+    which take seconds more on a loaded machine."""
+    status = f"/proc/{proc.pid}/status"
+    if not os.path.exists(status):
+        time.sleep(6)
+        return
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        assert proc.poll() is None, proc.communicate()
+        with open(status) as f:
+            caught = next(int(line.split()[1], 16) for line in f if line.startswith("SigCgt:"))
+        if caught >> (sig - 1) & 1:
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"the command did not catch {sig.name} within {timeout} s")
+
+
 def wait_for_lines(path, n, proc, timeout=90):
     t0 = time.time()
     while time.time() - t0 < timeout:
@@ -381,7 +400,8 @@ def test_a_signal_ends_eval_with_one_line_and_no_json(tmp_path, sig, status):
     out = tmp_path / "eval.json"
     proc = popen(["eval", "single_agent", "--speeds", "4,7,10,13", "--episodes", "256", "--quiet",
                   "--json", out])
-    time.sleep(6)  # past the imports, flying
+    wait_for_signal_handler(proc, signal.SIGTERM)  # past the imports: run_command holds SIGTERM
+    time.sleep(1)  # flying
     assert proc.poll() is None, proc.communicate()
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=120)
@@ -581,13 +601,16 @@ def test_render_refuses_a_start_in_an_obstacle_or_at_the_goal_as_eval_does(tmp_p
     (["export", "single_agent", "--format", "torchscript", "--out", "{T}/policy.onnx"], "the other format"),
     (["calibrate", "{T}", "--out", "{T}/cal"], "is a folder"),
     (["calibrate", "{T}/binary.csv", "--out", "{T}/cal"], "binary.csv' is not UTF-8"),
+    (["eval", "single_agent", "--scenes", "forest", "--scene-file", "{T}/forest.json", "--json", "{T}/e.json"],
+     "names its scene 'forest', as another scene"),
 ])
 def test_an_input_that_cannot_take_effect_is_refused_in_one_line(tmp_path, capsys, argv, words):
     (tmp_path / "binary.csv").write_bytes(b"\xff\xfe\x00t,thrust_x")
+    (tmp_path / "forest.json").write_text(json.dumps({"start": [0, 0, 1.5], "goal": [20, 0, 1.5]}))
     argv = [a.replace("{T}", str(tmp_path)) for a in argv]
     assert exit_status(lambda: cli_main(argv + ["--quiet"] * (argv[0] == "eval"))) == 2
     assert words in one_line_error(capsys.readouterr().err)
-    assert sorted(os.listdir(tmp_path)) == ["binary.csv"]
+    assert sorted(os.listdir(tmp_path)) == ["binary.csv", "forest.json"]
 
 
 @pytest.mark.parametrize("raised, status, words", [

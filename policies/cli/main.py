@@ -40,8 +40,11 @@ def build_parser() -> CLIParser:
     return parser
 
 
-class Terminated(Exception):
-    """SIGTERM, raised where the command was (as SIGINT raises KeyboardInterrupt)."""
+class Terminated(BaseException):
+    """SIGTERM, raised where the command was (as SIGINT raises KeyboardInterrupt). A
+    BaseException as KeyboardInterrupt is, so that no library's `except Exception` takes
+    it for its own error (Taichi turns one raised while it compiles a kernel into a
+    TaichiCompilationError)."""
 
 
 def _raise_terminated(signum, frame):

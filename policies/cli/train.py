@@ -87,8 +87,9 @@ def _run(args) -> int:
     return 0
 
 
-class _Terminated(Exception):
-    pass
+class _Terminated(BaseException):
+    """SIGTERM before the training loop takes the signals; a BaseException, as
+    `main.Terminated` is."""
 
 
 def _terminate(signum, frame):

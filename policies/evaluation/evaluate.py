@@ -188,9 +188,16 @@ def evaluate(checkpoint: str, scenes=DEFAULT_SCENES, scene_files=(), speeds=DEFA
     if dynamics is not None:
         cfg = cfg.replace(sim=cfg.sim.replace(dynamics=dynamics))
     feed = {"velocity_input": resolve_velocity_input(policy.use_velocity, velocity_input), "drift": drift}
+    names = list(scenes)
     for speed in speeds:  # the scene files' episodes, before any is flown
-        for name, scene, start, goal in scene_batches((), scene_files, episodes, speed, seed):
+        for (name, scene, start, goal), path in zip(scene_batches((), scene_files, episodes, speed, seed),
+                                                    scene_files, strict=True):
             check_episodes(name, scene, start, goal, drone_radius, goal_radius)
+            if speed == speeds[0]:
+                if name in names:  # its rows and figures would be taken for the other's
+                    raise ValueError(f"scene file {path!r} names its scene {name!r}, as another scene of this "
+                                     f"evaluation does; give each scene its own name")
+                names.append(name)
     results, examples = [], {}
     for speed in speeds:
         for name, scene, start, goal in scene_batches(scenes, scene_files, episodes, speed, seed):
