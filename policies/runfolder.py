@@ -11,6 +11,10 @@
 - Temporary files of writes that were killed halfway are removed when a run starts.
 - `metrics.jsonl` is cut back to the resumed iteration; a torn final line (a write cut
   off by a kill or a full disk) is dropped.
+
+Also here, for the outputs of every command: `atomic_write_text`, `atomic_output` (a file
+written under a temporary name and renamed into place when complete) and `atomic_folder`
+(a folder's files staged and moved into place together).
 """
 from __future__ import annotations
 
