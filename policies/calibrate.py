@@ -113,12 +113,21 @@ def rotation_to_quaternion(R: torch.Tensor) -> torch.Tensor:
 def read_log(path: str, gravity: float = GRAVITY) -> FlightLog:
     """Read a flight log CSV (format in the module docstring); a bad file raises
     ValueError naming the file and the problem."""
+    if os.path.isdir(path):
+        raise ValueError(f"flight log {path!r} is a folder, not a CSV file")
     if not os.path.isfile(path):
         raise ValueError(f"flight log {path!r} does not exist")
-    with open(path, newline="") as f:
-        reader = csv.DictReader(f)
-        header = reader.fieldnames or []
-        rows = list(reader)
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as f:
+            reader = csv.DictReader(f)
+            header = reader.fieldnames or []
+            rows = list(reader)
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"flight log {path!r} is not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    except csv.Error as exc:
+        raise ValueError(f"flight log {path!r} is not a readable CSV file: {exc}") from None
+    except OSError as exc:
+        raise ValueError(f"flight log {path!r} cannot be read: {exc.strerror or exc}") from None
     if set(THRUST_COLUMNS) <= set(header):
         command_columns, offset = THRUST_COLUMNS, 0.0
     elif set(ACC_COLUMNS) <= set(header):
@@ -431,15 +440,18 @@ def calibrate(log_path: str, out_dir: str, grid_points: int = GRID_POINTS, grid_
                  for f in (grid, grad)},
         "gradient_runs_to_grid_rmse": runs_to_reach(grad, lambda h: h["rmse"], grid.rmse),
     }
-    os.makedirs(out_dir, exist_ok=True)
-    runfolder.atomic_write_text(os.path.join(out_dir, "calibration.json"), json.dumps(report, indent=2))
-    report["figure"] = velocity_figure(log, grid, grad, os.path.join(out_dir, "velocity_fit.png"), sim)
+    report["figure"] = os.path.join(out_dir, "velocity_fit.png")
+    with runfolder.atomic_folder(out_dir) as stage:  # the calibration and its figure, all or none
+        velocity_figure(log, grid, grad, os.path.join(stage, "velocity_fit.png"), sim)
+        runfolder.atomic_write_text(os.path.join(stage, "calibration.json"), json.dumps(report, indent=2))
     return report
 
 
 def velocity_figure(log: FlightLog, grid: Fit, grad: Fit, path: str, sim: SimConfig) -> str:
     """Logged velocity (dots) against the velocity simulated with each fit, per axis and speed."""
     import matplotlib.pyplot as plt
+
+    from .evaluation.figures import save_figure
 
     theta = torch.tensor([[f.parameters[n] for n in PARAMETERS] for f in (grid, grad)], dtype=torch.float64)
     with torch.no_grad():
@@ -457,9 +469,7 @@ def velocity_figure(log: FlightLog, grid: Fit, grad: Fit, path: str, sim: SimCon
     axes[-1].set_xlabel("time (s)")
     fig.suptitle("Simulated against logged velocity")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=110)
 
 
 if __name__ == "__main__":

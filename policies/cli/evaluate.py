@@ -24,7 +24,7 @@ MAX_EPISODES = 65_536
 """Episodes of one (scene, speed) row are flown as one batch."""
 speed = float_in_range(0.0, MAX_SPEED, low_open=True)
 speed.__doc__ = f"A target speed in (0, {MAX_SPEED:g}] m/s."
-speeds = float_list(speed)
+speeds = float_list(speed, unique=True)
 episodes = int_in_range(1, MAX_EPISODES)
 seed = int_in_range(0, MAX_SEED)
 drone_radius = float_in_range(0.0, 5.0, low_open=True)
@@ -156,13 +156,25 @@ def run_evaluation(checkpoint, scenes, scene_files, speeds, episodes, seed, plot
 
 def run(args) -> int:
     from ..evaluation.evaluate import DEFAULT_SCENES, DEFAULT_SPEEDS, format_table
+    from .checks import overwrite_error, same_path
 
     if device_refused(args, "eval"):
+        return 2
+    why = overwrite_error({"--json": args.json, "--plots": args.plots},
+                          {"CKPT": args.checkpoint, "--scene-file": args.scene_file})
+    if why is None and args.json and args.plots and same_path(args.json, args.plots):
+        why = f"--json {args.json} is also --plots; the report needs a file of its own"
+    if why:
+        print(f"taichi-quad eval: error: {why}", file=sys.stderr)
         return 2
     for flag, value in (("--gate-side", args.gate_side), ("--swap-reference", args.swap_reference)):
         if value is not None and args.task != "swap":
             print(f"taichi-quad eval: error: {flag} applies to --task swap, not {args.task}", file=sys.stderr)
             return 2
+    if args.velocity_input != "drift" and (args.drift_bias_walk is not None or args.drift_scale_std is not None):
+        print("taichi-quad eval: error: --drift-bias-walk and --drift-scale-std apply to --velocity-input drift",
+              file=sys.stderr)
+        return 2
     if args.task != "single":
         if args.dynamics is not None:
             print(f"taichi-quad eval: error: --dynamics applies to --task single, not {args.task}", file=sys.stderr)
@@ -172,10 +184,6 @@ def run(args) -> int:
                   file=sys.stderr)
             return 2
         return run_swarm(args)
-    if args.velocity_input != "drift" and (args.drift_bias_walk is not None or args.drift_scale_std is not None):
-        print("taichi-quad eval: error: --drift-bias-walk and --drift-scale-std apply to --velocity-input drift",
-              file=sys.stderr)
-        return 2
     scenes = list(args.scenes or [])
     if args.scenes is None and not args.scene_file:
         scenes = list(DEFAULT_SCENES)

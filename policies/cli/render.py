@@ -9,7 +9,7 @@ import sys
 from taichi_quad import scene_family_names
 from taichi_quad.config import DYNAMICS_MODELS
 
-from .checks import int_in_range, writable_file_path
+from .checks import int_in_range, overwrite_error, writable_file_path
 from .evaluate import MAX_SPEED, add_episode_options, speed
 from .options import add_command, add_device, add_quiet
 from .pretrained import checkpoint_argument
@@ -109,9 +109,14 @@ def episode_starts(name_or_file: str, drones: int, speed: float, seed: int):
 def run(args) -> int:
     from ..checkpoint import load_policy
     from ..device import use_device
+    from ..evaluation.evaluate import check_episodes
     from ..evaluation.video import fly, write_video
     from ..progress import progress_bar
 
+    why = overwrite_error({"--out": args.out}, {"CKPT": args.checkpoint, "--scene": args.scene})
+    if why:
+        print(f"taichi-quad render: error: {why}", file=sys.stderr)
+        return 2
     try:
         device = use_device(args.device)
         policy, cfg = load_policy(args.checkpoint)
@@ -119,6 +124,7 @@ def run(args) -> int:
         if args.dynamics is not None:
             cfg = cfg.replace(sim=cfg.sim.replace(dynamics=args.dynamics))
         scene, start, goal, name = episode_starts(args.scene, args.drones, args.speed, args.seed)
+        check_episodes(name, scene, start, goal, args.drone_radius, args.goal_radius, unit="drone")
         if not args.quiet:
             print(f"flying {args.drones} drone(s) in {name} at {args.speed:g} m/s ...", file=sys.stderr, flush=True)
         flight = fly(policy, cfg, scene, start, goal, args.speed, args.seed, args.drone_radius, args.goal_radius,

@@ -149,14 +149,15 @@ def summarize(outcome: EpisodeOutcome) -> dict:
             "height_above_line": float(outcome.height.mean())}
 
 
-def check_episodes(name: str, scene, start, goal, drone_radius: float, goal_radius: float) -> None:
+def check_episodes(name: str, scene, start, goal, drone_radius: float, goal_radius: float,
+                   unit: str = "episode") -> None:
     """ValueError if an episode could not be flown as asked: its start already within the
     goal radius (success at step 0) or within the drone radius of an obstacle (a
-    collision at step 0)."""
+    collision at step 0). `unit` names a row of `start` in the message."""
     near_goal = (start - goal).norm(dim=1) < goal_radius
     if bool(near_goal.any()):
         i = int(near_goal.nonzero()[0, 0])
-        raise ValueError(f"{name}: the start of episode {i} lies within the goal radius {goal_radius:g} m of its "
+        raise ValueError(f"{name}: the start of {unit} {i} lies within the goal radius {goal_radius:g} m of its "
                          f"goal ({(start[i] - goal[i]).norm():.2f} m away); move the goal or pass --goal-radius")
     device = tq_device()
     clearance = obstacle_distance(scene.to(start.dtype, device), start[:, None, :].to(device).contiguous(),
@@ -165,7 +166,7 @@ def check_episodes(name: str, scene, start, goal, drone_radius: float, goal_radi
     if bool(blocked.any()):
         i = int(blocked.nonzero()[0, 0])
         where = "inside an obstacle" if clearance[i] < 0 else f"{clearance[i]:.2f} m from an obstacle"
-        raise ValueError(f"{name}: the start of episode {i} lies {where} (the drone radius is {drone_radius:g} m)")
+        raise ValueError(f"{name}: the start of {unit} {i} lies {where} (the drone radius is {drone_radius:g} m)")
 
 
 def scene_batches(scenes, scene_files, episodes: int, speed: float, seed: int):
@@ -200,6 +201,16 @@ def evaluate(checkpoint: str, scenes=DEFAULT_SCENES, scene_files=(), speeds=DEFA
     if dynamics is not None:
         cfg = cfg.replace(sim=cfg.sim.replace(dynamics=dynamics))
     feed = {"velocity_input": resolve_velocity_input(policy.use_velocity, velocity_input), "drift": drift}
+    names = list(scenes)
+    for speed in speeds:  # the scene files' episodes, before any is flown
+        for (name, scene, start, goal), path in zip(scene_batches((), scene_files, episodes, speed, seed),
+                                                    scene_files, strict=True):
+            check_episodes(name, scene, start, goal, drone_radius, goal_radius)
+            if speed == speeds[0]:
+                if name in names:  # its rows and figures would be taken for the other's
+                    raise ValueError(f"scene file {path!r} names its scene {name!r}, as another scene of this "
+                                     f"evaluation does; give each scene its own name")
+                names.append(name)
     results, examples = [], {}
     for speed in speeds:
         for name, scene, start, goal in scene_batches(scenes, scene_files, episodes, speed, seed):
@@ -229,17 +240,23 @@ MAP_EPISODES = 12
 def write_plots(plots_dir: str, report: dict, examples: dict, policy, cfg, seed: int,
                 drone_radius: float, goal_radius: float, **feed) -> list[str]:
     """Fly the episodes the figures show (with `feed`: evaluate_batch's velocity_input and
-    drift) and write them into `plots_dir`; returns the paths."""
+    drift) and write them into `plots_dir`, all or none (`runfolder.atomic_folder`);
+    returns the paths."""
+    with runfolder.atomic_folder(plots_dir) as stage:
+        names = _draw_plots(stage, report, examples, policy, cfg, seed, drone_radius, goal_radius, **feed)
+    return [os.path.join(plots_dir, name) for name in names]
+
+
+def _draw_plots(folder: str, report: dict, examples: dict, policy, cfg, seed: int,
+                drone_radius: float, goal_radius: float, **feed) -> list[str]:
+    """`write_plots` into `folder`; returns the file names."""
     from . import figures
 
-    os.makedirs(plots_dir, exist_ok=True)
     written = []
 
     def save(fig, name):
-        path = os.path.join(plots_dir, name)
-        fig.savefig(path, dpi=110, bbox_inches="tight")
-        figures.plt.close(fig)
-        written.append(path)
+        figures.save_figure(fig, os.path.join(folder, name), dpi=110, bbox_inches="tight")
+        written.append(name)
 
     save(figures.success_speed_figure(report), "success_speed.png")
     for (name, speed), (scene, traj, _) in examples.items():
@@ -261,8 +278,9 @@ def write_plots(plots_dir: str, report: dict, examples: dict, policy, cfg, seed:
     one = scene.index(0)
     traj, _, _ = evaluate_batch(policy, cfg, one, first.start[:1], first.goal[:1], speed, seed, drone_radius,
                                 goal_radius, record_depth=True, **feed)
-    gif = os.path.join(plots_dir, f"first_person_{name}_{speed:g}ms.gif")
-    written.append(figures.first_person_gif(gif, traj, one))
+    gif = f"first_person_{name}_{speed:g}ms.gif"
+    figures.first_person_gif(os.path.join(folder, gif), traj, one)
+    written.append(gif)
     save(figures.time_series_figure(traj), f"time_series_{name}_{speed:g}ms.png")
     return written
 
