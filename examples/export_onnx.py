@@ -9,7 +9,7 @@ import numpy as np
 import onnxruntime
 
 from policies.checkpoint import load_policy
-from policies.export import export_policy
+from policies.deploy.export import export_policy
 
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 parser.add_argument("--policy", default="single_agent", help="a checkpoint file or a shipped policy's name")

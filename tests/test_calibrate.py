@@ -6,8 +6,8 @@ import json
 import pytest
 import torch
 
-from policies import calibrate as cal
 from policies.cli.main import main
+from policies.deploy import calibrate as cal
 from taichi_quad import SimConfig
 from taichi_quad import dynamics as dyn
 

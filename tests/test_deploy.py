@@ -7,8 +7,8 @@ import torch
 
 from policies.checkpoint import load_policy
 from policies.deploy import Pilot
+from policies.deploy.export import SHIPPED_POLICY
 from policies.evaluation.evaluate import evaluate_batch
-from policies.export import SHIPPED_POLICY
 from taichi_quad import QuadEnv, scene_family
 
 SPEED = 7.0

@@ -5,7 +5,7 @@ import torch
 
 from policies.checkpoint import load_policy
 from policies.cli.main import main
-from policies.export import (
+from policies.deploy.export import (
     INPUT_NAMES,
     MATCH_TOLERANCE,
     OUTPUT_NAMES,
@@ -105,7 +105,7 @@ def test_a_failed_check_keeps_the_existing_output_and_leaves_no_partial_file(tmp
     pytest.importorskip("onnxruntime")
     out = tmp_path / "keep.onnx"
     out.write_bytes(b"a good model")
-    monkeypatch.setattr("policies.export.max_difference", lambda *a, **k: float("nan"))
+    monkeypatch.setattr("policies.deploy.export.max_difference", lambda *a, **k: float("nan"))
     assert main(["export", "single_agent", "--format", "onnx", "--out", str(out), "--check-steps", "2"]) == 1
     err = capsys.readouterr().err
     assert "was not written" in err and "wrote" not in err

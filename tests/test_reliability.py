@@ -466,7 +466,7 @@ def test_a_full_disk_ends_eval_with_one_line_and_exit_4(tmp_path, monkeypatch, c
 
 
 # -- outputs of every command: checked before work, whole or absent, never over an input ----------------
-CALIBRATION_LOG = os.path.join(ROOT, "policies", "calibration", "example_log.csv")
+CALIBRATION_LOG = os.path.join(ROOT, "policies", "deploy", "calibration", "example_log.csv")
 
 
 def unwritable_place(tmp_path) -> str:

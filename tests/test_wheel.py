@@ -51,7 +51,7 @@ def test_wheel_ships_the_current_policies_their_cards_and_evaluations(wheel):
             assert (f"policies/pretrained/{name}{suffix}" in names) != superseded, (name, suffix)
     assert "policies/pretrained/eval.json" in names and "policies/pretrained/no_odom.eval.json" in names
     assert any(n.startswith("taichi_quad/scenes/") and n.endswith(".json") for n in names)
-    assert "policies/calibration/example_log.csv" in names
+    assert "policies/deploy/calibration/example_log.csv" in names
     assert "policies/gym_task.py" in names and "taichi_quad/_sb3.py" in names
 
 

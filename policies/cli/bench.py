@@ -270,7 +270,7 @@ def bench_policy() -> dict:
     from taichi_quad import SimConfig
 
     from ..checkpoint import load_policy
-    from ..export import SHIPPED_POLICY, PolicyStep, example_inputs, export_policy, exported_runner
+    from ..deploy.export import SHIPPED_POLICY, PolicyStep, example_inputs, export_policy, exported_runner
 
     budget_ms = 1e3 * SimConfig().dt
     policy, _ = load_policy(SHIPPED_POLICY)

@@ -15,7 +15,7 @@ MAX_GRID_POINTS, MAX_GRID_LEVELS, MAX_RUNS = 12, 10, 1000
 
 
 def add_parser(sub) -> None:
-    from ..calibrate import GRADIENT_MAX_RUNS, GRID_LEVELS, GRID_POINTS
+    from ..deploy.calibrate import GRADIENT_MAX_RUNS, GRID_LEVELS, GRID_POINTS
 
     p = sub.add_parser("calibrate", help="fit drag, latency and thrust scale to a flight log (CSV)")
     p.add_argument("log", metavar="LOG.csv",
@@ -33,7 +33,7 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from ..calibrate import PARAMETERS, calibrate
+    from ..deploy.calibrate import PARAMETERS, calibrate
 
     why = overwrite_error({"--out": [os.path.join(args.out, name) for name in OUTPUTS]}, {"LOG.csv": args.log})
     if why:

@@ -11,7 +11,7 @@ would write a file that every ONNX reader rejects."""
 
 
 def add_parser(sub) -> None:
-    from ..export import FORMATS, MATCH_TOLERANCE
+    from ..deploy.export import FORMATS, MATCH_TOLERANCE
     from .checks import int_in_range, writable_file_path
 
     p = sub.add_parser("export", help="write one policy step of a checkpoint as ONNX or TorchScript")
@@ -34,7 +34,7 @@ def run(args) -> int:
     import os
 
     from ..checkpoint import is_ppo, load_checkpoint, load_policy
-    from ..export import MATCH_TOLERANCE, export_policy, max_difference, record_steps
+    from ..deploy.export import MATCH_TOLERANCE, export_policy, max_difference, record_steps
     from ..shipped import resolve_checkpoint
 
     def fail(message: str, status: int) -> int:

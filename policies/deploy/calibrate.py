@@ -35,7 +35,7 @@ from taichi_quad import QuadEnv, SimConfig
 from taichi_quad import dynamics as dyn
 from taichi_quad.config import GRAVITY
 
-from . import runfolder
+from .. import runfolder
 
 PARAMETERS = ("drag_quadratic", "drag_linear", "latency_lambda", "thrust_scale")
 """The identified parameters: theta_1 (1/m), theta_2 (1/s), lambda (1/s), s = 1 + eps_thrust."""
@@ -451,7 +451,7 @@ def velocity_figure(log: FlightLog, grid: Fit, grad: Fit, path: str, sim: SimCon
     """Logged velocity (dots) against the velocity simulated with each fit, per axis and speed."""
     import matplotlib.pyplot as plt
 
-    from .evaluation.figures import save_figure
+    from ..evaluation.figures import save_figure
 
     theta = torch.tensor([[f.parameters[n] for n in PARAMETERS] for f in (grid, grad)], dtype=torch.float64)
     with torch.no_grad():

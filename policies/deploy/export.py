@@ -3,7 +3,7 @@
 The exported step is the network alone: depth input, state vector and hidden state in;
 the head's acceleration command, its velocity estimate (both in the yaw-aligned frame Y)
 and the new hidden state out. Building the state vector and turning the command into
-the world-frame thrust acceleration stay in `policies.observation` (see `policies.deploy`).
+the world-frame thrust acceleration stay in `policies.observation` (see `policies.deploy.pilot`).
 
 Inputs and outputs (batch dimension N, dynamic; float32):
 
@@ -28,9 +28,9 @@ from torch import nn
 from taichi_quad import QuadEnv, scene_family
 from taichi_quad.render import DEPTH_CLAMP, DEPTH_INPUT_OFFSET, DEPTH_INPUT_SCALE, POLICY_POOL, depth_to_policy_input
 
-from .network import FEATURE_DIM, CRNNPolicy
-from .observation import state_dim
-from .rollout import rollout
+from ..network import FEATURE_DIM, CRNNPolicy
+from ..observation import state_dim
+from ..rollout import rollout
 
 FORMATS = ("onnx", "torchscript")
 ONNX_OPSET = 17
@@ -39,7 +39,8 @@ RAW_DEPTH_INPUT_NAME = "depth_m"
 OUTPUT_NAMES = ("command", "velocity_estimate", "hidden_out")
 MATCH_TOLERANCE = 1e-5
 """Largest accepted |exported - PyTorch| on any output of a recorded step."""
-SHIPPED_POLICY = os.path.join(os.path.dirname(os.path.abspath(__file__)), "pretrained", "single_agent.pt")
+PACKAGE_DIR = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SHIPPED_POLICY = os.path.join(PACKAGE_DIR, "pretrained", "single_agent.pt")
 """The checkpoint shipped with the package (its model card: policies/pretrained/single_agent.md)."""
 RECORD_SCENE = "forest"
 RECORD_SPEED = 7.0

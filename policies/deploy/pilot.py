@@ -24,10 +24,10 @@ import torch
 from taichi_quad import depth_to_policy_input
 from taichi_quad.render import DEPTH_CLAMP
 
-from .checkpoint import load_policy
-from .network import CRNNPolicy
-from .observation import clip_speed, policy_state, target_velocity, yaw_frame
-from .rollout import policy_action
+from ..checkpoint import load_policy
+from ..network import CRNNPolicy
+from ..observation import clip_speed, policy_state, target_velocity, yaw_frame
+from ..rollout import policy_action
 
 ROTATION_TOLERANCE = 1e-3
 """An attitude R is a rotation matrix when |R^T R - I| and |det R - 1| stay below this."""
