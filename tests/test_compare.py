@@ -10,7 +10,7 @@ pytest.importorskip("stable_baselines3")
 
 from policies.bptt.config import preset  # noqa: E402
 from policies.cli.main import main  # noqa: E402
-from policies.compare import METHODS, compare, samples_to_reach  # noqa: E402
+from policies.evaluation.compare import METHODS, compare, samples_to_reach  # noqa: E402
 
 
 @pytest.mark.slow
@@ -92,7 +92,7 @@ def test_a_finished_curve_of_the_same_setup_is_read_not_trained_again(tmp_path):
 
 
 def test_a_curve_written_before_a_new_config_field_matches_when_the_field_holds_its_default():
-    from policies.compare import method_setup, same_setup
+    from policies.evaluation.compare import method_setup, same_setup
     from policies.ppo.config import PPOConfig
 
     cfg = preset("tiny")
@@ -109,7 +109,7 @@ def test_a_curve_written_before_a_new_config_field_matches_when_the_field_holds_
 
 
 def test_a_ppo_curve_from_before_ppo_drew_the_configs_scenes_matches_only_where_they_are_the_defaults():
-    from policies.compare import method_setup, same_setup
+    from policies.evaluation.compare import method_setup, same_setup
     from policies.ppo.config import PPOConfig
 
     for name, matches in (("quick", True), ("single-agent", False)):
@@ -155,7 +155,7 @@ def test_ppo_minibatches_that_do_not_divide_the_rollout_fail_before_training(tmp
 
 
 def test_reward_plateau_tells_a_flat_tail_from_a_rising_one():
-    from policies.compare import reward_plateau
+    from policies.evaluation.compare import reward_plateau
     rising = [float(i) for i in range(100)]                       # gains as much at the end as anywhere
     saturating = [1.0 - 0.9 ** i for i in range(100)]             # the last tenth gains ~0.003 of ~1
     assert not reward_plateau(rising)["flattened"]
@@ -179,7 +179,7 @@ def test_reward_plateau_tells_a_flat_tail_from_a_rising_one():
 def test_figure_adds_the_reward_panel_when_ppo_has_a_plateau(tmp_path):
     from PIL import Image
 
-    from policies.compare import figure, reward_plateau
+    from policies.evaluation.compare import figure, reward_plateau
     curves = {m: [[0, 0.0, None], [100, 0.5, 2.0], [200, 0.6, 2.1]] for m in METHODS}
     rewards = [-5.0 + 0.1 * k for k in range(40)]
     result = {"curves": curves, "samples_to_reach_ppo_best": {m: 200 for m in METHODS}}

@@ -7,7 +7,7 @@ from ..bptt.config import PRESETS, preset
 
 
 def add_parser(sub) -> None:
-    from ..compare import METHODS
+    from ..evaluation.compare import METHODS
     from .checks import float_in_range, int_in_range, name_list, positive_int, seed, writable_dir_path
     from .options import add_device
 
@@ -40,7 +40,7 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from ..compare import compare
+    from ..evaluation.compare import compare
     from ..evaluation.evaluate import DEFAULT_SPEEDS
     from ..runloop import TrainingInterrupted
 

@@ -28,14 +28,14 @@ import torch
 from taichi_quad import device as tq_device
 from taichi_quad import scene_family
 
-from .bptt.config import TrainConfig
-from .bptt.iteration import initial_policy, make_optimizer, train_iteration
-from .checkpoint import save_checkpoint
-from .device import use_device
-from .evaluation.evaluate import DEFAULT_SPEEDS, evaluate_batch, summarize
-from .evaluation.protocol import PROTOCOL
-from .runfolder import RunLock, atomic_folder, atomic_write_text
-from .runloop import Checkpointer, MetricsLog, RunLoop, StopSignals, TrainingInterrupted, check_divergence
+from ..bptt.config import TrainConfig
+from ..bptt.iteration import initial_policy, make_optimizer, train_iteration
+from ..checkpoint import save_checkpoint
+from ..device import use_device
+from ..runfolder import RunLock, atomic_folder, atomic_write_text
+from ..runloop import Checkpointer, MetricsLog, RunLoop, StopSignals, TrainingInterrupted, check_divergence
+from .evaluate import DEFAULT_SPEEDS, evaluate_batch, summarize
+from .protocol import PROTOCOL
 
 METHODS = ("bptt_decay", "bptt_no_decay", "ppo")
 LABELS = {"bptt_decay": "BPTT with decay", "bptt_no_decay": "BPTT (alpha = 0)", "ppo": "PPO"}
@@ -84,7 +84,7 @@ def resume_point(folder: str, setup: dict, samples_per_iter: int, method: str) -
     checkpoint.pt and a partial curve of exactly `setup`; the curve keeps the points the
     checkpoint's policy had reached (BPTT evaluates before an iteration, so the point at
     the checkpoint's own iteration is evaluated again; PPO after one). None: start afresh."""
-    from .checkpoint import load_checkpoint
+    from ..checkpoint import load_checkpoint
 
     saved = finished_curve(os.path.join(folder, PARTIAL_CURVE), setup)
     path = os.path.join(folder, "checkpoint.pt")
@@ -111,7 +111,7 @@ def run_bptt(cfg: TrainConfig, iters: int, eval_at, evaluate_fn, out_dir: str, p
     SIGINT/SIGTERM, then TrainingInterrupted, and the final policy, which `taichi-quad
     eval` flies) to `out_dir`. `start` > 0: continue from the checkpoint there (bit for
     bit), `curve` holding the points before it (`resume_point`). Returns the points."""
-    from .checkpoint import load_checkpoint, restore_training_state
+    from ..checkpoint import load_checkpoint, restore_training_state
 
     cfg = cfg.replace(iters=iters)
     policy = initial_policy(cfg).to(tq_device())
@@ -153,9 +153,9 @@ def run_ppo(cfg: TrainConfig, ppo, iters: int, eval_at, evaluate_fn, out_dir: st
     resumes), evaluated before the first and after every iteration i with `eval_at(i + 1)`
     and after the last, each point added to `curve`. `start` > 0: continue from the
     checkpoint in `out_dir` (`resume_point`). Returns the points."""
-    from .ppo.network import actor_for
-    from .ppo.task import ppo_train_config
-    from .ppo.trainer import train_ppo
+    from ..ppo.network import actor_for
+    from ..ppo.task import ppo_train_config
+    from ..ppo.trainer import train_ppo
 
     ppo = ppo.replace(total_steps=iters * cfg.batch_size * cfg.horizon)
     ppo_cfg = ppo_train_config(cfg)
@@ -232,7 +232,7 @@ def method_setup(method: str, cfg: TrainConfig, ppo, budget: int, eval_every: in
     setup = {"method": method, "budget": budget, "eval_every": eval_every, "episodes": episodes,
              "speed": speed, "config": cfg.to_dict()}
     if method == "ppo":
-        from .ppo.task import ppo_scene_options
+        from ..ppo.task import ppo_scene_options
         setup["ppo"] = ppo.to_dict()
         setup["ppo_scenes"] = ppo_scene_options(cfg)   # the scenes its environment draws
     return json.loads(json.dumps(setup))   # as read back from curve.json (tuples as lists)
@@ -256,7 +256,7 @@ def same_setup(saved, setup: dict) -> bool:
     fields added since it was written (absent from `saved`) that hold their defaults: a
     new option's default computes what the code computed before it existed, so a
     comparison spanning an upgrade goes on."""
-    from .ppo.config import PPOConfig
+    from ..ppo.config import PPOConfig
 
     if not isinstance(saved, dict):
         return False
@@ -314,13 +314,13 @@ def compare(cfg: TrainConfig, budget: int, out_dir: str, eval_every: int, episod
     if unknown:
         raise ValueError(f"unknown methods {sorted(unknown)}; known: {', '.join(METHODS)}")
     if "ppo" in methods and ppo is None:
-        from .ppo.config import PPOConfig
+        from ..ppo.config import PPOConfig
         ppo = PPOConfig()
     if ppo is not None:
         ppo.validate(samples_per_iter)
     ppo_scenes = None
     if "ppo" in methods:
-        from .ppo.task import ppo_scene_options
+        from ..ppo.task import ppo_scene_options
         ppo_scenes = ppo_scene_options(cfg)   # before any method trains: what PPO's environment cannot draw
     iters = math.ceil(budget / samples_per_iter)
     every = eval_every // samples_per_iter
@@ -391,7 +391,7 @@ def figure(result: dict, path: str, speed: float, ppo_rewards: list | None = Non
     training reward per step and the means of its tenths, thick where they judge its plateau."""
     import matplotlib.pyplot as plt
 
-    from .evaluation.figures import save_figure
+    from .figures import save_figure
 
     plateau = result.get("ppo_reward_plateau")
     panels = 2 if plateau is not None and ppo_rewards else 1
