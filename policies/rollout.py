@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from types import SimpleNamespace
 
@@ -92,28 +93,46 @@ def drifting_target(target: torch.Tensor, drift_angle: torch.Tensor) -> torch.Te
     return torch.stack([c * x - s * y, s * x + c * y, target[:, 2]], dim=1)
 
 
+@dataclass(frozen=True)
+class Observer:
+    """What an evaluation's rollout feeds the policy and watches for; the default is
+    training's: the true state, the target towards the goal, every step flown, no image kept.
+
+    - `odometry(p [B, 3], v [B, 3], k) -> (p_fed, v_fed)`: the policy is fed that position
+      (in its target v_set = goal - p_fed, clipped) and velocity instead of the true state
+      x_k (`policies.evaluation.state_estimate`);
+    - `reference(p_fed [B, 3]) -> [B, 3]`: the target v_set is towards that point,
+      `point - p_fed` clipped, instead of towards the goal (the swap task's reference
+      through its gate, `policies.evaluation.swarm`);
+    - `frozen_target`: the target vector frozen at goal - p_0 (odometry-free evaluation:
+      the policy never sees its position); a rollout's `yaw_drift` freezes it too and turns it;
+    - `done(p [B, 3], distance [B]) -> [B] bool`: stop early once every environment has
+      been done at some step (the evaluation protocol's end of an episode);
+    - `record_depth`: keep every step's depth input in `Trajectory.depth`."""
+    odometry: Callable | None = None
+    reference: Callable | None = None
+    frozen_target: bool = False
+    done: Callable | None = None
+    record_depth: bool = False
+
+    def replace(self, **changes) -> Observer:
+        return dataclasses.replace(self, **changes)
+
+
+TRAINING_OBSERVER = Observer()
+"""Training's observer (the default of `rollout`)."""
+
+
 def rollout(policy: CRNNPolicy, env, horizon: int, max_speed: torch.Tensor, margin: torch.Tensor,
             generator: torch.Generator, substeps: int = 10, distance_sampling: str = "chord",
             depth_timing: str = "same", damped_command: bool = True, yaw_drift: torch.Tensor | None = None,
-            batched_stem: bool = False, record_depth: bool = False, done_fn=None, odometry=None,
-            reference=None, loss_target=None) -> Trajectory:
+            batched_stem: bool = False, loss_target=None, observer: Observer = TRAINING_OBSERVER) -> Trajectory:
     """Fly `policy` for `horizon` steps in `env` (already reset); see the module docstring.
 
     `yaw_drift [B]` (rad per step): the target vector is frozen at goal - p_0 and turned
     by this angle every step, and the forward axis turns towards it (the heading target
     t of the dynamics, as in the published code): the policy never sees its position.
-    None: v_set = (goal - p_k) clipped to the maximum speed.
-
-    With `done_fn(p [B, 3], distance [B]) -> [B] bool` (evaluation), stop early once
-    every environment has been done at some step.
-
-    With `odometry(p [B, 3], v [B, 3], k) -> (p_fed, v_fed)` (evaluation), the policy is
-    fed that position (in its target v_set = goal - p_fed, clipped) and velocity instead
-    of the true state x_k (`policies.evaluation.odometry`); None: the true state.
-
-    With `reference(p_fed [B, 3]) -> [B, 3]` (evaluation), the target v_set is towards
-    that point, `point - p_fed` clipped, instead of towards the goal (the swap task's
-    reference through its gate, `policies.evaluation.swarm`); None: the goal.
+    None: v_set = (goal - p_k) clipped to the maximum speed (unless the observer freezes it).
 
     With `loss_target(env, target [B, 3]) -> [B, 3]` (training), the velocity loss's
     target is that vector, clipped to the maximum speed (`Trajectory.v_loss`), in place
@@ -124,7 +143,10 @@ def rollout(policy: CRNNPolicy, env, horizon: int, max_speed: torch.Tensor, marg
     its features become leaves; after `loss.backward()`, `replay_stem` runs the stem
     on the T*B stored inputs in chunks and backpropagates the features' gradients: the
     same parameter gradients as per-step autograd (the depth input needs no gradient),
-    keeping the activations of one chunk instead of all T steps."""
+    keeping the activations of one chunk instead of all T steps.
+
+    `observer` (evaluation): what the policy is fed beyond the true state, when the
+    rollout stops and whether it keeps the depth inputs (`Observer`)."""
     if depth_timing not in DEPTH_TIMINGS:
         raise ValueError(f"depth_timing must be one of {DEPTH_TIMINGS}, got {depth_timing!r}")
     if distance_sampling not in DISTANCE_SAMPLINGS:
@@ -132,7 +154,10 @@ def rollout(policy: CRNNPolicy, env, horizon: int, max_speed: torch.Tensor, marg
     B, dtype, device = env.batch_size, env.dtype, env.device
     env.draw_ahead(horizon)  # the steps' randomness on the device in one copy
     max_speed, margin = max_speed.to(device), margin.to(device)
+    if yaw_drift is None and observer.frozen_target:
+        yaw_drift = torch.zeros(B, dtype=dtype, device=device)  # frozen at goal - p_0, never turned
     yaw_drift = None if yaw_drift is None else yaw_drift.to(device)
+    odometry, reference, done_fn = observer.odometry, observer.reference, observer.done
     hidden = policy.initial_hidden(B).to(device, dtype)
     start = env.p.detach().clone()
     names = ("p", "v", "a", "action", "command", "v_estimate", "v_observed", "v_set", "sample_distance", "dt",
@@ -155,7 +180,7 @@ def rollout(policy: CRNNPolicy, env, horizon: int, max_speed: torch.Tensor, marg
         current_depth = env.depth_input(generator) if need_current else None
         depth_input = previous_depth if older_depth and previous_depth is not None else current_depth
         previous_depth = current_depth
-        if record_depth:
+        if observer.record_depth:
             traj_extra["depth"].append(depth_input)
         if batched_stem:
             with torch.no_grad():

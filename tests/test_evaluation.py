@@ -9,6 +9,7 @@ from policies.bptt import config as TC
 from policies.bptt import trainer as T
 from policies.evaluation import evaluate as E
 from policies.evaluation.figures import first_person_gif, success_speed_figure, time_series_figure, trajectories_figure
+from policies.rollout import Observer
 from taichi_quad import Scene
 
 
@@ -155,7 +156,7 @@ def test_each_plot_writes_a_non_empty_image(tmp_path, tiny_checkpoint):
     cfg = TC.preset("tiny")
     start, goal = torch.zeros(2, 3), torch.tensor([[20.0, 0, 0]] * 2)
     traj, _, _ = E.evaluate_batch(ScriptedPolicy(), cfg, wall, start, goal, 4.0, 0, 0.15, 5.0,
-                                  time_limit=2.0, record_depth=True)
+                                  time_limit=2.0, observer=Observer(record_depth=True))
     assert _png_ok(trajectories_figure(traj, wall), tmp_path / "map.png")
     assert _png_ok(time_series_figure(traj), tmp_path / "ts.png")
     report = {"results": [{"scene": "x", "target_speed": s, "success_rate": 0.5, "avg_speed": s * 0.8}

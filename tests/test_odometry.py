@@ -10,10 +10,11 @@ import torch
 from policies.bptt.config import preset
 from policies.checkpoint import load_policy, save_checkpoint
 from policies.cli.main import main
-from policies.evaluation.evaluate import evaluate_batch
+from policies.evaluation.evaluate import evaluate_batch, policy_observer
 from policies.evaluation.odometry import compare_odometry, reached_behind
 from policies.evaluation.state_estimate import DriftingOdometry, DriftModel, drift_generator, resolve_velocity_input
 from policies.network import policy_for
+from policies.rollout import Observer
 from taichi_quad import QuadEnv
 
 
@@ -92,11 +93,22 @@ def test_drift_without_noise_flies_exactly_the_true_state(checkpoints):
     policy, cfg = load_policy(checkpoints["odometry"])
     scene, start, goal, _ = scene_family("forest", 3, torch.Generator().manual_seed(2), max_speed=7.0)
     args = (policy, cfg, scene, start, goal, 7.0, 3, 0.15, 5.0, 1.0)
-    true_traj, _, _ = evaluate_batch(*args, velocity_input="true")
-    still, _, _ = evaluate_batch(*args, velocity_input="drift", drift=DriftModel(0.0, 0.0))
-    drifting, _, _ = evaluate_batch(*args, velocity_input="drift")
+    fed = lambda velocity_input, drift=None: policy_observer(policy, cfg, 3, 3, velocity_input, drift)
+    true_traj, _, _ = evaluate_batch(*args, observer=fed("true"))
+    still, _, _ = evaluate_batch(*args, observer=fed("drift", DriftModel(0.0, 0.0)))
+    drifting, _, _ = evaluate_batch(*args, observer=fed("drift"))
     assert torch.equal(true_traj.action, still.action)
     assert not torch.allclose(true_traj.action, drifting.action)
+
+
+def test_an_observer_the_policy_was_not_trained_for_is_refused(checkpoints):
+    start, goal = torch.zeros(1, 3), torch.tensor([[20.0, 0.0, 0.0]])
+    policy, cfg = load_policy(checkpoints["no_odometry"])
+    with pytest.raises(ValueError, match="velocity input true needs a policy trained with velocity input"):
+        evaluate_batch(policy, cfg, None, start, goal, 7.0, 0, 0.15, 5.0, 1.0, observer=Observer())
+    policy, cfg = load_policy(checkpoints["odometry"])
+    with pytest.raises(ValueError, match="velocity input none needs a policy trained without"):
+        evaluate_batch(policy, cfg, None, start, goal, 7.0, 0, 0.15, 5.0, 1.0, observer=Observer(frozen_target=True))
 
 
 class PushedStart(QuadEnv):
@@ -113,7 +125,7 @@ def fly_in_empty_space(checkpoint, offset, push, velocity_input=None):
     goal = start + torch.tensor([100.0, 20.0, 0.0])
     env_type = type("Pushed", (PushedStart,), {"PUSH": torch.tensor([push])})
     traj, _, _ = evaluate_batch(policy, cfg, None, start, goal, 7.0, 4, 0.15, 5.0, 2.0, env_type=env_type,
-                                velocity_input=velocity_input)
+                                observer=policy_observer(policy, cfg, 1, 4, velocity_input))
     return traj
 
 

@@ -7,7 +7,7 @@ import torch
 
 from policies.bptt.config import preset
 from policies.network import policy_for
-from policies.rollout import Trajectory, drifting_target, rollout, yaw_drift_angles
+from policies.rollout import Observer, Trajectory, drifting_target, rollout, yaw_drift_angles
 from taichi_quad import QuadEnv
 
 B = 3
@@ -40,7 +40,7 @@ def test_a_rollout_records_every_step_time_major_from_where_the_episode_started(
 
 
 class DoneAt:
-    """A `done_fn` by which environment b is done at step `steps[b]` alone."""
+    """An `Observer.done` by which environment b is done at step `steps[b]` alone."""
 
     def __init__(self, steps):
         self.steps, self.calls = torch.tensor(steps), 0
@@ -52,17 +52,17 @@ class DoneAt:
 
 
 def test_a_rollout_stops_once_every_environment_has_been_done_at_some_step():
-    traj, _ = flight(horizon=10, done_fn=DoneAt([0, 0, 0]))
+    traj, _ = flight(horizon=10, observer=Observer(done=DoneAt([0, 0, 0])))
     assert traj.p.shape[0] == 1
-    traj, _ = flight(horizon=10, done_fn=DoneAt([0, 3, 1]))
+    traj, _ = flight(horizon=10, observer=Observer(done=DoneAt([0, 3, 1])))
     assert traj.p.shape[0] == 4
-    traj, _ = flight(horizon=10, done_fn=DoneAt([0, 30, 1]))
+    traj, _ = flight(horizon=10, observer=Observer(done=DoneAt([0, 30, 1])))
     assert traj.p.shape[0] == 10
 
 
 def test_a_reference_point_replaces_the_goal_as_the_target():
     point = torch.tensor([[0.0, 10.0, 0.0]] * B, dtype=torch.float64)
-    traj, _ = flight(horizon=1, reference=lambda p: point)
+    traj, _ = flight(horizon=1, observer=Observer(reference=lambda p: point))
     _, start = flight(horizon=1)
     expected = (point - start) / (point - start).norm(dim=1, keepdim=True) * 4.0
     torch.testing.assert_close(traj.v_set[0], expected, rtol=0, atol=1e-9)

@@ -28,9 +28,9 @@ from .. import runfolder
 from ..bptt.config import TrainConfig
 from ..checkpoint import load_policy
 from ..device import use_device
-from ..rollout import Trajectory, rollout
+from ..rollout import Observer, Trajectory, rollout
 from .protocol import PROTOCOL, EvalProtocol, family_generator, scene_file_generator
-from .state_estimate import DriftModel, observer_for, resolve_velocity_input
+from .state_estimate import DriftModel, observer_for, resolve_velocity_input, velocity_input_of
 
 DEFAULT_SCENES = EVALUATION_FAMILIES
 """The evaluation protocol's families (every family of the registry but fig5, the
@@ -94,19 +94,29 @@ def height_above_line(p: torch.Tensor, start: torch.Tensor, goal: torch.Tensor) 
     return p[..., 2] - (start[None, :, 2] + progress.clamp(0.0, 1.0) * line[None, :, 2])
 
 
+def policy_observer(policy, cfg: TrainConfig, batch_size: int, seed: int, velocity_input: str | None = None,
+                    drift: DriftModel | None = None) -> Observer:
+    """The rollout's `Observer` of one batch of `batch_size` episodes flown with
+    `velocity_input` (`policies.evaluation.state_estimate`; default the policy's own,
+    ValueError when the policy cannot fly with it) and, with "drift", `drift`."""
+    velocity_input = resolve_velocity_input(policy.use_velocity, velocity_input)
+    return observer_for(velocity_input, batch_size, cfg.sim.dt, seed, drift)
+
+
 def evaluate_batch(policy, cfg: TrainConfig, scene, start, goal, speed: float, seed: int,
                    drone_radius: float, goal_radius: float, time_limit: float | None = None,
-                   margin: float | None = None, record_depth: bool = False, env_type=QuadEnv, swarm=None,
-                   velocity_input: str | None = None, drift: DriftModel | None = None, odometry=None,
-                   reference=None):
+                   margin: float | None = None, env_type=QuadEnv, swarm=None, observer: Observer | None = None):
     """Fly one batch of episodes until each has collided or reached the goal, or the time
     limit; returns (Trajectory, EpisodeOutcome, env). `env_type`: a QuadEnv subclass
     (the video recorder's, which keeps what the camera saw at each step). `swarm`: the
     environments fly in groups that see each other (`policies.evaluation.swarm`).
-    `velocity_input` (`policies.evaluation.odometry`; default the policy's own): the state
-    the policy is fed; with "drift", `odometry` (a `DriftingOdometry`) or one of `drift`.
-    `reference`: the target point as a function of the fed position (`rollout`'s)."""
+    `observer`: what the policy is fed (`policy_observer`; default the policy's own
+    velocity input), the target's reference and whether the depth inputs are kept; the
+    episodes end by the protocol's rule whatever its `done`."""
     B = start.shape[0]
+    if observer is None:
+        observer = policy_observer(policy, cfg, B, seed)
+    resolve_velocity_input(policy.use_velocity, velocity_input_of(observer))  # ValueError if the policy cannot
     sim = cfg.sim.replace(batch_size=B)
     generator = torch.Generator().manual_seed(seed)
     env = env_type(sim, seed=seed)
@@ -116,12 +126,6 @@ def evaluate_batch(policy, cfg: TrainConfig, scene, start, goal, speed: float, s
     margin_value = 0.5 * (cfg.margin_min + cfg.margin_max) if margin is None else margin
     T = EvalProtocol(drone_radius, goal_radius, time_limit).steps(start, goal, speed, sim.dt)
     goal_f = goal.to(env.dtype)
-    velocity_input = resolve_velocity_input(policy.use_velocity, velocity_input)
-    if odometry is not None and velocity_input != "drift":
-        raise ValueError(f"an odometry observer needs velocity input drift, got {velocity_input}")
-    own_odometry, frozen_target = observer_for(velocity_input, B, sim.dt, seed, drift)
-    odometry = own_odometry if odometry is None else odometry
-    yaw_drift = torch.zeros(B, dtype=env.dtype, device=device) if frozen_target else None  # frozen at goal - p_0
 
     def done(p, distance):
         return ((p - goal_f).norm(dim=1) < goal_radius) | (distance < drone_radius)
@@ -129,8 +133,7 @@ def evaluate_batch(policy, cfg: TrainConfig, scene, start, goal, speed: float, s
     with torch.no_grad():
         traj = rollout(policy, env, T, torch.full((B,), float(speed)), torch.full((B,), margin_value),
                        generator, substeps=cfg.substeps, distance_sampling="chord", depth_timing=cfg.depth_timing,
-                       damped_command=cfg.damped_command, record_depth=record_depth, done_fn=done,
-                       yaw_drift=yaw_drift, odometry=odometry, reference=reference)
+                       damped_command=cfg.damped_command, observer=observer.replace(done=done))
     traj = traj.to("cpu")  # the statistics and figures read it on the CPU
     return traj, classify(traj, drone_radius, goal_radius), env
 
@@ -215,8 +218,9 @@ def evaluate(checkpoint: str, scenes=DEFAULT_SCENES, scene_files=(), speeds=DEFA
     for speed in speeds:
         for name, scene, start, goal in scene_batches(scenes, scene_files, episodes, speed, seed):
             check_episodes(name, scene, start, goal, drone_radius, goal_radius)
+            observer = policy_observer(policy, cfg, start.shape[0], seed, **feed)
             traj, outcome, _ = evaluate_batch(policy, cfg, scene, start, goal, speed, seed,
-                                              drone_radius, goal_radius, time_limit, **feed)
+                                              drone_radius, goal_radius, time_limit, observer=observer)
             row = {"scene": name, "target_speed": float(speed), **summarize(outcome)}
             results.append(row)
             examples[(name, float(speed))] = (scene, traj, outcome)
@@ -239,7 +243,7 @@ MAP_EPISODES = 12
 
 def write_plots(plots_dir: str, report: dict, examples: dict, policy, cfg, seed: int,
                 drone_radius: float, goal_radius: float, **feed) -> list[str]:
-    """Fly the episodes the figures show (with `feed`: evaluate_batch's velocity_input and
+    """Fly the episodes the figures show (with `feed`: `policy_observer`'s velocity_input and
     drift) and write them into `plots_dir`, all or none (`runfolder.atomic_folder`);
     returns the paths."""
     with runfolder.atomic_folder(plots_dir) as stage:
@@ -266,8 +270,8 @@ def _draw_plots(folder: str, report: dict, examples: dict, policy, cfg, seed: in
         g = torch.Generator().manual_seed(seed)
         start = traj.start[:1] + torch.randn(MAP_EPISODES, 3, generator=g) * torch.tensor([0.0, 0.5, 0.2])
         goal = traj.goal[:1].expand(MAP_EPISODES, 3).contiguous()
-        map_traj, outcome, _ = evaluate_batch(policy, cfg, one, start, goal, speed, seed,
-                                              drone_radius, goal_radius, **feed)
+        map_traj, outcome, _ = evaluate_batch(policy, cfg, one, start, goal, speed, seed, drone_radius, goal_radius,
+                                              observer=policy_observer(policy, cfg, MAP_EPISODES, seed, **feed))
         fig = figures.trajectories_figure(map_traj, one, drone_radius, max_envs=MAP_EPISODES,
                                           end_steps=outcome.end_step)
         fig.axes[0].set_title(f"{name}, target {speed:g} m/s: {int(outcome.success.sum())}/{MAP_EPISODES} "
@@ -276,8 +280,9 @@ def _draw_plots(folder: str, report: dict, examples: dict, policy, cfg, seed: in
     # First-person animation and time series of the first family at the lowest speed.
     (name, speed), (scene, first, _) = next(iter(examples.items()))
     one = scene.index(0)
+    observer = policy_observer(policy, cfg, 1, seed, **feed).replace(record_depth=True)
     traj, _, _ = evaluate_batch(policy, cfg, one, first.start[:1], first.goal[:1], speed, seed, drone_radius,
-                                goal_radius, record_depth=True, **feed)
+                                goal_radius, observer=observer)
     gif = f"first_person_{name}_{speed:g}ms.gif"
     figures.first_person_gif(os.path.join(folder, gif), traj, one)
     written.append(gif)

@@ -14,9 +14,9 @@ import torch
 from taichi_quad.eval_scenes import FIG5_HALF_WIDTH
 
 from .. import runfolder
-from .evaluate import evaluate_batch, first_step, scene_batches, summarize
+from .evaluate import evaluate_batch, first_step, policy_observer, scene_batches, summarize
 from .protocol import PROTOCOL
-from .state_estimate import DriftModel, observer_for
+from .state_estimate import DriftModel
 
 # -- the comparison (Fig. 5) -------------------------------------------------------------------
 MODES = (("true", "odometry"), ("drift", "odometry"), ("none", "no_odometry"))
@@ -116,13 +116,12 @@ def compare_odometry(odometry_checkpoint: str | None, no_odometry_checkpoint: st
         policy, cfg = policies[role]
         for speed in speeds:
             for name, scene, start, goal in scene_batches(scenes, (), episodes, speed, seed):
-                odometry, _ = observer_for(velocity_input, episodes, cfg.sim.dt, seed, drift)
+                observer = policy_observer(policy, cfg, episodes, seed, velocity_input, drift)
                 traj, outcome, _ = evaluate_batch(policy, cfg, scene, start, goal, speed, seed, drone_radius,
-                                                  goal_radius, time_limit, velocity_input=velocity_input,
-                                                  odometry=odometry)
+                                                  goal_radius, time_limit, observer=observer)
                 until = (torch.arange(traj.p.shape[0])[:, None] <= outcome.end_step[None]).double()
                 head_error = traj.v_estimate - traj.v_observed
-                fed = odometry.errors() if odometry is not None else torch.zeros_like(head_error)
+                fed = observer.odometry.errors() if observer.odometry is not None else torch.zeros_like(head_error)
                 peaks, ok = outcome.peak_speed.double(), outcome.success
                 row = {"mode": velocity_input, "label": MODE_LABELS[velocity_input], "checkpoint": checkpoints[role],
                        "scene": name, "target_speed": float(speed), **summarize(outcome),

@@ -28,6 +28,8 @@ from dataclasses import dataclass
 
 import torch
 
+from ..rollout import Observer
+
 VELOCITY_INPUTS = ("true", "drift", "none")
 BIAS_WALK_STD = 0.1
 """sigma_b (m/s/sqrt(s)): the velocity bias' random-walk intensity."""
@@ -115,8 +117,17 @@ def resolve_velocity_input(use_velocity: bool, velocity_input: str | None) -> st
     return velocity_input
 
 
-def observer_for(velocity_input: str, batch_size: int, dt: float, seed: int, drift: DriftModel | None = None):
-    """(odometry hook or None, frozen_target) of `rollout` for a resolved velocity input."""
+def observer_for(velocity_input: str, batch_size: int, dt: float, seed: int,
+                 drift: DriftModel | None = None) -> Observer:
+    """The rollout's `Observer` of a resolved velocity input: true, the default; drift, a
+    `DriftingOdometry` of `drift` (default `DriftModel()`) for one batch; none, the
+    frozen target."""
     if velocity_input == "drift":
-        return DriftingOdometry(drift or DriftModel(), batch_size, dt, drift_generator(seed)), False
-    return None, velocity_input == "none"
+        return Observer(odometry=DriftingOdometry(drift or DriftModel(), batch_size, dt, drift_generator(seed)))
+    return Observer(frozen_target=velocity_input == "none")
+
+
+def velocity_input_of(observer: Observer) -> str:
+    """The velocity input an observer feeds: none with the frozen target, drift with an
+    odometry hook, else true."""
+    return "none" if observer.frozen_target else "drift" if observer.odometry is not None else "true"

@@ -36,7 +36,7 @@ from taichi_quad.training_scenes import GROUND_Z, gate_wall_boxes
 
 from ..checkpoint import load_policy
 from ..device import use_device
-from .evaluate import evaluate_batch, first_step
+from .evaluate import evaluate_batch, first_step, policy_observer
 from .protocol import PROTOCOL
 
 TASKS = ("swap", "swarm-forest")
@@ -233,9 +233,10 @@ def fly_task(policy, cfg, task: str, runs: int, speed: float, seed: int, drone_r
     reference = (gate_reference(start.to(device), goal.to(device), gate.to(device))
                  if task == "swap" and swap.reference == "gate" else None)
     kwargs = {} if env_type is None else {"env_type": env_type}
+    observer = policy_observer(policy, cfg, start.shape[0], seed).replace(reference=reference,
+                                                                         record_depth=env_type is not None)
     traj, _, env = evaluate_batch(policy, cfg, scene, start, goal, speed, seed, drone_radius, goal_radius,
-                                  time_limit=time_limit, record_depth=env_type is not None,
-                                  swarm=task_swarm(cfg), reference=reference, **kwargs)
+                                  time_limit=time_limit, swarm=task_swarm(cfg), observer=observer, **kwargs)
     outcome = classify_swarm(traj.p.detach(), traj.start, traj.goal, traj.dt, scene, SWARM_DRONES, drone_radius,
                              goal_radius)
     return scene, traj, outcome, env

@@ -127,11 +127,12 @@ def fly(policy, cfg, scene, start, goal, speed: float, seed: int = 0, drone_radi
         height: int = FPV_SIZE[1], view: int = 0) -> Flight:
     """Fly B = len(start) drones in `scene` (batch 1) through `evaluate_batch`, recording
     every step."""
-    from .evaluate import evaluate_batch
+    from .evaluate import evaluate_batch, policy_observer
 
+    observer = policy_observer(policy, cfg, start.shape[0], seed).replace(record_depth=True)
     traj, outcome, env = evaluate_batch(policy, cfg, scene, start, goal, speed, seed, drone_radius, goal_radius,
-                                        time_limit=time_limit, record_depth=True,
-                                        env_type=recording_env_type(width, height, view))
+                                        time_limit=time_limit, env_type=recording_env_type(width, height, view),
+                                        observer=observer)
     rec = env.record
     K = traj.p.shape[0]
     stack = lambda xs: torch.stack(xs[:K]).double().cpu().numpy()
