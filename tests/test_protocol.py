@@ -27,9 +27,26 @@ def test_the_collision_radius_is_the_one_training_counts_and_every_evaluation_de
     assert defaults(swarm.evaluate_swarm)["drone_radius"].default == PROTOCOL.collision_radius
 
 
-@pytest.mark.parametrize("index, speed", [(0, 4.0), (1, 4.0), (0, 7.0)])
-def test_a_familys_episodes_are_drawn_again_alike_from_seed_position_and_speed(index, speed):
-    draw = lambda: torch.rand(4, generator=protocol.family_generator(3, index, speed))
+@pytest.mark.parametrize("family, speed", [("random", 4.0), ("forest", 4.0), ("random", 7.0)])
+def test_a_familys_episodes_are_drawn_again_alike_from_seed_name_and_speed(family, speed):
+    draw = lambda: torch.rand(4, generator=protocol.family_generator(3, family, speed))
     assert torch.equal(draw(), draw())
-    others = {(i, s) for i in (0, 1) for s in (4.0, 7.0)} - {(index, speed)}
-    assert all(not torch.equal(draw(), torch.rand(4, generator=protocol.family_generator(3, i, s))) for i, s in others)
+    others = {(f, s) for f in ("random", "forest") for s in (4.0, 7.0)} - {(family, speed)}
+    assert all(not torch.equal(draw(), torch.rand(4, generator=protocol.family_generator(3, f, s)))
+               for f, s in others)
+
+
+def test_a_familys_episodes_do_not_depend_on_the_other_families_of_the_run():
+    alone = list(evaluate.scene_batches(["urban"], (), 3, 7.0, 0))
+    listed = list(evaluate.scene_batches(["forest", "urban"], (), 3, 7.0, 0))
+    assert [name for name, *_ in listed] == ["forest", "urban"]
+    (_, _, start, goal), (_, _, start2, goal2) = alone[0], listed[1]
+    assert torch.equal(start, start2) and torch.equal(goal, goal2)
+
+
+def test_family_numbers_are_fixed_and_new_families_are_appended():
+    # The committed evaluations flew these numbers (the default families in order).
+    assert [protocol.family_number(n) for n in ("random", "forest", "urban", "dynamic", "gate", "fig5")] == \
+        list(range(6))
+    with pytest.raises(ValueError, match="unknown scene family 'moon'"):
+        protocol.family_generator(0, "moon", 4.0)

@@ -174,8 +174,8 @@ def check_episodes(name: str, scene, start, goal, drone_radius: float, goal_radi
 
 def scene_batches(scenes, scene_files, episodes: int, speed: float, seed: int):
     """Yield (name, scene, start, goal) for each requested family and scene file."""
-    for i, name in enumerate(scenes):
-        scene, start, goal, _ = scene_family(name, episodes, family_generator(seed, i, speed), max_speed=speed)
+    for name in scenes:
+        scene, start, goal, _ = scene_family(name, episodes, family_generator(seed, name, speed), max_speed=speed)
         yield name, scene, start, goal
     for path in scene_files:
         scene = load_scene(path)

@@ -4,8 +4,9 @@ a target speed. The evaluator, the swarm tasks (whose goal radius is their own),
 odometry comparison, the video, the figures and `compare` read it.
 
 An episode's draws come from a generator seeded by the evaluation seed, the family's
-position in the run's list of families and the target speed (`family_generator`), so
-every speed and every run flies the same episodes of a family listed in the same place.
+name and the target speed (`family_generator`), so every run flies the same episodes of
+a family at a speed whichever other families it flies: `eval --scenes urban` and the
+urban rows of `eval --scenes forest,urban` are the same episodes.
 """
 from __future__ import annotations
 
@@ -14,10 +15,12 @@ from dataclasses import dataclass
 
 import torch
 
+from taichi_quad.eval_scenes import SCENE_FAMILIES
+
 from ..bptt.config import TrainConfig
 
 FAMILY_SEED_STRIDE = 7919
-"""The family generator's seed: seed x this + index x FAMILY_INDEX_STRIDE + speed in mm/s."""
+"""The family generator's seed: seed x this + number x FAMILY_INDEX_STRIDE + speed in mm/s."""
 FAMILY_INDEX_STRIDE = 104729
 
 
@@ -47,9 +50,27 @@ PROTOCOL = EvalProtocol()
 """The published protocol: the defaults of every evaluation."""
 
 
-def family_generator(seed: int, index: int, speed: float) -> torch.Generator:
-    """The generator of the episodes of the `index`-th family of a run at `speed`."""
-    return torch.Generator().manual_seed(seed * FAMILY_SEED_STRIDE + index * FAMILY_INDEX_STRIDE
+def family_number(name: str) -> int:
+    """A scene family's fixed number: its place in the registry
+    (`taichi_quad.eval_scenes.SCENE_FAMILIES`: random 0, forest 1, urban 2, dynamic 3,
+    gate 4, fig5 5; a new family is appended, so no family's episodes change). The
+    default families in their default order keep the episodes that the shipped
+    evaluations flew when the position in `--scenes` seeded them."""
+    families = list(SCENE_FAMILIES)
+    if name not in families:
+        raise ValueError(f"unknown scene family {name!r}; one of {', '.join(families)}")
+    return families.index(name)
+
+
+def family_generator(seed: int, family: str, speed: float) -> torch.Generator:
+    """The generator of the episodes of the scene family named `family` at `speed`."""
+    return numbered_generator(seed, family_number(family), speed)
+
+
+def numbered_generator(seed: int, number: int, speed: float) -> torch.Generator:
+    """The generator of the episodes of task `number` at `speed` (a family's number, or a
+    swarm task's place in `policies.evaluation.swarm.TASKS`)."""
+    return torch.Generator().manual_seed(seed * FAMILY_SEED_STRIDE + number * FAMILY_INDEX_STRIDE
                                          + int(round(speed * 1000)))
 
 

@@ -37,7 +37,7 @@ from taichi_quad.training_scenes import GROUND_Z, gate_wall_boxes
 from ..checkpoint import load_policy
 from ..device import use_device
 from .evaluate import evaluate_batch, first_step, policy_observer
-from .protocol import PROTOCOL
+from .protocol import PROTOCOL, numbered_generator
 
 TASKS = ("swap", "swarm-forest")
 SWARM_DRONES = 6
@@ -212,7 +212,7 @@ def task_batch(task: str, runs: int, speed: float, seed: int, swap: SwapOptions 
     draws at every side)."""
     if task not in TASKS:
         raise ValueError(f"unknown swarm task {task!r}; known: {', '.join(TASKS)}")
-    g = torch.Generator().manual_seed(seed * 7919 + TASKS.index(task) * 104729 + int(round(speed * 1000)))
+    g = numbered_generator(seed, TASKS.index(task), speed)
     if task == "swap":
         return swap_task(runs, g, gate_side=swap.gate_side)
     return (*swarm_forest_task(runs, g, speed), None)
