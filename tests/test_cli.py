@@ -183,7 +183,7 @@ def test_config_file_errors_name_the_option(tmp_path, capsys):
     (["render", "single_agent", "--out", "flight.avi"], "--out", ".mp4 or .gif"),
     (["render", "single_agent", "--scene", "moon"], "--scene", "forest"),
     (["train", "--out", "runs/x", "--gate-probability", "2"], "--gate-probability", "[0, 1]"),
-    (["train", "--out", "runs/x", "--lr", "0"], "--lr", "> 0"),
+    (["train", "--out", "runs/x", "--lr", "0"], "--lr", "(0, 10]"),
     (["train", "--out", "runs/x", "--iters", "1.5"], "--iters", "integer"),
     (["train", "--out", "runs/x", "--decay-mode", "sideways"], "--decay-mode", "state"),
     (["train", "--out", "runs/x", "--use-velocity", "maybe"], "--use-velocity", "true or false"),

@@ -3,13 +3,14 @@ from __future__ import annotations
 
 import sys
 
-from ..bptt.config import PRESETS, preset
+from ..bptt.config import PRESETS, TrainConfig, preset
 
 
 def add_parser(sub) -> None:
     from ..evaluation.compare import METHODS
-    from .checks import float_in_range, int_in_range, name_list, positive_int, seed, writable_dir_path
-    from .options import add_device
+    from ..ppo.config import PPOConfig
+    from .checks import float_in_range, int_in_range, name_list, positive_int, writable_dir_path
+    from .options import add_device, add_field_options
 
     p = sub.add_parser("compare", help="BPTT with decay, BPTT without decay and PPO under the same sample budget")
     p.add_argument("--budget", type=positive_int, required=True, metavar="SAMPLES",
@@ -23,18 +24,13 @@ def add_parser(sub) -> None:
                    help="held-out episodes per evaluation, in [1, 65536] (default 32)")
     p.add_argument("--speed", type=float_in_range(0, 50, low_open=True),
                    help="target speed of the evaluation, in (0, 50] m/s (default: the evaluator's lowest)")
-    p.add_argument("--seed", type=seed, default=0, help="seed of every method (default 0)")
-    p.add_argument("--batch-size", type=positive_int, help="environments per iteration (default: the preset's)")
-    p.add_argument("--horizon", type=int_in_range(2, 100_000),
-                   help="steps per rollout and episode, >= 2 (default: the preset's)")
+    add_field_options(p, TrainConfig, ("seed", "batch_size", "horizon"), default_text="the preset's")
     p.add_argument("--methods", type=name_list(METHODS), default=list(METHODS),
                    help="comma-separated subset; a method whose DIR/METHOD/curve.json holds a finished curve of "
                         "the same setup is read, not trained again (so methods can run in separate processes "
                         "into one DIR, and a last call with all of them writes the comparison)")
-    p.add_argument("--ppo-lr", type=float_in_range(0, 10, low_open=True),
-                   help="PPO's learning rate, in (0, 10] (default: PPOConfig's, SB3's 3e-4)")
-    p.add_argument("--ppo-minibatches", type=positive_int,
-                   help="PPO minibatches per epoch (default: PPOConfig's 1, the whole rollout as in Table S2)")
+    add_field_options(p, PPOConfig, ("lr", "minibatches"), prefix="ppo-", dest_prefix="ppo_",
+                      default_text="PPOConfig's {}")
     add_device(p)
     p.set_defaults(func=run)
 
@@ -45,7 +41,9 @@ def run(args) -> int:
     from ..runloop import TrainingInterrupted
 
     try:
-        cfg = preset(args.preset).replace(seed=args.seed)
+        cfg = preset(args.preset)
+        if args.seed is not None:
+            cfg = cfg.replace(seed=args.seed)
         if args.batch_size is not None:
             cfg = cfg.replace(batch_size=args.batch_size)
         if args.horizon is not None:

@@ -3,10 +3,12 @@
 Every field of `TrainConfig` and `SimConfig` is an option (`--decay-alpha 0`) whose help
 is the field's docstring (read with `ast` from the class's source: the string literal
 that follows each field), its default, the presets that change it and, for a fixed set,
-its choices. Values are checked when the command line is parsed: each option's type and
-range (the range from the dataclass's own `validate`, so the two never disagree), then,
-once the whole configuration is assembled, the checks that couple fields (`dt_jitter`
-against `dt`, the depth image size against the network); every message names the option.
+its choices. Values are checked when the command line is parsed against the field's
+entry in the config's table (`taichi_quad.options`: its type, its declared range or
+choices), then, once the whole configuration is assembled, against the table's rules
+that couple fields (`dt_jitter` against `dt`, the depth image size against the
+network); every message names the option, taken from the refused field
+(`ConfigError.field`), never parsed out of a message.
 
 `--config FILE.json` starts from a saved `config.json` (a run's own); options given on
 the command line override it.
@@ -22,13 +24,14 @@ import dataclasses
 import functools
 import inspect
 import json
-import re
 import sys
 import textwrap
 
 from taichi_quad import SimConfig
+from taichi_quad.config import SIM_RULES
+from taichi_quad.options import ConfigError, field_choices, field_range, rule_fields, value_error
 
-from ..bptt.config import PRESETS, TrainConfig, preset
+from ..bptt.config import PRESETS, TRAIN_RULES, TrainConfig, preset
 from ..runfolder import RUN_RECORD
 
 # -- the parser every command uses ----------------------------------------------------------
@@ -135,26 +138,6 @@ def _config_fields():
             yield f.name, cls, getattr(instance, f.name)
 
 
-def _choices(cls, name: str, default) -> tuple | None:
-    """The fixed set of a string field, read from its validator's message."""
-    if not isinstance(default, str):
-        return None
-    try:
-        cls(**{name: "\x00not-a-choice"})
-    except ValueError as exc:
-        m = re.search(r"must be one of (.*)$", str(exc))
-        if not m:
-            return None
-        text = m.group(1).strip()
-        if text[:1] in "([":
-            try:
-                return tuple(ast.literal_eval(text))
-            except (ValueError, SyntaxError):
-                return None
-        return tuple(t.strip() for t in text.split(",") if t.strip())
-    return None
-
-
 def option_name(field: str) -> str:
     return "--" + field.replace("_", "-")
 
@@ -193,11 +176,11 @@ def field_help(name: str, cls, default) -> str:
 
 # -- parsing one field -----------------------------------------------------------------------
 
-COUPLED = frozenset({"batch_size", "dt", "dt_jitter", "drag_linear", "drag_linear_spread", "margin_min",
-                     "margin_max", "depth_width", "depth_height", "first_stride", "extra_family",
-                     "extra_family_probability"})
-"""Fields whose allowed range depends on another field: checked once the configuration
-is assembled (`apply_config_options`), the others as soon as they are parsed."""
+def coupled_fields() -> frozenset[str]:
+    """Fields whose allowed values depend on another field (the `SIM_RULES` and
+    `TRAIN_RULES` name them): checked once the configuration is assembled
+    (`apply_config_options`), the others as soon as they are parsed."""
+    return rule_fields(SIM_RULES) | rule_fields(TRAIN_RULES)
 
 
 def parse_bool(text: str) -> bool:
@@ -233,33 +216,15 @@ def _parse_int(text) -> int:
     return int_in_range(None, None)(text)
 
 
-_CONFIG_MESSAGE = re.compile(r"^(?:SimConfig|TrainConfig)\.(\w+) = (.*?): (.*)$", re.S)
-
-
-def _option_message(exc: ValueError) -> tuple[str | None, str]:
-    """('--field', 'why, got value') from a config ValueError ('SimConfig.dt = 0: must be > 0')."""
-    m = _CONFIG_MESSAGE.match(str(exc))
-    if not m:
-        return None, str(exc)
-    return option_name(m.group(1)), f"{m.group(3)}, got {m.group(2)}"
-
-
 def field_type(name: str, cls, default):
     """argparse `type=` for one field: parse the text, then check the value alone against
-    the dataclass's own validation (fields in COUPLED only for their type here)."""
+    the field's declared type and range (`taichi_quad.options.value_error`); a field that
+    a rule couples to another is checked with them once the configuration is assembled."""
     def check(text):
         value = _parse_text(text, default)
-        if name in COUPLED:
-            return value
-        try:
-            if cls is SimConfig:
-                SimConfig(**{name: value})
-            else:
-                TrainConfig(**{name: value})
-        except ValueError as exc:
-            option, why = _option_message(exc)
-            if option == option_name(name):
-                raise argparse.ArgumentTypeError(why) from None
+        why = value_error(cls, name, value)
+        if why:
+            raise argparse.ArgumentTypeError(f"{why}, got {_format_value(value)}")
         return value
     check.__name__ = type(default).__name__
     return check
@@ -319,12 +284,33 @@ def add_config_options(parser: argparse.ArgumentParser) -> None:
     groups = {TrainConfig: parser.add_argument_group("training (TrainConfig fields; override the preset)"),
               SimConfig: parser.add_argument_group("simulation (SimConfig fields; override the preset)")}
     for name, cls, default in _config_fields():
-        choices = _choices(cls, name, default)
+        choices = field_choices(cls, name)
         groups[cls].add_argument(option_name(name), dest="cfg_" + name, default=None,
                                  type=field_type(name, cls, default), choices=choices,
                                  metavar=FIELD_METAVARS.get(name) or _metavar(default, choices),
                                  help=field_help(name, cls, default))
     _add_retired_options(groups[TrainConfig], set(flag_names(parser)))
+
+
+def add_field_options(parser, cls, names, prefix: str = "", dest_prefix: str = "", default_text: str = "") -> None:
+    """Options for the fields `names` of config class `cls` (`--PREFIXNAME`, dest
+    `DEST_PREFIXname`, default None = the command's starting configuration, shown as
+    `default_text` or the field's default): the field's docstring as help, its table's
+    type, range and choices, as `train` has them."""
+    from taichi_quad.options import field_default
+
+    docs = field_docs(cls)
+    for name in names:
+        default = field_default(cls, name)
+        choices = field_choices(cls, name)
+        bounds = field_range(cls, name)
+        where = f" ({bounds.text()})" if bounds is not None else ""
+        shown = (default_text or "{}").format(_format_value(default))
+        parser.add_argument("--" + prefix + name.replace("_", "-"), dest=dest_prefix + name, default=None,
+                            type=field_type(name, cls, default), choices=choices,
+                            metavar=_metavar(default, choices),
+                            help=f"{docs.get(name, name)}{where} [default: {shown}]"
+                            .replace("%", "%%"))
 
 
 RETIRED_OPTIONS = {
@@ -388,14 +374,11 @@ def apply_config_options(cfg: TrainConfig, args: argparse.Namespace) -> TrainCon
                                                                                       cfg.batch_size))
         out = dataclasses.replace(cfg, **train_changes, sim=sim)
         out.validate()
-    except ValueError as exc:
-        option, why = _option_message(exc)
-        field = option[2:].replace("-", "_") if option else None
-        if option and field in changes:
-            raise ValueError(f"argument {option}: {why}") from None
-        if option:
-            raise ValueError(f"{exc} (option {option})") from None
-        raise
+    except ConfigError as exc:
+        option = option_name(exc.field)
+        if exc.field in changes:
+            raise ValueError(f"argument {option}: {exc.why}, got {_format_value(exc.value)}") from None
+        raise ValueError(f"{exc} (option {option})") from None
     return out
 
 
