@@ -1,6 +1,9 @@
 """The paper's CRNN policy (Method, "Network architecture")."""
 from __future__ import annotations
 
+import contextlib
+import math
+
 import torch
 from torch import nn
 
@@ -49,15 +52,21 @@ class CRNNPolicy(nn.Module):
     (3) and a velocity estimate (3), both in the yaw-aligned frame. `policies.rollout`
     turns them into the environment's world-frame action."""
 
-    def __init__(self, use_velocity: bool = True, first_stride: int = 2, input_hw: tuple[int, int] = (12, 16)):
+    def __init__(self, use_velocity: bool = True, first_stride: int = 2, input_hw: tuple[int, int] = (12, 16),
+                 generator: torch.Generator | None = None):
+        """`generator`: draw the initial weights from it (`init_weights`); None: from
+        torch's global RNG, as every torch module does."""
         super().__init__()
         self.use_velocity = use_velocity
         self.first_stride = first_stride
         self.input_hw = tuple(input_hw)
-        self.stem = DepthStem(first_stride, self.input_hw)
-        self.state_proj = nn.Linear(state_dim(use_velocity), FEATURE_DIM)
-        self.gru = nn.GRUCell(FEATURE_DIM, FEATURE_DIM)
-        self.head = nn.Linear(FEATURE_DIM, ACTION_DIM + VELOCITY_ESTIMATE_DIM, bias=False)
+        with unallocated(generator):
+            self.stem = DepthStem(first_stride, self.input_hw)
+            self.state_proj = nn.Linear(state_dim(use_velocity), FEATURE_DIM)
+            self.gru = nn.GRUCell(FEATURE_DIM, FEATURE_DIM)
+            self.head = nn.Linear(FEATURE_DIM, ACTION_DIM + VELOCITY_ESTIMATE_DIM, bias=False)
+        if generator is not None:
+            init_weights(self.to_empty(device="cpu"), generator)
         with torch.no_grad():
             self.state_proj.weight.mul_(STATE_PROJ_INIT_SCALE)
             self.head.weight.mul_(HEAD_INIT_SCALE)
@@ -84,6 +93,35 @@ class CRNNPolicy(nn.Module):
         return self.recurrent_step(self.encode_depth(depth_input), state, hidden)
 
 
+def unallocated(generator: torch.Generator | None):
+    """The context in which a module whose weights `generator` will draw builds its
+    layers: on the meta device, so that torch's initialisers draw nothing from the global
+    RNG (the module then calls `init_weights(module.to_empty(device="cpu"), generator)`);
+    with no generator, no change."""
+    return torch.device("meta") if generator is not None else contextlib.nullcontext()
+
+
+@torch.no_grad()
+def init_weights(module: nn.Module, generator: torch.Generator) -> nn.Module:
+    """Draw again, from `generator`, every initial weight of `module`'s linear,
+    convolutional and GRU-cell layers, with torch's default initialisers (weights
+    U(+-sqrt(6 / ((1 + 5) fan_in))), biases U(+-1/sqrt(fan_in)), GRU U(+-1/sqrt(hidden)))
+    and in the order the layers were built: the same weights as building `module` after
+    `torch.manual_seed(s)` when `generator` is seeded with s, without touching torch's
+    global RNG."""
+    for layer in module.modules():
+        if isinstance(layer, (nn.Linear, nn.Conv2d)):
+            nn.init.kaiming_uniform_(layer.weight, a=math.sqrt(5), generator=generator)
+            if layer.bias is not None:
+                bound = 1.0 / math.sqrt(layer.weight[0].numel()) if layer.weight[0].numel() > 0 else 0.0
+                nn.init.uniform_(layer.bias, -bound, bound, generator=generator)
+        elif isinstance(layer, nn.GRUCell):
+            std = 1.0 / math.sqrt(layer.hidden_size) if layer.hidden_size > 0 else 0.0
+            for weight in layer.parameters():
+                nn.init.uniform_(weight, -std, std, generator=generator)
+    return module
+
+
 def _zero_state_proj_bias_if_missing(module, state_dict, prefix, *args) -> None:
     """Checkpoints written before the state projection had its bias (taichi-quad 0.1)
     load with a zero bias: the same policy."""
@@ -92,8 +130,8 @@ def _zero_state_proj_bias_if_missing(module, state_dict, prefix, *args) -> None:
         state_dict[bias] = state_dict[weight].new_zeros(state_dict[weight].shape[0])
 
 
-def policy_for(cfg) -> CRNNPolicy:
+def policy_for(cfg, generator: torch.Generator | None = None) -> CRNNPolicy:
     """The CRNN a TrainConfig describes: its state and depth-input sizes come from the
-    observation contract of `cfg.sim`'s camera."""
+    observation contract of `cfg.sim`'s camera; initial weights from `generator`."""
     return CRNNPolicy(use_velocity=cfg.use_velocity, first_stride=cfg.first_stride,
-                      input_hw=depth_input_hw(cfg.sim))
+                      input_hw=depth_input_hw(cfg.sim), generator=generator)

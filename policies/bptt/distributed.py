@@ -44,8 +44,7 @@ from dataclasses import dataclass
 import torch
 import torch.distributed as dist
 
-RANK_SEED_MULTIPLIER = 1_000_033
-"""Rank r > 0 seeds its environments and depth noise from (env seed, r) through it."""
+from ..seeds import DATA_PARALLEL_RANK, derived_generator
 
 
 def backend_for(device: torch.device) -> str:
@@ -95,7 +94,7 @@ class Share:
         (env_seed, r)."""
         if self.is_main:
             return generator, env_seed
-        generator = torch.Generator().manual_seed((env_seed * RANK_SEED_MULTIPLIER + self.rank) % 2**63)
+        generator = derived_generator(DATA_PARALLEL_RANK, env_seed, self.rank)
         return generator, int(torch.randint(0, 2**62, (1,), generator=generator))
 
     def all_reduce_gradients(self, policy, batch_size: int) -> None:

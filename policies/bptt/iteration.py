@@ -26,13 +26,14 @@ from ..network import CRNNPolicy, policy_for
 from ..observation import state_dim
 from ..rollout import Trajectory, replay_stem, rollout, yaw_drift_angles
 from ..runloop import TrainingDiverged
+from ..seeds import POLICY_WEIGHTS, TRAINING_ITERATION, derived_generator
 from ..shipped import resolve_checkpoint
 from .config import TrainConfig
 from .losses import loss_terms
 
 
 def iteration_generator(seed: int, iteration: int) -> torch.Generator:
-    return torch.Generator().manual_seed(seed * 1_000_003 + iteration)
+    return derived_generator(TRAINING_ITERATION, seed, iteration)
 
 
 def draw_episodes(cfg: TrainConfig, generator: torch.Generator, swarm=None):
@@ -62,10 +63,10 @@ def flight_metrics(traj: Trajectory, collision_radius: float) -> dict[str, float
 
 
 def initial_policy(cfg: TrainConfig, warm: dict | None = None) -> CRNNPolicy:
-    """The policy a run starts from: seeded random weights, or the `warm` weights of
+    """The policy a run starts from: random weights drawn from the run's seed (its
+    `POLICY_WEIGHTS` stream, torch's global RNG untouched), or the `warm` weights of
     `warm_start` (a run that resumes loads its own checkpoint over either)."""
-    torch.manual_seed(cfg.seed)
-    policy = policy_for(cfg)
+    policy = policy_for(cfg, derived_generator(POLICY_WEIGHTS, cfg.seed))
     if warm is not None:
         policy.load_state_dict(warm)
     return policy

@@ -34,24 +34,24 @@ from ..checkpoint import save_checkpoint
 from ..device import use_device
 from ..runfolder import RunLock, atomic_folder, atomic_write_text
 from ..runloop import Checkpointer, MetricsLog, RunLoop, StopSignals, TrainingInterrupted, check_divergence
+from ..seeds import HELD_OUT_SCENES, POLICY_WEIGHTS, derive_seed, derived_generator
 from .evaluate import DEFAULT_SPEEDS, evaluate_batch, summarize
 from .protocol import PROTOCOL
 
 METHODS = ("bptt_decay", "bptt_no_decay", "ppo")
 LABELS = {"bptt_decay": "BPTT with decay", "bptt_no_decay": "BPTT (alpha = 0)", "ppo": "PPO"}
-HELD_OUT_SEED = 7_777_777
-"""Seed offset of the evaluation scenes (training draws from other generators)."""
 
 
 def evaluate_policy(policy, cfg: TrainConfig, speed: float, episodes: int, seed: int) -> tuple[float, float | None]:
     """(success rate, avg speed of the successful episodes) on `episodes` held-out
     `random` scenes at target `speed`, the same scenes at every call."""
-    g = torch.Generator().manual_seed(HELD_OUT_SEED + seed)
+    held_out = derive_seed(HELD_OUT_SCENES, seed)   # training draws from other streams
+    g = torch.Generator().manual_seed(held_out)
     scene, start, goal, _ = scene_family("random", episodes, g, max_speed=speed)
     policy.to(tq_device())  # in place (the BPTT policy is there already; PPO's exported actor moves)
     was_training = policy.training
     policy.eval()
-    _, outcome, _ = evaluate_batch(policy, cfg, scene, start, goal, speed, HELD_OUT_SEED + seed,
+    _, outcome, _ = evaluate_batch(policy, cfg, scene, start, goal, speed, held_out,
                                    drone_radius=cfg.collision_radius, goal_radius=PROTOCOL.goal_radius)
     policy.train(was_training)
     s = summarize(outcome)
@@ -161,8 +161,8 @@ def run_ppo(cfg: TrainConfig, ppo, iters: int, eval_at, evaluate_fn, out_dir: st
     ppo_cfg = ppo_train_config(cfg)
     curve = curve if curve is not None else PartialCurve(out_dir, {})
     if not start:
-        torch.manual_seed(cfg.seed)
-        curve.add([0, *evaluate_fn(actor_for(ppo_cfg, ppo), ppo_cfg)])   # an untrained actor, as BPTT's first
+        untrained = actor_for(ppo_cfg, ppo, derived_generator(POLICY_WEIGHTS, cfg.seed))
+        curve.add([0, *evaluate_fn(untrained, ppo_cfg)])   # an untrained actor, as BPTT's first
         progress(f"  samples {0:>9d}  success {curve.points[0][1]:.2f}  avg speed {curve.points[0][2]}")
 
     finished = [start]   # iterations done, for the message of an interrupted run

@@ -18,10 +18,7 @@ import torch
 from taichi_quad.eval_scenes import SCENE_FAMILIES
 
 from ..bptt.config import TrainConfig
-
-FAMILY_SEED_STRIDE = 7919
-"""The family generator's seed: seed x this + number x FAMILY_INDEX_STRIDE + speed in mm/s."""
-FAMILY_INDEX_STRIDE = 104729
+from ..seeds import EVALUATION_TASK, SCENE_FILE, derived_generator
 
 
 @dataclass(frozen=True)
@@ -70,10 +67,9 @@ def family_generator(seed: int, family: str, speed: float) -> torch.Generator:
 def numbered_generator(seed: int, number: int, speed: float) -> torch.Generator:
     """The generator of the episodes of task `number` at `speed` (a family's number, or a
     swarm task's place in `policies.evaluation.swarm.TASKS`)."""
-    return torch.Generator().manual_seed(seed * FAMILY_SEED_STRIDE + number * FAMILY_INDEX_STRIDE
-                                         + int(round(speed * 1000)))
+    return derived_generator(EVALUATION_TASK, seed, number, int(round(speed * 1000)))
 
 
 def scene_file_generator(seed: int, speed: float) -> torch.Generator:
     """The generator of the start perturbations of a scene file's episodes at `speed`."""
-    return torch.Generator().manual_seed(seed + int(round(speed * 1000)))
+    return derived_generator(SCENE_FILE, seed, int(round(speed * 1000)))

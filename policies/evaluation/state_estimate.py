@@ -18,7 +18,7 @@ The drift model (`DriftModel`), per episode b and control step k of period dt:
   fed velocity     v^_k = (1 + s_b) v_k + beta_k
   fed position     p^_k = p_k + e_k, e_0 = 0, e_{k+1} = e_k + (v^_k - v_k) dt
                    (the position estimate integrates the velocity estimate)
-The draws come from a generator seeded by the evaluation seed + DRIFT_SEED_OFFSET, so
+The draws come from a generator seeded by the evaluation seed (`policies.seeds.VELOCITY_DRIFT`), so
 an episode's drift is the same at every speed and run, and independent of its depth noise.
 """
 from __future__ import annotations
@@ -29,15 +29,13 @@ from dataclasses import dataclass
 import torch
 
 from ..rollout import Observer
+from ..seeds import VELOCITY_DRIFT, derived_generator
 
 VELOCITY_INPUTS = ("true", "drift", "none")
 BIAS_WALK_STD = 0.1
 """sigma_b (m/s/sqrt(s)): the velocity bias' random-walk intensity."""
 SCALE_STD = 0.05
 """sigma_s: std of the per-episode velocity scale error."""
-DRIFT_SEED_OFFSET = 2**41
-"""The drift generator's seed is the evaluation seed + this (above every training and
-evaluation seed, so never one of theirs)."""
 
 
 @dataclass(frozen=True)
@@ -54,7 +52,7 @@ class DriftModel:
 
 
 def drift_generator(seed: int) -> torch.Generator:
-    return torch.Generator().manual_seed(int(seed) + DRIFT_SEED_OFFSET)
+    return derived_generator(VELOCITY_DRIFT, int(seed))
 
 
 def draw_scale_error(model: DriftModel, batch_size: int, generator: torch.Generator) -> torch.Tensor:

@@ -7,7 +7,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ..network import ACTION_DIM, FEATURE_DIM, LEAKY_SLOPE, DepthStem
+from ..network import ACTION_DIM, FEATURE_DIM, LEAKY_SLOPE, DepthStem, init_weights, unallocated
 from ..observation import depth_input_hw, state_dim
 
 
@@ -44,11 +44,14 @@ class PPOActor(nn.Module):
     so the rollout's command a_pred - v_pred is the PPO action itself."""
 
     def __init__(self, use_velocity: bool = True, first_stride: int = 2, input_hw: tuple[int, int] = (12, 16),
-                 hidden: int = FEATURE_DIM):
+                 hidden: int = FEATURE_DIM, generator: torch.Generator | None = None):
         super().__init__()
         self.use_velocity = use_velocity
-        self.features = CRNNFeatures(use_velocity, first_stride, input_hw)
-        self.policy_head = head(hidden, ACTION_DIM)
+        with unallocated(generator):   # no generator: torch's global RNG, as every torch module
+            self.features = CRNNFeatures(use_velocity, first_stride, input_hw)
+            self.policy_head = head(hidden, ACTION_DIM)
+        if generator is not None:
+            init_weights(self.to_empty(device="cpu"), generator)
 
     def initial_hidden(self, batch_size: int) -> torch.Tensor:
         return torch.zeros(batch_size, 1)
@@ -64,7 +67,8 @@ class PPOActor(nn.Module):
         return self.recurrent_step(self.encode_depth(depth_input), state, hidden)
 
 
-def actor_for(cfg, ppo) -> PPOActor:
-    """The PPOActor of a TrainConfig (observation sizes) and a PPOConfig (head width)."""
+def actor_for(cfg, ppo, generator: torch.Generator | None = None) -> PPOActor:
+    """The PPOActor of a TrainConfig (observation sizes) and a PPOConfig (head width),
+    its initial weights drawn from `generator`."""
     return PPOActor(use_velocity=cfg.use_velocity, first_stride=cfg.first_stride,
-                    input_hw=depth_input_hw(cfg.sim), hidden=ppo.hidden)
+                    input_hw=depth_input_hw(cfg.sim), hidden=ppo.hidden, generator=generator)

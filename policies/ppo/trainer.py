@@ -28,6 +28,7 @@ from ..checkpoint import save_checkpoint
 from ..device import use_device
 from ..network import FEATURE_DIM
 from ..runloop import Checkpointer, MetricsLog, RunLoop, StopSignals
+from ..seeds import PPO_RESUME, derive_seed
 from .config import PPOConfig
 from .network import HEAD_ACTIVATION, CRNNFeatures, PPOActor, actor_for
 from .task import make_vector_env, ppo_scene_options, ppo_train_config
@@ -108,9 +109,6 @@ def ppo_checkpoint_extra(ppo: PPOConfig, samples: int) -> dict:
     return {"algo": "ppo", "ppo": ppo.to_dict(), "samples": samples}
 
 
-RESUME_SEED_STRIDE = 1_000_003
-"""A resumed run's environments start fresh episodes, drawn from the seed + this x the
-iteration it resumes at (SB3 keeps no episode in flight across a save)."""
 
 
 def ppo_training_state(model) -> dict:
@@ -217,8 +215,10 @@ def train_ppo(cfg: TrainConfig, ppo: PPOConfig, out_dir: str, progress: bool = T
 def _train_ppo_locked(cfg, ppo, out_dir, payload, resume, start_iter, end_iter, progress, on_iteration,
                       signals, preset=None, device="cpu") -> dict:
     rollout_steps = cfg.batch_size * cfg.horizon
+    # SB3 builds the networks (its orthogonal initialisation) and samples the actions
+    # from torch's global RNG, which its `seed=` seeds; a resumed run restores it below
     torch.manual_seed(cfg.seed)
-    model, venv = make_model(cfg, ppo, env_seed=cfg.seed + RESUME_SEED_STRIDE * start_iter, device=str(device))
+    model, venv = make_model(cfg, ppo, env_seed=derive_seed(PPO_RESUME, cfg.seed, start_iter), device=str(device))
     if payload is not None:
         restore_ppo_training_state(model, payload["trainer_state"], resume)
         torch.set_rng_state(payload["torch_rng"])
