@@ -4,7 +4,7 @@
   under `policies/pretrained/` are published as `pretrained/...`, so that the pages can
   show them without copies under `docs/`.
 - `<!-- generated: presets -->` in a page is replaced by the table of training presets,
-  generated from `policies.bptt.config` (`PRESETS`, `preset`), so it never disagrees
+  generated from `policies.config` (`PRESETS`, `preset`), so it never disagrees
   with the code.
 """
 from __future__ import annotations
@@ -50,7 +50,7 @@ def _flatten(config, prefix=""):
 
 def presets_table() -> str:
     """Markdown table: each preset, what it is for, and the fields it sets otherwise than `paper`."""
-    from policies.bptt.config import PRESETS, preset
+    from policies.config import PRESETS, preset
 
     base = _flatten(preset("paper"))
     rows = ["| preset | what it is | fields set otherwise than `paper` |", "|---|---|---|"]

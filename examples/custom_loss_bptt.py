@@ -7,10 +7,10 @@ the loss through policy and physics, one AdamW step (what `taichi-quad train` do
 """
 import argparse
 
-from policies.bptt.config import preset
 from policies.bptt.losses import loss_terms
 from policies.bptt.trainer import episode_env, fly, make_optimizer
 from policies.checkpoint import save_checkpoint
+from policies.config import preset
 from policies.network import policy_for
 from policies.rollout import replay_stem
 

@@ -162,8 +162,8 @@ def bench_train() -> dict:
     over those 3 iterations of the iteration's time over that of a naive network loop
     timed right after it (pairs, so that a change of the machine's load between the rows
     does not enter the ratio)."""
-    from .bptt.config import preset
     from .bptt.iteration import make_optimizer, train_iteration
+    from .config import preset
     from .network import CRNNPolicy, policy_for
     from .observation import depth_input_hw, state_dim
 
@@ -338,8 +338,8 @@ def bench_rigid(batch_size: int = 64) -> dict:
     `train_iter_point_mass_s`, their ratio), one after the other, twice, medians."""
     from taichi_quad import QuadEnv, SimConfig
 
-    from .bptt.config import preset
     from .bptt.iteration import make_optimizer, train_iteration
+    from .config import preset
     from .network import policy_for
 
     horizon = 150
@@ -384,8 +384,8 @@ def bench_train_scaling() -> dict:
     `train_iter_s` is the B 64 row (the `train` benchmark's name for it on the CPU)."""
     from taichi_quad import device
 
-    from .bptt.config import preset
     from .bptt.iteration import make_optimizer, train_iteration
+    from .config import preset
     from .network import policy_for
 
     rows = {}
@@ -416,8 +416,8 @@ def bench_swarm() -> dict:
     the batch size that pays most on this machine."""
     from taichi_quad import device
 
-    from .bptt.config import preset
     from .bptt.iteration import make_optimizer, train_iteration
+    from .config import preset
     from .network import policy_for
 
     rows = {}

@@ -17,7 +17,7 @@ import os
 
 import torch
 
-from .bptt.config import TrainConfig
+from .config import TrainConfig
 from .network import CRNNPolicy, policy_for
 from .runfolder import OutputWriteError, write_error_message
 from .shipped import checkpoint_path

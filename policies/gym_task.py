@@ -16,7 +16,7 @@ entry points; Gymnasium imports this module when the id is made.
   (`single-agent` by default: the published `single_agent.args`, the shipped
   `single_agent` policy's task).
 
-Keywords: `preset` (a `policies.bptt.config.PRESETS` name), `render_mode`
+Keywords: `preset` (a `policies.config.PRESETS` name), `render_mode`
 (None or "rgb_array"), `goal_radius`, `collision_radius`, and any `TrainConfig` field
 (`horizon=90`, `speed_multiplier=2.0`, ...).
 """
@@ -26,7 +26,7 @@ from gymnasium.vector import AutoresetMode
 
 from taichi_quad.gym import COLLISION_RADIUS, GOAL_RADIUS, QuadSingleEnv, QuadVectorEnv
 
-from .bptt.config import preset as preset_config
+from .config import preset as preset_config
 from .ppo.config import PPOConfig
 from .ppo.task import make_vector_env, ppo_train_config
 

@@ -4,7 +4,7 @@ import math
 import torch
 
 from policies.bptt import losses as L
-from policies.bptt.config import TrainConfig
+from policies.config import TrainConfig
 from policies.rollout import Trajectory
 
 

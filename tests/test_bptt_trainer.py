@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from policies import checkpoint as C
-from policies.bptt import config as TC
+from policies import config as TC
 from policies.bptt import losses as L
 from policies.bptt import trainer as T
 from policies.cli import main as cli_main

@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from policies import checkpoint as C
-from policies.bptt.config import preset
 from policies.bptt.iteration import make_optimizer
+from policies.config import preset
 from policies.network import policy_for
 from policies.shipped import shipped_names, shipped_path
 

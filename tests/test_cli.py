@@ -9,10 +9,10 @@ import sys
 
 import pytest
 
-from policies.bptt.config import TrainConfig, preset
 from policies.cli.main import build_parser
 from policies.cli.options import apply_config_options, field_docs, flag_names
 from policies.cli.pretrained import evaluation_of, headline
+from policies.config import TrainConfig, preset
 from policies.shipped import shipped_names, shipped_path
 
 # Every long flag each command accepted before its options were generated from the

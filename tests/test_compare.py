@@ -8,8 +8,8 @@ import pytest
 pytest.importorskip("gymnasium")
 pytest.importorskip("stable_baselines3")
 
-from policies.bptt.config import preset  # noqa: E402
 from policies.cli.main import main  # noqa: E402
+from policies.config import preset  # noqa: E402
 from policies.evaluation.compare import METHODS, compare, samples_to_reach  # noqa: E402
 
 

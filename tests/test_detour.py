@@ -71,8 +71,8 @@ def test_each_environment_of_a_batch_gets_its_own_detour():
 
 def test_the_detour_target_bends_the_velocity_loss_not_the_policy_input():
     from policies.bptt import trainer as T
-    from policies.bptt.config import preset
     from policies.bptt.losses import loss_terms
+    from policies.config import preset
     from policies.network import policy_for
     from policies.rollout import rollout
     from taichi_quad import QuadEnv

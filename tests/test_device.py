@@ -185,9 +185,9 @@ def test_kernels_refuse_a_torch_stream_they_would_race_with():
 
 
 def test_a_checkpoint_holds_cpu_tensors_only(tmp_path):
-    from policies.bptt.config import preset
     from policies.bptt.iteration import initial_policy, make_optimizer, train_iteration
     from policies.checkpoint import on_cpu, save_checkpoint
+    from policies.config import preset
 
     cfg = preset("tiny")
     policy = initial_policy(cfg)

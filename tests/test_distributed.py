@@ -17,7 +17,7 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 
 from policies import checkpoint as C
-from policies.bptt import config as TC
+from policies import config as TC
 from policies.bptt import distributed as D
 from policies.bptt import trainer as T
 from policies.network import policy_for

@@ -5,7 +5,7 @@ import os
 import pytest
 import torch
 
-from policies.bptt import config as TC
+from policies import config as TC
 from policies.bptt import trainer as T
 from policies.evaluation import evaluate as E
 from policies.evaluation.figures import first_person_gif, success_speed_figure, time_series_figure, trajectories_figure

@@ -53,9 +53,9 @@ def training_scenario(checkpoint: str | None = None) -> dict:
     running device: each iteration's loss terms and gradient norm, and the final
     weights, on the CPU; `checkpoint`: also written there. TF32 is off, so that the
     GPU's float32 convolutions and products round as the CPU's do."""
-    from policies.bptt.config import preset
     from policies.bptt.iteration import initial_policy, make_optimizer, train_iteration
     from policies.checkpoint import save_checkpoint
+    from policies.config import preset
 
     torch.backends.cudnn.allow_tf32 = False
     torch.backends.cuda.matmul.allow_tf32 = False

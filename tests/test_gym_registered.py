@@ -16,7 +16,7 @@ from taichi_quad.gym import FLIGHT_ID, QuadVectorEnv  # noqa: E402
 
 
 def test_make_vec_by_name_flies_the_shipped_policies_contract():
-    from policies.bptt.config import preset
+    from policies.config import preset
     from policies.observation import state_dim
 
     env = gymnasium.make_vec(FLIGHT_ID, num_envs=4)
@@ -34,7 +34,7 @@ def test_make_vec_by_name_flies_the_shipped_policies_contract():
 def test_default_radii_are_the_evaluators_and_the_trainers():
     import inspect
 
-    from policies.bptt.config import TrainConfig
+    from policies.config import TrainConfig
     from policies.evaluation import evaluate
 
     params = inspect.signature(evaluate.evaluate).parameters

@@ -73,8 +73,8 @@ def test_batched_stem_replay_gives_the_same_gradients_as_per_step_autograd():
 
 @pytest.mark.parametrize("chunk", [5, 256])
 def test_replay_stem_in_chunks_matches_per_step_autograd_through_a_real_rollout(chunk):
-    from policies.bptt.config import preset
     from policies.bptt.trainer import episode_losses
+    from policies.config import preset
     from policies.rollout import replay_stem
 
     cfg = preset("tiny")  # 12 steps x 4 environments = 48 stem inputs

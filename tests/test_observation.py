@@ -76,7 +76,7 @@ def test_thrust_action_adds_gravity_to_the_world_frame_command():
 
 
 def test_network_input_sizes_follow_the_camera_of_the_config():
-    from policies.bptt.config import TrainConfig
+    from policies.config import TrainConfig
 
     cfg = TrainConfig(sim=SimConfig(depth_width=96, depth_height=64))
     assert depth_input_hw(cfg.sim) == (16, 24)
@@ -87,7 +87,7 @@ def test_network_input_sizes_follow_the_camera_of_the_config():
 
 
 def test_train_config_batch_size_is_the_simulators():
-    from policies.bptt.config import TrainConfig
+    from policies.config import TrainConfig
 
     cfg = TrainConfig(batch_size=16)
     assert cfg.sim.batch_size == 16
@@ -97,8 +97,8 @@ def test_train_config_batch_size_is_the_simulators():
 def test_odometry_free_observation_carries_no_position():
     """Two episodes in empty space whose start and goal are shifted by the same horizontal
     offset see the same thing at every step (the drifting target is frozen at goal - p_0)."""
-    from policies.bptt.config import preset
     from policies.bptt.trainer import Episodes, fly
+    from policies.config import preset
     from policies.rollout import yaw_drift_angles
 
     cfg = preset("odometry-free").replace(batch_size=3, horizon=20)

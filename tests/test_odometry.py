@@ -7,9 +7,9 @@ import math
 import pytest
 import torch
 
-from policies.bptt.config import preset
 from policies.checkpoint import load_policy, save_checkpoint
 from policies.cli.main import main
+from policies.config import preset
 from policies.evaluation.evaluate import evaluate_batch, policy_observer
 from policies.evaluation.odometry import compare_odometry, reached_behind
 from policies.evaluation.state_estimate import DriftingOdometry, DriftModel, drift_generator, resolve_velocity_input

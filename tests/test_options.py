@@ -8,8 +8,8 @@ import re
 
 import pytest
 
-from policies.bptt.config import TRAIN_RULES, TrainConfig
 from policies.cli.options import field_type
+from policies.config import TRAIN_RULES, TrainConfig
 from policies.ppo.config import PPOConfig
 from taichi_quad import Airframe, SimConfig
 from taichi_quad.config import SIM_RULES

@@ -15,10 +15,10 @@ pytestmark = pytest.mark.slow
 
 from gymnasium.vector import AutoresetMode  # noqa: E402
 
-from policies.bptt.config import preset  # noqa: E402
 from policies.bptt.losses import step_loss, step_loss_terms  # noqa: E402
 from policies.bptt.trainer import episode_losses  # noqa: E402
 from policies.checkpoint import load_policy  # noqa: E402
+from policies.config import preset  # noqa: E402
 from policies.evaluation.evaluate import evaluate_batch  # noqa: E402
 from policies.network import policy_for  # noqa: E402
 from policies.ppo.config import PPOConfig  # noqa: E402

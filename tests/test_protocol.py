@@ -5,7 +5,7 @@ import inspect
 import pytest
 import torch
 
-from policies.bptt.config import TrainConfig
+from policies.config import TrainConfig
 from policies.evaluation import evaluate, odometry, protocol, swarm, video
 from policies.evaluation.protocol import PROTOCOL, EvalProtocol
 

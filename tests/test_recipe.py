@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from policies.bptt import trainer as T
-from policies.bptt.config import preset
+from policies.config import preset
 from policies.network import STATE_PROJ_INIT_SCALE, CRNNPolicy
 from policies.observation import state_dim
 from taichi_quad import QuadEnv, Scene, SimConfig, obstacle_distance, random_scenes

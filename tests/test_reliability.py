@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from policies import checkpoint as C
-from policies.bptt import config as TC
+from policies import config as TC
 from policies.cli import main as cli_main
 from policies.runfolder import LOCK_NAME
 

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from policies.bptt.config import preset
+from policies.config import preset
 from policies.network import policy_for
 from policies.rollout import Observer, Trajectory, drifting_target, rollout, yaw_drift_angles
 from taichi_quad import QuadEnv

@@ -5,8 +5,8 @@ import pytest
 import torch
 
 from policies import seeds
-from policies.bptt.config import TrainConfig
 from policies.bptt.iteration import initial_policy
+from policies.config import TrainConfig
 from policies.network import CRNNPolicy
 from policies.ppo.network import PPOActor
 from policies.seeds import MAX_SEED, derive_seed

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from policies.bptt import trainer as T
-from policies.bptt.config import TrainConfig, preset
+from policies.config import TrainConfig, preset
 from taichi_quad import QuadEnv, Scene, SimConfig, obstacle_distance, random_scenes, render_depth
 from taichi_quad.distance import nearest_point
 from taichi_quad.render import NO_HIT_DEPTH

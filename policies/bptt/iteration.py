@@ -22,13 +22,13 @@ from taichi_quad.eval_scenes import scene_family
 from taichi_quad.swarm import draw_swarm
 
 from ..checkpoint import is_ppo, load_checkpoint, load_weights
+from ..config import TrainConfig
 from ..network import CRNNPolicy, policy_for
 from ..observation import state_dim
 from ..rollout import Trajectory, replay_stem, rollout, yaw_drift_angles
 from ..runloop import TrainingDiverged
 from ..seeds import POLICY_WEIGHTS, TRAINING_ITERATION, derived_generator
 from ..shipped import resolve_checkpoint
-from .config import TrainConfig
 from .losses import loss_terms
 
 

@@ -10,8 +10,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from ..config import TrainConfig
 from ..rollout import Trajectory
-from .config import TrainConfig
 
 BARRIER_BETA1 = 2.5
 """beta_1, scale of the softplus barrier."""

@@ -22,6 +22,7 @@ import time
 
 from .. import runfolder
 from ..checkpoint import load_checkpoint, restore_training_state, save_checkpoint
+from ..config import TrainConfig
 from ..device import use_device
 from ..runloop import (  # noqa: F401 - TrainingDiverged, TrainingInterrupted: the trainer's errors, as callers name them
     Checkpointer,
@@ -34,7 +35,6 @@ from ..runloop import (  # noqa: F401 - TrainingDiverged, TrainingInterrupted: t
     weights_divergence,
 )
 from . import distributed
-from .config import TrainConfig
 from .iteration import (  # noqa: F401 - one iteration's pieces, also reached through this module
     Episodes,
     draw_episodes,

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import sys
 
-from ..bptt.config import PRESETS, TrainConfig, preset
+from ..config import PRESETS, TrainConfig, preset
 
 
 def add_parser(sub) -> None:

@@ -38,8 +38,8 @@ DEMO_MARK = ".demo"
 
 
 def run(args) -> int:
-    from ..bptt.config import preset
     from ..bptt.trainer import train
+    from ..config import preset
     from ..evaluation.evaluate import format_table, write_json
     from ..runfolder import atomic_write_text, holds_run
     from .evaluate import run_evaluation

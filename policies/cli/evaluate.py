@@ -8,7 +8,7 @@ import sys
 from taichi_quad import scene_family_names
 from taichi_quad.config import DYNAMICS_MODELS
 
-from ..bptt.config import MAX_SEED
+from ..config import MAX_SEED
 from ..evaluation.protocol import PROTOCOL
 from ..evaluation.state_estimate import BIAS_WALK_STD, SCALE_STD, VELOCITY_INPUTS
 from ..evaluation.swarm import SWAP_GATE_SIDE, SWAP_GATE_SIDE_RANGE, SWAP_REFERENCES, SwapOptions

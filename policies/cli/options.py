@@ -31,7 +31,7 @@ from taichi_quad import SimConfig
 from taichi_quad.config import SIM_RULES
 from taichi_quad.options import ConfigError, field_choices, field_range, rule_fields, value_error
 
-from ..bptt.config import PRESETS, TRAIN_RULES, TrainConfig, preset
+from ..config import PRESETS, TRAIN_RULES, TrainConfig, preset
 from ..runfolder import RUN_RECORD
 
 # -- the parser every command uses ----------------------------------------------------------

@@ -8,7 +8,7 @@ hyperparameters are `PPOConfig`'s (paper Table S2). `--resume`, `--stop-at` and 
 work as for BPTT (a resumed run keeps its checkpoint's PPOConfig; `--iters` may rise)."""
 from __future__ import annotations
 
-from ..bptt.config import preset
+from ..config import preset
 from .options import apply_config_options
 
 

@@ -5,8 +5,8 @@ import signal
 import sys
 import threading
 
-from ..bptt.config import preset
 from ..checkpoint import load_checkpoint
+from ..config import preset
 from .checks import positive_int, writable_dir_path
 from .options import add_command, add_config_options, add_device, add_preset_option, apply_config_options, run_preset
 

@@ -28,9 +28,9 @@ import torch
 from taichi_quad import device as tq_device
 from taichi_quad import scene_family
 
-from ..bptt.config import TrainConfig
 from ..bptt.iteration import initial_policy, make_optimizer, train_iteration
 from ..checkpoint import save_checkpoint
+from ..config import TrainConfig
 from ..device import use_device
 from ..runfolder import RunLock, atomic_folder, atomic_write_text
 from ..runloop import Checkpointer, MetricsLog, RunLoop, StopSignals, TrainingInterrupted, check_divergence

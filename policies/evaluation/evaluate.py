@@ -25,8 +25,8 @@ from taichi_quad import device as tq_device
 from taichi_quad.eval_scenes import EVALUATION_FAMILIES
 
 from .. import runfolder
-from ..bptt.config import TrainConfig
 from ..checkpoint import load_policy
+from ..config import TrainConfig
 from ..device import use_device
 from ..rollout import Observer, Trajectory, rollout
 from .protocol import PROTOCOL, EvalProtocol, family_generator, scene_file_generator

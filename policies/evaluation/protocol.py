@@ -17,7 +17,7 @@ import torch
 
 from taichi_quad.eval_scenes import SCENE_FAMILIES
 
-from ..bptt.config import TrainConfig
+from ..config import TrainConfig
 from ..seeds import EVALUATION_TASK, SCENE_FILE, derived_generator
 
 

@@ -19,8 +19,8 @@ import torch
 
 from taichi_quad.gym import FlightTask, QuadVectorEnv, check_scene_options
 
-from ..bptt.config import TrainConfig
 from ..bptt.losses import step_loss
+from ..config import TrainConfig
 from ..observation import policy_state, state_dim, target_velocity, thrust_action, yaw_frame
 from ..rollout import Trajectory
 from .config import PPOConfig

@@ -23,8 +23,8 @@ from stable_baselines3.common.vec_env import VecNormalize
 from taichi_quad.gym import SB3VecEnv
 
 from .. import runfolder
-from ..bptt.config import TrainConfig
 from ..checkpoint import save_checkpoint
+from ..config import TrainConfig
 from ..device import use_device
 from ..network import FEATURE_DIM
 from ..runloop import Checkpointer, MetricsLog, RunLoop, StopSignals
