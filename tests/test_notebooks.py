@@ -8,7 +8,7 @@ import pytest
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 NOTEBOOK_DIR = os.path.join(REPO, "notebooks")
 NOTEBOOKS = sorted(glob.glob(os.path.join(NOTEBOOK_DIR, "*.ipynb")))
-EXPECTED_FIGURES = {"gradient_decay.ipynb": 4, "training.ipynb": 6, "scenes_and_depth.ipynb": 8}
+EXPECTED_FIGURES = {"gradient_decay.ipynb": 4, "training.ipynb": 7, "scenes_and_depth.ipynb": 8}
 """Least number of image/png outputs per notebook (any other notebook: 1)."""
 CELL_TIMEOUT_S = 300
 MAX_COMMITTED_BYTES = 500_000
