@@ -382,25 +382,7 @@ def bench_train_scaling() -> dict:
     simulated drone-steps per second, B x 150 / iteration time
     (`train_drone_steps_per_s_b<B>`): the same samples in fewer, larger batches.
     `train_iter_s` is the B 64 row (the `train` benchmark's name for it on the CPU)."""
-    from taichi_quad import device
-
-    from .bptt.iteration import make_optimizer, train_iteration
-    from .config import preset
-    from .network import policy_for
-
-    rows = {}
-    iteration = iter(range(10**6))
-    for B in TRAIN_BATCHES:
-        cfg = preset("paper").replace(batch_size=B)
-        policy = policy_for(cfg).to(device())
-        optimizer, _ = make_optimizer(cfg, policy)
-
-        def one_iteration(cfg=cfg, policy=policy, optimizer=optimizer):
-            train_iteration(cfg, policy, optimizer, next(iteration))
-
-        seconds = _timeit(one_iteration, 2, warmup=1)
-        rows[f"train_iter_s_b{B}"] = seconds
-        rows[f"train_drone_steps_per_s_b{B}"] = B * cfg.horizon / seconds
+    rows = _iterations_per_batch("paper", TRAIN_BATCHES, "train_iter_s", "train_drone_steps_per_s")
     rows["train_iter_s"] = rows[f"train_iter_s_b{TRAIN_BATCHES[0]}"]
     return rows
 
@@ -414,6 +396,13 @@ def bench_swarm() -> dict:
     (`swarm_iter_s_b<B>`, median of 2 after one warm-up) and its throughput in simulated
     drone-steps per second, B x 180 / iteration time (`swarm_drone_steps_per_s_b<B>`):
     the batch size that pays most on this machine."""
+    return _iterations_per_batch("swarm", SWARM_BATCHES, "swarm_iter_s", "swarm_drone_steps_per_s")
+
+
+def _iterations_per_batch(preset_name: str, batches, seconds_key: str, throughput_key: str) -> dict:
+    """One training iteration of the preset at each batch size B on the running device
+    (`<seconds_key>_b<B>`, median of 2 after one warm-up) and its drone-steps per second,
+    B x horizon / iteration time (`<throughput_key>_b<B>`)."""
     from taichi_quad import device
 
     from .bptt.iteration import make_optimizer, train_iteration
@@ -422,8 +411,8 @@ def bench_swarm() -> dict:
 
     rows = {}
     iteration = iter(range(10**6))
-    for B in SWARM_BATCHES:
-        cfg = preset("swarm").replace(batch_size=B)
+    for B in batches:
+        cfg = preset(preset_name).replace(batch_size=B)
         policy = policy_for(cfg).to(device())
         optimizer, _ = make_optimizer(cfg, policy)
 
@@ -431,8 +420,8 @@ def bench_swarm() -> dict:
             train_iteration(cfg, policy, optimizer, next(iteration))
 
         seconds = _timeit(one_iteration, 2, warmup=1)
-        rows[f"swarm_iter_s_b{B}"] = seconds
-        rows[f"swarm_drone_steps_per_s_b{B}"] = B * cfg.horizon / seconds
+        rows[f"{seconds_key}_b{B}"] = seconds
+        rows[f"{throughput_key}_b{B}"] = B * cfg.horizon / seconds
     return rows
 
 

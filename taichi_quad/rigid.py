@@ -30,8 +30,8 @@ allocation are orthogonal, so M^{-1} is M^T scaled row by row.
 State [B, 31]: the point mass's 24 columns (p, v, a, u_hat, u_delayed, R; here u_hat
 is the applied thrust acceleration (1 + eps) (sum f / m) z and `a` the last substep's
 acceleration), then omega (24:27, body frame, rad/s) and the four motor thrusts
-(27:31, N). The kernel's input is [state | action | params (dynamics.PARAM_*) |
-airframe (AIRFRAME_*)] in one tensor; its backward is Taichi's autodiff
+(27:31, N). The kernel's inputs are [state | action], differentiated, and the constants
+[params (dynamics.PARAM_*) | airframe (AF_*)], not; its backward is Taichi's autodiff
 (`rigid_step_kernel.grad`), the temporal gradient decay applied per control step to
 the state gradient as for the point mass.
 """
@@ -56,9 +56,13 @@ AF_RATE_GAIN = 10    # 2: K_w roll/pitch, yaw (1/s)
 AIRFRAME_DIM = 12
 
 IN_ACTION = RIGID_STATE_DIM
-IN_PARAMS = IN_ACTION + 3
-IN_AIRFRAME = IN_PARAMS + dyn.PARAM_DIM
-INPUT_DIM = IN_AIRFRAME + AIRFRAME_DIM
+INPUT_DIM = IN_ACTION + 3
+"""The kernel's differentiated input [B, 34]: [state | action]."""
+C_AIRFRAME = dyn.PARAM_DIM
+CONST_DIM = C_AIRFRAME + AIRFRAME_DIM
+"""The kernel's constant input [B, 32]: [params (dynamics.PARAM_*) | airframe (AF_*)],
+not differentiated (no gradient flows to the parameters), so that the reverse pass
+accumulates no adjoint for the 30-odd parameters every substep reads."""
 
 MOTOR_X = (1.0, -1.0, 1.0, -1.0)
 MOTOR_Y = (-1.0, 1.0, 1.0, -1.0)
@@ -70,13 +74,13 @@ SMALL_ANGLE = 1e-8
 
 
 @ti.func
-def param(inputs: ti.template(), b, i):
-    return inputs[b, IN_PARAMS + i]
+def param(consts: ti.template(), b, i):
+    return consts[b, i]
 
 
 @ti.func
-def airframe(inputs: ti.template(), b, i):
-    return inputs[b, IN_AIRFRAME + i]
+def airframe(consts: ti.template(), b, i):
+    return consts[b, C_AIRFRAME + i]
 
 
 @ti.func
@@ -99,7 +103,8 @@ def rotation_exp(w):
     A = ti.select(small, 1.0 - qq / 6.0, ti.sin(q) / q)
     B = ti.select(small, 0.5 - qq / 24.0, (1.0 - ti.cos(q)) / ti.select(small, 1.0, qq))
     K = hat(w)
-    return ti.Matrix.identity(float, 3) + A * K + B * (K @ K)
+    K2 = w.outer_product(w) - qq * ti.Matrix.identity(float, 3)   # [w]_x^2 = w w^T - |w|^2 I
+    return ti.Matrix.identity(float, 3) + A * K + B * K2
 
 
 @ti.func
@@ -119,10 +124,11 @@ def desired_attitude(u, forward, target, yaw_inertia, w):
     return ti.Matrix.cols([x, y, z])
 
 
-TR_P, TR_V, TR_A, TR_THRUST, TR_ROT, TR_OMEGA, TR_MOTORS = 0, 3, 6, 9, 12, 21, 24
-TRACE_DIM = 28
-"""Columns of one substep's record in the kernel's trace [B, N + 1, 28]: p, v, a, the
-thrust acceleration, R (row-major), omega, the motor thrusts."""
+TR_P, TR_V, TR_A, TR_THRUST, TR_ROT, TR_OMEGA, TR_MOTORS, TR_DESIRED = 0, 3, 6, 9, 12, 21, 24, 28
+TRACE_DIM = 37
+"""Columns of one substep's record in the kernel's trace [B, N + 1, 37]: p, v, a, the
+thrust acceleration, R (row-major), omega, the motor thrusts; record 0 also holds the
+control step's desired attitude R_d (row-major), the same for every substep."""
 
 
 @ti.func
@@ -142,9 +148,10 @@ def store_trace3(trace: ti.template(), b, s, j, value):
 
 
 @ti.kernel
-def rigid_step_kernel(inputs: ti.types.ndarray(needs_grad=True), trace: ti.types.ndarray(needs_grad=True),
-                      out: ti.types.ndarray(needs_grad=True), serial: ti.template()):
-    """`inputs [B, INPUT_DIM]` -> `out [B, 31]`, one control step of N substeps, N + 1 =
+def rigid_step_kernel(inputs: ti.types.ndarray(needs_grad=True), consts: ti.types.ndarray(),
+                      trace: ti.types.ndarray(needs_grad=True), out: ti.types.ndarray(needs_grad=True),
+                      serial: ti.template()):
+    """`inputs [B, INPUT_DIM]`, `consts [B, CONST_DIM]` -> `out [B, 31]`, one control step of N substeps, N + 1 =
     `trace.shape[1]` (see the module docstring). Substep s reads its state from
     trace[b, s] and writes the next to trace[b, s + 1], a fresh tensor: every element is
     written once and no local variable is carried from one substep to the next, so
@@ -160,10 +167,21 @@ def rigid_step_kernel(inputs: ti.types.ndarray(needs_grad=True), trace: ti.types
             trace[b, 0, TR_ROT + i] = inputs[b, dyn.ROT + i]
         for i in ti.static(range(7)):
             trace[b, 0, TR_OMEGA + i] = inputs[b, OMEGA + i]  # omega, motors
+        # The desired attitude, from the control step's first attitude and the command:
+        # computed once here and read by every substep from this write-once record (a local
+        # carried into the substep loop would go on Taichi's autodiff stack, see above).
+        R_0 = load_rotation(inputs, b)
+        w_yaw = 1.0 - ti.exp(-param(consts, b, dyn.PARAM_YAW_RATE) * param(consts, b, dyn.PARAM_DT))
+        R_d = desired_attitude(load3(inputs, b, dyn.U_DELAYED), vec3(R_0[0, 0], R_0[1, 0], R_0[2, 0]),
+                               load3(consts, b, dyn.PARAM_HEADING),
+                               param(consts, b, dyn.PARAM_YAW_INERTIA), w_yaw)
+        for i in ti.static(range(3)):
+            for j in ti.static(range(3)):
+                trace[b, 0, TR_DESIRED + 3 * i + j] = R_d[i, j]
     ti.loop_config(serialize=serial)
     for b in range(inputs.shape[0]):
         for s in range(trace.shape[1] - 1):   # serial: substep s + 1 needs substep s
-            substep(inputs, trace, b, s)
+            substep(inputs, consts, trace, b, s)
     ti.loop_config(serialize=serial)
     for b in range(inputs.shape[0]):
         n = trace.shape[1] - 1
@@ -180,7 +198,7 @@ def rigid_step_kernel(inputs: ti.types.ndarray(needs_grad=True), trace: ti.types
 
 
 @ti.func
-def substep(inputs: ti.template(), trace: ti.template(), b, s):
+def substep(inputs: ti.template(), consts: ti.template(), trace: ti.template(), b, s):
     """trace[b, s + 1] from trace[b, s]: the flight controller, the motors and the rigid body."""
     p = load_trace3(trace, b, s, TR_P)
     v = load_trace3(trace, b, s, TR_V)
@@ -188,35 +206,29 @@ def substep(inputs: ti.template(), trace: ti.template(), b, s):
     omega = load_trace3(trace, b, s, TR_OMEGA)
     f = ti.Vector([trace[b, s, TR_MOTORS + i] for i in ti.static(range(4))])
     u = load3(inputs, b, dyn.U_DELAYED)
-    dt = param(inputs, b, dyn.PARAM_DT)
+    dt = param(consts, b, dyn.PARAM_DT)
     h = dt / (trace.shape[1] - 1)
-    m = airframe(inputs, b, AF_MASS)
-    J = load3(inputs, b, IN_AIRFRAME + AF_INERTIA)
-    arm = airframe(inputs, b, AF_ARM) / ti.sqrt(2.0)
-    kappa = airframe(inputs, b, AF_KAPPA)
-    keep = ti.exp(-h / airframe(inputs, b, AF_MOTOR_TAU))
-    f_max = airframe(inputs, b, AF_MAX_THRUST)
-    k_R = vec3(airframe(inputs, b, AF_ATTITUDE_GAIN), airframe(inputs, b, AF_ATTITUDE_GAIN),
-               airframe(inputs, b, AF_ATTITUDE_GAIN + 1))
-    k_w = vec3(airframe(inputs, b, AF_RATE_GAIN), airframe(inputs, b, AF_RATE_GAIN),
-               airframe(inputs, b, AF_RATE_GAIN + 1))
-    # The desired attitude, from the control step's first attitude: the same every substep,
-    # recomputed in each rather than carried in as a local of the outer loop, which Taichi's
-    # reverse mode would keep on its autodiff stack (that crashes on the CPU, see the kernel).
-    R_0 = load_rotation(inputs, b)
-    w_yaw = 1.0 - ti.exp(-param(inputs, b, dyn.PARAM_YAW_RATE) * dt)
-    R_d = desired_attitude(u, vec3(R_0[0, 0], R_0[1, 0], R_0[2, 0]),
-                           load3(inputs, b, IN_PARAMS + dyn.PARAM_HEADING),
-                           param(inputs, b, dyn.PARAM_YAW_INERTIA), w_yaw)
+    m = airframe(consts, b, AF_MASS)
+    J = load3(consts, b, C_AIRFRAME + AF_INERTIA)
+    arm = airframe(consts, b, AF_ARM) / ti.sqrt(2.0)
+    kappa = airframe(consts, b, AF_KAPPA)
+    keep = ti.exp(-h / airframe(consts, b, AF_MOTOR_TAU))
+    f_max = airframe(consts, b, AF_MAX_THRUST)
+    k_R = vec3(airframe(consts, b, AF_ATTITUDE_GAIN), airframe(consts, b, AF_ATTITUDE_GAIN),
+               airframe(consts, b, AF_ATTITUDE_GAIN + 1))
+    k_w = vec3(airframe(consts, b, AF_RATE_GAIN), airframe(consts, b, AF_RATE_GAIN),
+               airframe(consts, b, AF_RATE_GAIN + 1))
+    R_d = load_matrix(trace, b, 0, TR_DESIRED)   # the control step's, from the kernel's first loop
     x = vec3(R[0, 0], R[1, 0], R[2, 0])
     y = vec3(R[0, 1], R[1, 1], R[2, 1])
     z = vec3(R[0, 2], R[1, 2], R[2, 2])
     # Flight controller: collective thrust, attitude P, body-rate P, mixer.
     T_d = m * ti.max(u.dot(z), 0.0)
-    E = R_d.transpose() @ R - R.transpose() @ R_d
-    e_R = 0.5 * vec3(E[2, 1], E[0, 2], E[1, 0])
+    M = R_d.transpose() @ R   # R_d^T R - R^T R_d = M - M^T
+    e_R = 0.5 * vec3(M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1])
     omega_d = -k_R * e_R
-    tau_d = J * (k_w * (omega_d - omega)) + omega.cross(J * omega)
+    gyroscopic = omega.cross(J * omega)
+    tau_d = J * (k_w * (omega_d - omega)) + gyroscopic
     f_d = ti.Vector([ti.min(ti.max(
         0.25 * T_d + (MOTOR_Y[i] * tau_d[0] - MOTOR_X[i] * tau_d[1]) / (4.0 * arm)
         + MOTOR_SPIN[i] * tau_d[2] / (4.0 * kappa), 0.0), f_max) for i in ti.static(range(4))])
@@ -226,13 +238,13 @@ def substep(inputs: ti.template(), trace: ti.template(), b, s):
                -arm * (MOTOR_X[0] * f[0] + MOTOR_X[1] * f[1] + MOTOR_X[2] * f[2] + MOTOR_X[3] * f[3]),
                kappa * (MOTOR_SPIN[0] * f[0] + MOTOR_SPIN[1] * f[1] + MOTOR_SPIN[2] * f[2]
                         + MOTOR_SPIN[3] * f[3]))
-    thrust_acc = param(inputs, b, dyn.PARAM_THRUST_SCALE) * (f[0] + f[1] + f[2] + f[3]) / m * z
-    a = (thrust_acc + load3(inputs, b, IN_PARAMS + dyn.PARAM_GRAVITY)
-         + load3(inputs, b, IN_PARAMS + dyn.PARAM_DISTURBANCE)
-         + dyn.drag_acc(v - load3(inputs, b, IN_PARAMS + dyn.PARAM_WIND), x, y, z,
-                        param(inputs, b, dyn.PARAM_DRAG_QUAD), param(inputs, b, dyn.PARAM_DRAG_LIN),
-                        param(inputs, b, dyn.PARAM_DRAG_LIN_UP)))
-    omega_dot = (tau - omega.cross(J * omega)) / J
+    thrust_acc = param(consts, b, dyn.PARAM_THRUST_SCALE) * (f[0] + f[1] + f[2] + f[3]) / m * z
+    a = (thrust_acc + load3(consts, b, dyn.PARAM_GRAVITY)
+         + load3(consts, b, dyn.PARAM_DISTURBANCE)
+         + dyn.drag_acc(v - load3(consts, b, dyn.PARAM_WIND), x, y, z,
+                        param(consts, b, dyn.PARAM_DRAG_QUAD), param(consts, b, dyn.PARAM_DRAG_LIN),
+                        param(consts, b, dyn.PARAM_DRAG_LIN_UP)))
+    omega_dot = (tau - gyroscopic) / J
     store_trace3(trace, b, s + 1, TR_P, p + v * h + 0.5 * a * h * h)
     store_trace3(trace, b, s + 1, TR_V, v + a * h)
     store_trace3(trace, b, s + 1, TR_A, a)
@@ -265,8 +277,8 @@ def pack_airframe(airframe, gravity: float, mass_scale=1.0, inertia_scale=1.0, m
     return torch.cat(columns, dim=1).to(dtype).contiguous()
 
 
-def rigid_step_vjp(inputs: torch.Tensor, trace: torch.Tensor, grad_out: torch.Tensor, decay_alpha: float,
-                   decay_mode: int):
+def rigid_step_vjp(inputs: torch.Tensor, consts: torch.Tensor, trace: torch.Tensor, grad_out: torch.Tensor,
+                   decay_alpha: float, decay_mode: int):
     """(grad_state [B, 31], grad_action [B, 3]): Taichi's reverse-mode derivative of
     `rigid_step_kernel` (reading the forward's `trace`), then the temporal gradient decay
     (`dynamics.decay_state_gradient`; "state" scales all 31 columns)."""
@@ -282,12 +294,12 @@ def rigid_step_vjp(inputs: torch.Tensor, trace: torch.Tensor, grad_out: torch.Te
     primal_trace.grad = zeros(tuple(trace.shape))
     primal_out = torch.empty(B, RIGID_STATE_DIM, dtype=inputs.dtype, device=inputs.device).requires_grad_(True)
     primal_out.grad = grad_out.detach().clone(memory_format=torch.contiguous_format)
-    rigid_step_kernel.grad(primal_in, primal_trace, primal_out, dyn.serial_loop(B))
+    rigid_step_kernel.grad(primal_in, consts, primal_trace, primal_out, dyn.serial_loop(B))
     grad_in = primal_in.grad
     grad_state = grad_in[:, :RIGID_STATE_DIM]
-    dt = inputs[:, IN_PARAMS + dyn.PARAM_DT:IN_PARAMS + dyn.PARAM_DT + 1]
+    dt = consts[:, dyn.PARAM_DT:dyn.PARAM_DT + 1]
     dyn.decay_state_gradient(grad_state, grad_out, dt, decay_alpha, decay_mode)
-    return grad_state, grad_in[:, IN_ACTION:IN_PARAMS]
+    return grad_state, grad_in[:, IN_ACTION:INPUT_DIM]
 
 
 class RigidStep(torch.autograd.Function):
@@ -295,19 +307,20 @@ class RigidStep(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, state, action, params, airframe_params, substeps: int, decay_alpha: float, decay_mode: int):
-        inputs = torch.cat([state.detach(), action.detach(), params.detach(), airframe_params.detach()], dim=1)
+        inputs = torch.cat([state.detach(), action.detach()], dim=1)
+        consts = torch.cat([params.detach(), airframe_params.detach()], dim=1)
         B = inputs.shape[0]
         trace = torch.empty(B, int(substeps) + 1, TRACE_DIM, dtype=inputs.dtype, device=inputs.device)
         out = torch.empty_like(state)
-        rigid_step_kernel(inputs, trace, out, dyn.serial_loop(B))
-        ctx.save_for_backward(inputs, trace)
+        rigid_step_kernel(inputs, consts, trace, out, dyn.serial_loop(B))
+        ctx.save_for_backward(inputs, consts, trace)
         ctx.decay = (float(decay_alpha), int(decay_mode))
         return out
 
     @staticmethod
     def backward(ctx, grad_out):
-        inputs, trace = ctx.saved_tensors
-        grad_state, grad_action = rigid_step_vjp(inputs, trace, grad_out, *ctx.decay)
+        inputs, consts, trace = ctx.saved_tensors
+        grad_state, grad_action = rigid_step_vjp(inputs, consts, trace, grad_out, *ctx.decay)
         return grad_state, grad_action, None, None, None, None, None
 
 
