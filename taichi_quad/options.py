@@ -11,6 +11,7 @@ when the line is read (`policies.cli.options`). Nothing else states a field's ra
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -89,7 +90,9 @@ def field_choices(cls, name: str) -> tuple | None:
     return _fields(cls)[name].metadata.get("choices")
 
 
+@functools.cache
 def _fields(cls) -> dict[str, dataclasses.Field]:
+    """A dataclass's fields by name (fixed per class: read once)."""
     return {f.name: f for f in dataclasses.fields(cls)}
 
 

@@ -152,11 +152,17 @@ def _format_value(value) -> str:
     return str(value)
 
 
+@functools.cache
+def _preset_configs() -> dict[str, TrainConfig]:
+    """Every preset's config, built once per process (the help of each of ~85 fields
+    reads them all; read only)."""
+    return {p: preset(p) for p in PRESETS}
+
+
 def _preset_differences(name: str, cls) -> list[str]:
     base = TrainConfig() if cls is TrainConfig else TrainConfig().sim
     out = []
-    for p in PRESETS:
-        cfg = preset(p)
+    for p, cfg in _preset_configs().items():
         value = getattr(cfg if cls is TrainConfig else cfg.sim, name)
         if value != getattr(base, name):
             out.append(f"{p} {_format_value(value)}")
