@@ -11,6 +11,7 @@ import dataclasses
 from dataclasses import dataclass, field
 
 from taichi_quad import SimConfig
+from taichi_quad.detour import DETOUR_AROUND
 from taichi_quad.eval_scenes import scene_family_names
 from taichi_quad.options import Rule, check_config, option
 from taichi_quad.swarm import DRONE_HEIGHT_RATIO, DRONE_RADIUS_RANGE, GROUP_SIZES, MAX_GROUP_SIZE
@@ -98,6 +99,10 @@ class TrainConfig:
     """Obstacles further than this (m) along the line to the goal do not bend the "detour" target."""
     detour_clearance: float = option(0.5, low=0, high=10, unit="m")
     """The "detour" target aims this far (m) outside the blocking obstacle's edge."""
+    detour_around: str = option("cluster", choices=DETOUR_AROUND)
+    """What the "detour" target goes around: "cluster" (the blocker and every footprint in
+    the way to its edge, so buildings side by side are passed as one) or "blocker" (the
+    first blocker alone; `single_agent_detour` was trained with it)."""
     smoothness_on: str = option("command", choices=SMOOTHNESS_TARGETS)
     """The acceleration and jerk penalties act on the "command" (commanded net
     acceleration, published code) or on the simulated "acceleration"."""
@@ -210,6 +215,8 @@ class TrainConfig:
         if unknown:
             raise ValueError(f"unknown TrainConfig fields: {sorted(unknown)}")
         d["sim"] = SimConfig.from_dict(d.get("sim", {}))
+        # Configs written before `detour_around` existed had the first-blocker rule.
+        d.setdefault("detour_around", "blocker")
         for name in ("group_sizes", "drone_radius_range"):  # JSON gives lists
             if isinstance(d.get(name), list):
                 d[name] = tuple(d[name])

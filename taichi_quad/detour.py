@@ -17,6 +17,18 @@ target then turns to the blocker's edge on one side, the corner of the grown rec
 The segment p -> edge then touches the grown footprint at most at that corner: it never
 passes through the blocker. With no blocker the target is g - p. Computed from the
 scene, without gradient; the policy never sees it (the loss does).
+
+`around` says what the edge is the edge of:
+    "blocker": the first blocker alone (the rule `single_agent_detour` was trained with);
+    "cluster": the blocker's cluster, passed as one: buildings (boxes) side by side,
+        less than c apart (no way between them), directly or through a chain of such
+        buildings; a trunk or pole is a cluster of its own (a metre between trunks is a
+        way through). The edge is the cluster's, seen furthest to the chosen side. While
+        the way to that edge (and c past it) enters another footprint, the edge moves to
+        that footprint's cluster's edge on the same side (further out, every time).
+        Each footprint grows by c, or by 0.9 of the drone's distance to it when nearer,
+        so that the drone is never inside one: a wall the drone flies beside, parallel
+        to the line, does not block it.
 """
 from __future__ import annotations
 
@@ -32,6 +44,13 @@ DETOUR_CLEARANCE = 0.5
 """c (m): footprints grow by this before their edges are taken."""
 COMMIT_SPEED = 0.3
 """m/s: a drone sliding sideways faster than this keeps to that side."""
+DETOUR_AROUND = ("blocker", "cluster")
+"""What the "detour" target goes around (module docstring)."""
+NEAR_FRACTION = 0.9
+"""("cluster") A footprint nearer than c grows by this fraction of the drone's distance to it."""
+TOUCH = 1e-6
+"""(m) Footprints shrink by this when the way to an edge is tested: touching one at its
+edge is not entering it."""
 
 
 def _cross(a, b):
@@ -64,11 +83,17 @@ def _segment_hits_circles(p, d, length, centre, radius):
 
 def detour_target(scene: Scene, p: torch.Tensor, goal: torch.Tensor, velocity: torch.Tensor | None = None,
                   lookahead: float = DETOUR_LOOKAHEAD, clearance: float = DETOUR_CLEARANCE,
-                  commit_speed: float = COMMIT_SPEED, plain: torch.Tensor | None = None) -> torch.Tensor:
+                  commit_speed: float = COMMIT_SPEED, plain: torch.Tensor | None = None,
+                  around: str = "blocker") -> torch.Tensor:
     """The target vector [B, 3] (see the module docstring) for drones at `p [B, 3]` flying
     to `goal [B, 3]` with `velocity [B, 3]` (None: at rest) in `scene` (batch 1 or B; its
     obstacles where they are now). `plain [B, 3]`: the target where the line is clear
-    (default goal - p; e.g. the drifting target of yaw drift)."""
+    (default goal - p; e.g. the drifting target of yaw drift). `around`: "blocker" or
+    "cluster" (`DETOUR_AROUND`)."""
+    if around not in DETOUR_AROUND:
+        raise ValueError(f"around must be one of {', '.join(DETOUR_AROUND)}, got {around!r}")
+    if around == "cluster":
+        return _cluster_detour(scene, p, goal, velocity, lookahead, clearance, commit_speed, plain)
     with torch.no_grad():
         B, dtype = p.shape[0], p.dtype
         p, goal = p.detach().double(), goal.detach().double()
@@ -145,3 +170,136 @@ def detour_target(scene: Scene, p: torch.Tensor, goal: torch.Tensor, velocity: t
         clear = to_goal if plain is None else plain.detach().double()
         out = torch.where(blocked[:, None], bent3, clear)
         return out.to(dtype)
+
+
+def _footprints(scene: Scene, p: torch.Tensor, clearance: float):
+    """The horizontal footprints near the drones' height, each grown by the clearance or,
+    where the drone is nearer, by NEAR_FRACTION of its distance: (lo, hi) [B, Nb, 2] of
+    the boxes (empty ones and those out of the height band collapsed to a far point),
+    centres [B, Nc, 2] and radii [B, Nc] of the vertical cylinders (0 where absent)."""
+    p2, z = p[:, :2], p[:, 2:3]
+    boxes = scene.boxes.double()
+    in_band = ((boxes[..., 2] - boxes[..., 5] - clearance <= z) & (z <= boxes[..., 2] + boxes[..., 5] + clearance)
+               & (boxes[..., 3:6] > 0).all(-1))
+    centre, half = boxes[..., 0:2], boxes[..., 3:5]
+    gap = (p2[:, None] - p2[:, None].clamp(centre - half, centre + half)).norm(dim=-1)
+    grow = torch.minimum(torch.full_like(gap, clearance), NEAR_FRACTION * gap)[..., None]
+    far = torch.full_like(centre, 1e9)
+    lo = torch.where(in_band[..., None], centre - half - grow, far)
+    hi = torch.where(in_band[..., None], centre + half + grow, far)
+    cylinders = scene.cylinders.double()
+    present = cylinders[..., 2] > 0
+    gap = ((p2[:, None] - cylinders[..., :2]).norm(dim=-1) - cylinders[..., 2]).clamp(min=0.0)
+    radius = torch.where(present, cylinders[..., 2] + torch.minimum(torch.full_like(gap, clearance),
+                                                                     NEAR_FRACTION * gap), 0.0)
+    return lo, hi, cylinders[..., :2], radius
+
+
+def _first_entry(p2, d, length, lo, hi, centre, radius, shrink=0.0):
+    """(t, index) of the first footprint [B] the segment p2 + t d, t in [0, length], enters
+    (t inf where none); boxes first, then cylinders, in one index."""
+    t_box = _segment_hits_rectangles(p2, d, length, lo + shrink, hi - shrink)
+    t_cyl = torch.where(radius > 0, _segment_hits_circles(p2, d, length, centre, (radius - shrink).clamp(min=0.0)),
+                        math.inf)
+    t = torch.cat([t_box, t_cyl], dim=1)
+    first = t.argmin(dim=1)
+    return t.gather(1, first[:, None])[:, 0], first
+
+
+def _extreme_edges(p2, d, lo, hi, centre, radius):
+    """Each footprint's edge point seen furthest left and furthest right of the direction
+    d [B, 2] from p2: corners of the rectangles, tangent points of the circles.
+    Returns (left, right) [B, N, 2] and their signed angles from d [B, N] (left positive)."""
+    signs = torch.tensor([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]], dtype=p2.dtype, device=p2.device)
+    mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    corners = mid[:, :, None] + signs[None, None] * half[:, :, None]               # [B, Nb, 4, 2]
+    offset = centre - p2[:, None]
+    dist = offset.norm(dim=-1).clamp(min=1e-9)
+    half_angle = torch.asin((radius / dist).clamp(max=1.0))
+    base = torch.atan2(offset[..., 1], offset[..., 0])
+    reach = torch.sqrt((dist ** 2 - radius ** 2).clamp(min=0.0))
+    tangents = torch.stack([p2[:, None] + reach[..., None] * torch.stack([torch.cos(base + s * half_angle),
+                                                                          torch.sin(base + s * half_angle)], -1)
+                            for s in (-1.0, 1.0)], dim=2)                          # [B, Nc, 2, 2]
+    points = torch.cat([corners, torch.cat([tangents, tangents], dim=2)], dim=1)  # [B, N, 4, 2]
+    rel = points - p2[:, None, None]
+    dd = d[:, None, None].expand_as(rel)
+    angle = torch.atan2(_cross(dd, rel), (rel * dd).sum(-1))                       # [B, N, 4]
+    left_angle, left_i = angle.max(dim=-1)
+    right_angle, right_i = angle.min(dim=-1)
+    pick = lambda i: points.gather(2, i[..., None, None].expand(*i.shape, 1, 2))[:, :, 0]
+    return pick(left_i), pick(right_i), left_angle, right_angle
+
+
+def _joined(scene: Scene, p: torch.Tensor, clearance: float, n_cylinders: int) -> torch.Tensor:
+    """[B, N, N] bool: footprints i and j are in one cluster (boxes first, then the
+    cylinders, as in `_first_entry`). Boxes in the drone's height band join when their
+    bare footprints are less than `clearance` apart (no way between them), directly or
+    through a chain of such boxes; a cylinder is a cluster of its own (trunks a metre
+    apart are a way through a forest)."""
+    boxes = scene.boxes.double()
+    z = p[:, 2:3]
+    in_band = ((boxes[..., 2] - boxes[..., 5] - clearance <= z) & (z <= boxes[..., 2] + boxes[..., 5] + clearance)
+               & (boxes[..., 3:6] > 0).all(-1))
+    lo = boxes[..., 0:2] - boxes[..., 3:5] - 0.5 * clearance
+    hi = boxes[..., 0:2] + boxes[..., 3:5] + 0.5 * clearance
+    touch = ((lo[:, :, None] <= hi[:, None]) & (lo[:, None] <= hi[:, :, None])).all(-1)
+    touch &= in_band[:, :, None] & in_band[:, None]
+    n_box = boxes.shape[1]
+    touch |= torch.eye(n_box, dtype=torch.bool, device=p.device)
+    joined = touch.float()
+    for _ in range(math.ceil(math.log2(max(n_box, 2)))):   # chains of up to n_box links
+        joined = ((joined @ joined) > 0).float()
+    B, n = p.shape[0], n_box + n_cylinders
+    out = torch.eye(n, dtype=torch.bool, device=p.device).expand(B, n, n).clone()
+    out[:, :n_box, :n_box] = joined > 0
+    return out
+
+
+def _cluster_detour(scene, p, goal, velocity, lookahead, clearance, commit_speed, plain):
+    """`detour_target` with around="cluster"."""
+    with torch.no_grad():
+        B, dtype = p.shape[0], p.dtype
+        p, goal = p.detach().double(), goal.detach().double()
+        scene = scene if scene.batch_size == B else scene.repeat(B)
+        to_goal = goal - p
+        distance = to_goal[:, :2].norm(dim=1)
+        d = to_goal[:, :2] / distance.clamp(min=1e-9)[:, None]
+        p2 = p[:, :2]
+        lo, hi, centre, radius = _footprints(scene, p, clearance)
+        reach = torch.minimum(distance, torch.full_like(distance, lookahead))
+        t_block, blocker = _first_entry(p2, d, reach, lo, hi, centre, radius)
+        blocked = torch.isfinite(t_block) & (distance > 1e-6)
+        left, right, left_angle, right_angle = _extreme_edges(p2, d, lo, hi, centre, radius)
+        joined = _joined(scene, p, clearance, centre.shape[1])
+        rows = torch.arange(B, device=p.device)
+        turns = []
+        for points, angles, sign in ((left, left_angle, 1.0), (right, right_angle, -1.0)):
+            # Each footprint's cluster's edge on this side: the member seen furthest out.
+            outermost = torch.where(joined, sign * angles[:, None, :], -math.inf).argmax(dim=2)   # [B, N]
+            index = outermost[rows, blocker]
+            for _ in range(points.shape[1]):    # each step moves to another cluster, further out
+                edge = points[rows, index]
+                way = edge - p2
+                length = way.norm(dim=1)
+                # The way to the edge and a clearance past it (an edge on another footprint is no way out).
+                t, other = _first_entry(p2, way / length.clamp(min=1e-9)[:, None], length + clearance, lo, hi,
+                                        centre, radius, shrink=TOUCH)
+                out = outermost[rows, other]
+                move = torch.isfinite(t) & (sign * angles[rows, out] > sign * angles[rows, index]) & blocked
+                if not bool(move.any()):
+                    break
+                index = torch.where(move, out, index)
+            turns.append((points[rows, index], sign * angles[rows, index]))
+        (left_edge, left_turn), (right_edge, right_turn) = turns
+        prefer_left = left_turn <= right_turn
+        if velocity is not None:
+            lateral = _cross(d, velocity.detach().double()[:, :2])
+            moving = lateral.abs() > commit_speed
+            prefer_left = torch.where(moving, lateral > 0, prefer_left)
+        edge = torch.where(prefer_left[:, None], left_edge, right_edge)
+        bent = edge - p2
+        bent = bent / bent.norm(dim=1, keepdim=True).clamp(min=1e-9) * to_goal.norm(dim=1, keepdim=True)
+        bent3 = torch.cat([bent, to_goal[:, 2:3]], dim=1)  # horizontal; the height still goes to the goal's
+        clear = to_goal if plain is None else plain.detach().double()
+        return torch.where(blocked[:, None], bent3, clear).to(dtype)

@@ -2,6 +2,7 @@
 edge of a blocking wall, never through it, the plain target when the line is clear."""
 import math
 
+import pytest
 import torch
 
 from taichi_quad import Scene
@@ -92,3 +93,78 @@ def test_the_detour_target_bends_the_velocity_loss_not_the_policy_input():
     traj.v_loss = None
     assert not torch.isclose(bent, loss_terms(cfg, traj)["loss_velocity"])
     assert T.loss_target_for(preset("tiny")) is None
+
+
+# -- around="cluster" -------------------------------------------------------------------------
+
+def buildings(*rows):
+    """Boxes standing on the ground (z -1..5) from (x, y_low, y_high, half depth) rows."""
+    boxes = [[x, 0.5 * (lo + hi), 2.0, half_x, 0.5 * (hi - lo), 3.0] for x, lo, hi, half_x in rows]
+    return Scene.create(boxes=torch.tensor([boxes], dtype=F64), ground_z=-1.0, dtype=F64)
+
+
+def entered_footprints(scene, start, direction, length, clearance=DETOUR_CLEARANCE, steps=2000):
+    """Indices of the boxes whose footprint grown by `clearance` a point of the segment
+    start + s direction, s in [0, length], lies strictly inside (sampled densely)."""
+    s = torch.linspace(0, 1, steps, dtype=F64)[:, None] * length
+    points = start[None, :2] + s * direction[None, :2] / direction[:2].norm()
+    boxes = scene.boxes[0]
+    lo, hi = boxes[:, :2] - boxes[:, 3:5] - clearance, boxes[:, :2] + boxes[:, 3:5] + clearance
+    inside = ((points[:, None] > lo[None] + 1e-9) & (points[:, None] < hi[None] - 1e-9)).all(-1)
+    return set(inside.any(0).nonzero()[:, 0].tolist())
+
+
+def test_buildings_side_by_side_are_passed_as_one():
+    # The first blocker spans y -1..2; its neighbour (y 2.6..6, 0.6 m away: their grown
+    # footprints overlap) stands behind its left edge, another (y -4..-1.8) behind its right one.
+    scene = buildings((5.0, -1.0, 2.0, 0.5), (5.0, 2.6, 6.0, 0.5), (5.0, -4.0, -1.8, 0.5))
+    alone = detour_target(scene, ORIGIN, GOAL, around="blocker")[0]
+    assert entered_footprints(scene, ORIGIN[0], alone, 5.0)      # its way out runs into a neighbour
+    target = detour_target(scene, ORIGIN, GOAL, around="cluster")[0]
+    assert math.isclose(float(target.norm()), 15.0, rel_tol=1e-12)
+    # Towards the outer edge of the pair on the right (y -4.5 at x 4: less turn than y 6.5 on
+    # the left), and the way there, and a clearance past it, enters no grown footprint.
+    corner = torch.tensor([4.0, -4.0 - DETOUR_CLEARANCE], dtype=F64)
+    torch.testing.assert_close(target[:2] / target[:2].norm(), corner / corner.norm(), rtol=0, atol=1e-9)
+    assert not entered_footprints(scene, ORIGIN[0], target, float(corner.norm()) + DETOUR_CLEARANCE)
+
+
+def test_the_cluster_keeps_the_side_the_drone_slides_to_and_goes_round_that_sides_neighbours():
+    scene = buildings((5.0, -1.0, 2.0, 0.5), (5.5, 2.2, 6.0, 0.5), (5.0, -4.0, -1.8, 0.5))
+    sliding_left = torch.tensor([[1.0, 1.0, 0.0]], dtype=F64)
+    target = detour_target(scene, ORIGIN, GOAL, velocity=sliding_left, around="cluster")[0]
+    corner = torch.tensor([5.0 - DETOUR_CLEARANCE, 6.0 + DETOUR_CLEARANCE], dtype=F64)  # the neighbour's outer corner
+    torch.testing.assert_close(target[:2] / target[:2].norm(), corner / corner.norm(), rtol=0, atol=1e-9)
+    assert not entered_footprints(scene, ORIGIN[0], target, float(corner.norm()))
+
+
+def test_a_wall_beside_the_drone_does_not_block_a_clear_line():
+    # A wall parallel to the line, 0.3 m beside the drone (inside the clearance): the line is
+    # clear, so the cluster rule keeps the plain target (the first-blocker rule bends it).
+    scene = Scene.create(boxes=torch.tensor([[[5.0, 0.5, 2.0, 5.0, 0.2, 3.0]]], dtype=F64), ground_z=-1.0, dtype=F64)
+    torch.testing.assert_close(detour_target(scene, ORIGIN, GOAL, around="cluster"), GOAL - ORIGIN, rtol=0, atol=0)
+    assert not torch.equal(detour_target(scene, ORIGIN, GOAL, around="blocker"), GOAL - ORIGIN)
+
+
+@pytest.mark.parametrize("scene", [wall(-4.0, 6.0), wall(-6.0, 4.0), wall(3.0, 13.0), wall(-4.0, 6.0, x=30.0),
+                                   Scene.create(cylinders=torch.tensor([[[5.0, 0.2, 0.3]]], dtype=F64), dtype=F64)])
+def test_one_obstacle_far_from_the_drone_is_passed_alike_by_both_rules(scene):
+    for velocity in (None, torch.tensor([[1.0, 1.0, 0.0]], dtype=F64)):
+        torch.testing.assert_close(detour_target(scene, ORIGIN, GOAL, velocity, around="cluster"),
+                                   detour_target(scene, ORIGIN, GOAL, velocity, around="blocker"), rtol=0, atol=1e-12)
+
+
+def test_an_unknown_rule_is_refused_naming_it():
+    with pytest.raises(ValueError, match="around must be one of blocker, cluster, got 'gap'"):
+        detour_target(wall(-4.0, 6.0), ORIGIN, GOAL, around="gap")
+
+
+def test_configs_from_before_the_option_keep_the_first_blocker_rule():
+    from policies.config import TrainConfig, preset
+
+    cfg = preset("single-agent").replace(velocity_target="detour")
+    assert cfg.detour_around == "cluster"
+    old = cfg.to_dict()
+    del old["detour_around"]                       # a config.json written before the option
+    assert TrainConfig.from_dict(old).detour_around == "blocker"
+    assert TrainConfig.from_dict(cfg.to_dict()).detour_around == "cluster"

@@ -179,7 +179,7 @@ def loss_target_for(cfg: TrainConfig):
         if env.scene is None:
             return plain
         return detour_target(env.scene, env.p, env.goal, env.v, cfg.detour_lookahead, cfg.detour_clearance,
-                             plain=plain)
+                             plain=plain, around=cfg.detour_around)
     return detour
 
 
