@@ -25,10 +25,14 @@ scene, without gradient; the policy never sees it (the loss does).
         buildings; a trunk or pole is a cluster of its own (a metre between trunks is a
         way through). The edge is the cluster's, seen furthest to the chosen side. While
         the way to that edge (and c past it) enters another footprint, the edge moves to
-        that footprint's cluster's edge on the same side (further out, every time).
+        that footprint's cluster's edge on the same side (further out, every time); the
+        way is tested against footprints grown by c/2, so that a gap of c between two
+        (a 1 m gate) is a way, as the clusters' rule says.
         Each footprint grows by c, or by 0.9 of the drone's distance to it when nearer,
         so that the drone is never inside one: a wall the drone flies beside, parallel
-        to the line, does not block it.
+        to the line, does not block it. A box counts where the drone's height is within
+        HEIGHT_MARGIN (0.2 m) of its height range (not c: a drone at a gate's height
+        sees the opening, not the boxes below and above it).
 """
 from __future__ import annotations
 
@@ -48,6 +52,10 @@ DETOUR_AROUND = ("blocker", "cluster")
 """What the "detour" target goes around (module docstring)."""
 NEAR_FRACTION = 0.9
 """("cluster") A footprint nearer than c grows by this fraction of the drone's distance to it."""
+HEIGHT_MARGIN = 0.2
+"""(m) ("cluster") A box stands in the drone's way when the drone's height is within this
+of the box's height range (a drone at a gate's height sees the opening, not the boxes
+below and above it)."""
 TOUCH = 1e-6
 """(m) Footprints shrink by this when the way to an edge is tested: touching one at its
 edge is not entering it."""
@@ -172,15 +180,22 @@ def detour_target(scene: Scene, p: torch.Tensor, goal: torch.Tensor, velocity: t
         return out.to(dtype)
 
 
+def _in_height_band(boxes: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    """[B, Nb] bool: the non-empty boxes whose height range, widened by HEIGHT_MARGIN,
+    holds the drone's height."""
+    z = p[:, 2:3]
+    return ((boxes[..., 2] - boxes[..., 5] - HEIGHT_MARGIN <= z) & (z <= boxes[..., 2] + boxes[..., 5] + HEIGHT_MARGIN)
+            & (boxes[..., 3:6] > 0).all(-1))
+
+
 def _footprints(scene: Scene, p: torch.Tensor, clearance: float):
-    """The horizontal footprints near the drones' height, each grown by the clearance or,
+    """The horizontal footprints at the drones' height (`_in_height_band`), each grown by the clearance or,
     where the drone is nearer, by NEAR_FRACTION of its distance: (lo, hi) [B, Nb, 2] of
     the boxes (empty ones and those out of the height band collapsed to a far point),
     centres [B, Nc, 2] and radii [B, Nc] of the vertical cylinders (0 where absent)."""
-    p2, z = p[:, :2], p[:, 2:3]
+    p2 = p[:, :2]
     boxes = scene.boxes.double()
-    in_band = ((boxes[..., 2] - boxes[..., 5] - clearance <= z) & (z <= boxes[..., 2] + boxes[..., 5] + clearance)
-               & (boxes[..., 3:6] > 0).all(-1))
+    in_band = _in_height_band(boxes, p)
     centre, half = boxes[..., 0:2], boxes[..., 3:5]
     gap = (p2[:, None] - p2[:, None].clamp(centre - half, centre + half)).norm(dim=-1)
     grow = torch.minimum(torch.full_like(gap, clearance), NEAR_FRACTION * gap)[..., None]
@@ -238,9 +253,7 @@ def _joined(scene: Scene, p: torch.Tensor, clearance: float, n_cylinders: int) -
     through a chain of such boxes; a cylinder is a cluster of its own (trunks a metre
     apart are a way through a forest)."""
     boxes = scene.boxes.double()
-    z = p[:, 2:3]
-    in_band = ((boxes[..., 2] - boxes[..., 5] - clearance <= z) & (z <= boxes[..., 2] + boxes[..., 5] + clearance)
-               & (boxes[..., 3:6] > 0).all(-1))
+    in_band = _in_height_band(boxes, p)
     lo = boxes[..., 0:2] - boxes[..., 3:5] - 0.5 * clearance
     hi = boxes[..., 0:2] + boxes[..., 3:5] + 0.5 * clearance
     touch = ((lo[:, :, None] <= hi[:, None]) & (lo[:, None] <= hi[:, :, None])).all(-1)
@@ -267,6 +280,7 @@ def _cluster_detour(scene, p, goal, velocity, lookahead, clearance, commit_speed
         d = to_goal[:, :2] / distance.clamp(min=1e-9)[:, None]
         p2 = p[:, :2]
         lo, hi, centre, radius = _footprints(scene, p, clearance)
+        narrow = _footprints(scene, p, 0.5 * clearance)   # a gap of c between footprints is a way
         reach = torch.minimum(distance, torch.full_like(distance, lookahead))
         t_block, blocker = _first_entry(p2, d, reach, lo, hi, centre, radius)
         blocked = torch.isfinite(t_block) & (distance > 1e-6)
@@ -283,8 +297,8 @@ def _cluster_detour(scene, p, goal, velocity, lookahead, clearance, commit_speed
                 way = edge - p2
                 length = way.norm(dim=1)
                 # The way to the edge and a clearance past it (an edge on another footprint is no way out).
-                t, other = _first_entry(p2, way / length.clamp(min=1e-9)[:, None], length + clearance, lo, hi,
-                                        centre, radius, shrink=TOUCH)
+                t, other = _first_entry(p2, way / length.clamp(min=1e-9)[:, None], length + clearance, *narrow,
+                                        shrink=TOUCH)
                 out = outermost[rows, other]
                 move = torch.isfinite(t) & (sign * angles[rows, out] > sign * angles[rows, index]) & blocked
                 if not bool(move.any()):

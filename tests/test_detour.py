@@ -168,3 +168,20 @@ def test_configs_from_before_the_option_keep_the_first_blocker_rule():
     del old["detour_around"]                       # a config.json written before the option
     assert TrainConfig.from_dict(old).detour_around == "blocker"
     assert TrainConfig.from_dict(cfg.to_dict()).detour_around == "cluster"
+
+
+@pytest.mark.parametrize("side", [1.0, 1.5])
+def test_a_drone_at_a_gates_height_is_sent_through_the_opening_not_round_the_wall(side):
+    from taichi_quad.training_scenes import gate_wall_boxes
+
+    scene = Scene.create(boxes=gate_wall_boxes(10.0, 0.0, 1.0, torch.tensor([side], dtype=F64), -1.0, 6.0),
+                         ground_z=-1.0, dtype=F64)
+    goal = torch.tensor([[20.0, 0.0, 1.0]], dtype=F64)
+    for y, z in ((0.0, 1.0), (0.3, 1.0), (-0.3, 0.8)):
+        p = torch.tensor([[6.0, y, z]], dtype=F64)
+        target = detour_target(scene, p, goal, around="cluster")[0]
+        crossing = p[0, 1] + target[1] / target[0] * (10.0 - p[0, 0])    # where the target's line meets the wall
+        assert abs(float(crossing)) < 0.5 * side, (y, z, target)
+    # Below the opening the boxes under it are in the way: the target leaves the line.
+    low = detour_target(scene, torch.tensor([[6.0, 0.0, -0.5]], dtype=F64), goal, around="cluster")[0]
+    assert abs(float(low[1])) > 1.0
