@@ -36,6 +36,7 @@ scene, without gradient; the policy never sees it (the loss does).
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import torch
@@ -59,6 +60,22 @@ below and above it)."""
 TOUCH = 1e-6
 """(m) Footprints shrink by this when the way to an edge is tested: touching one at its
 edge is not entering it."""
+
+
+def scene_per_drone(scene: Scene, batch_size: int) -> Scene:
+    """`scene` with one row per drone: as it is for a batch of `batch_size`; one scene
+    repeated; or, for a swarm, each group's scene repeated for its drones (a group's
+    drones are consecutive rows, `batch_size / scene.batch_size` of them)."""
+    n = scene.batch_size
+    if n == batch_size:
+        return scene
+    if n == 1:
+        return scene.repeat(batch_size)
+    if batch_size % n:
+        raise ValueError(f"a scene batch of {n} cannot serve {batch_size} drones (not a multiple)")
+    rep = lambda x: None if x is None else x.repeat_interleave(batch_size // n, dim=0)
+    return dataclasses.replace(scene, **{f.name: rep(getattr(scene, f.name))
+                                         for f in dataclasses.fields(scene) if f.name != "name"})
 
 
 def _cross(a, b):
@@ -105,7 +122,7 @@ def detour_target(scene: Scene, p: torch.Tensor, goal: torch.Tensor, velocity: t
     with torch.no_grad():
         B, dtype = p.shape[0], p.dtype
         p, goal = p.detach().double(), goal.detach().double()
-        scene = scene if scene.batch_size == B else scene.repeat(B)
+        scene = scene_per_drone(scene, B)
         to_goal = goal - p
         flat = to_goal[:, :2]
         distance = flat.norm(dim=1)
@@ -274,7 +291,7 @@ def _cluster_detour(scene, p, goal, velocity, lookahead, clearance, commit_speed
     with torch.no_grad():
         B, dtype = p.shape[0], p.dtype
         p, goal = p.detach().double(), goal.detach().double()
-        scene = scene if scene.batch_size == B else scene.repeat(B)
+        scene = scene_per_drone(scene, B)
         to_goal = goal - p
         distance = to_goal[:, :2].norm(dim=1)
         d = to_goal[:, :2] / distance.clamp(min=1e-9)[:, None]

@@ -185,3 +185,18 @@ def test_a_drone_at_a_gates_height_is_sent_through_the_opening_not_round_the_wal
     # Below the opening the boxes under it are in the way: the target leaves the line.
     low = detour_target(scene, torch.tensor([[6.0, 0.0, -0.5]], dtype=F64), goal, around="cluster")[0]
     assert abs(float(low[1])) > 1.0
+
+
+@pytest.mark.parametrize("around", ["blocker", "cluster"])
+def test_a_swarm_groups_drones_share_their_groups_scene(around):
+    # Two groups of three drones, one scene each (a swarm's layout: a group's drones are consecutive rows).
+    scenes = [wall(-4.0, 6.0), wall(3.0, 13.0)]
+    both = Scene.create(boxes=torch.cat([s.boxes for s in scenes]), ground_z=-1.0, dtype=F64)
+    p = torch.tensor([[0.0, y, 0.0] for y in (-1.0, 0.0, 1.0)] * 2, dtype=F64)
+    goal = GOAL.expand(6, 3).contiguous()
+    target = detour_target(both, p, goal, around=around)
+    for row in range(6):
+        alone = detour_target(scenes[row // 3], p[row:row + 1], goal[row:row + 1], around=around)
+        torch.testing.assert_close(target[row:row + 1], alone, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="a scene batch of 2 cannot serve 5 drones"):
+        detour_target(both, p[:5], goal[:5], around=around)
