@@ -181,20 +181,26 @@ def detour_target(scene: Scene, p: torch.Tensor, goal: torch.Tensor, velocity: t
         left_edge = candidates[rows, angle.argmax(dim=1)]
         right_edge = candidates[rows, angle.argmin(dim=1)]
         left_turn, right_turn = angle.amax(dim=1), -angle.amin(dim=1)
-        prefer_left = left_turn <= right_turn
-        if velocity is not None:
-            lateral = _cross(d, velocity.detach().double()[:, :2])
-            moving = lateral.abs() > commit_speed
-            prefer_left = torch.where(moving, lateral > 0, prefer_left)
-        edge = torch.where(prefer_left[:, None], left_edge, right_edge)
-        bent = edge - p2
-        bent = bent / bent.norm(dim=1, keepdim=True).clamp(min=1e-9) * to_goal.norm(dim=1, keepdim=True)
-        bent3 = torch.cat([bent, bent.new_zeros(B, 1)], dim=1)
-        # Keep the plain target's climb: the detour is horizontal, the height still goes to the goal's.
-        bent3[:, 2] = to_goal[:, 2]
-        clear = to_goal if plain is None else plain.detach().double()
-        out = torch.where(blocked[:, None], bent3, clear)
-        return out.to(dtype)
+        return _bend(p2, d, to_goal, blocked, (left_edge, left_turn), (right_edge, right_turn), velocity,
+                     commit_speed, plain).to(dtype)
+
+
+def _bend(p2, d, to_goal, blocked, left, right, velocity, commit_speed, plain):
+    """The target: towards the (edge, turn) `left` or `right` of the blocked drones (the
+    smaller turn, or the side they slide to faster than `commit_speed`), with the plain
+    target's length and climb (the detour is horizontal); the plain target elsewhere."""
+    (left_edge, left_turn), (right_edge, right_turn) = left, right
+    prefer_left = left_turn <= right_turn
+    if velocity is not None:
+        lateral = _cross(d, velocity.detach().double()[:, :2])
+        moving = lateral.abs() > commit_speed
+        prefer_left = torch.where(moving, lateral > 0, prefer_left)
+    edge = torch.where(prefer_left[:, None], left_edge, right_edge)
+    bent = edge - p2
+    bent = bent / bent.norm(dim=1, keepdim=True).clamp(min=1e-9) * to_goal.norm(dim=1, keepdim=True)
+    bent3 = torch.cat([bent, to_goal[:, 2:3]], dim=1)
+    clear = to_goal if plain is None else plain.detach().double()
+    return torch.where(blocked[:, None], bent3, clear)
 
 
 def _in_height_band(boxes: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
@@ -322,15 +328,4 @@ def _cluster_detour(scene, p, goal, velocity, lookahead, clearance, commit_speed
                     break
                 index = torch.where(move, out, index)
             turns.append((points[rows, index], sign * angles[rows, index]))
-        (left_edge, left_turn), (right_edge, right_turn) = turns
-        prefer_left = left_turn <= right_turn
-        if velocity is not None:
-            lateral = _cross(d, velocity.detach().double()[:, :2])
-            moving = lateral.abs() > commit_speed
-            prefer_left = torch.where(moving, lateral > 0, prefer_left)
-        edge = torch.where(prefer_left[:, None], left_edge, right_edge)
-        bent = edge - p2
-        bent = bent / bent.norm(dim=1, keepdim=True).clamp(min=1e-9) * to_goal.norm(dim=1, keepdim=True)
-        bent3 = torch.cat([bent, to_goal[:, 2:3]], dim=1)  # horizontal; the height still goes to the goal's
-        clear = to_goal if plain is None else plain.detach().double()
-        return torch.where(blocked[:, None], bent3, clear).to(dtype)
+        return _bend(p2, d, to_goal, blocked, *turns, velocity, commit_speed, plain).to(dtype)
