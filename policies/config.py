@@ -11,7 +11,7 @@ import dataclasses
 from dataclasses import dataclass, field
 
 from taichi_quad import SimConfig
-from taichi_quad.detour import DETOUR_AROUND
+from taichi_quad.detour import COMMIT_SPEED, DETOUR_AROUND
 from taichi_quad.eval_scenes import scene_family_names
 from taichi_quad.options import Rule, check_config, option
 from taichi_quad.swarm import DRONE_HEIGHT_RATIO, DRONE_RADIUS_RANGE, GROUP_SIZES, MAX_GROUP_SIZE
@@ -65,6 +65,12 @@ class TrainConfig:
     extra_family_probability: float = option(0.0, low=0, high=1)
     """Probability that an iteration's scenes are all `extra_family`'s (drawn at the
     iteration's speeds; gate walls, ground voxels and scene yaw do not apply to them)."""
+    extra_family_2: str = option("", choices=("", *EXTRA_FAMILIES))
+    """A second evaluation family mixed in the same way (e.g. urban and dynamic in one
+    run); "" = none."""
+    extra_family_2_probability: float = option(0.0, low=0, high=1)
+    """Probability that an iteration that does not fly `extra_family` flies
+    `extra_family_2` (so its share of all iterations is (1 - P1) x P2)."""
     margin_min: float = option(0.1, low=0, low_open=True, high=10, unit="m")
     """Lower end of r_q, the drone's radius/margin in the avoidance loss, drawn from U(min, max) (m)."""
     margin_max: float = option(0.3, low=0, low_open=True, high=10, unit="m")
@@ -99,6 +105,10 @@ class TrainConfig:
     """Obstacles further than this (m) along the line to the goal do not bend the "detour" target."""
     detour_clearance: float = option(0.5, low=0, high=10, unit="m")
     """The "detour" target aims this far (m) outside the blocking obstacle's edge."""
+    detour_commit_speed: float = option(COMMIT_SPEED, low=0, high=100, unit="m/s")
+    """A drone sliding sideways (across the line to the goal) faster than this keeps the
+    "detour" target on that side; slower, the side is the edge needing the smaller turn
+    (which a policy facing a wall wider than its view cannot see)."""
     detour_around: str = option("cluster", choices=DETOUR_AROUND)
     """What the "detour" target goes around: "cluster" (the blocker and every footprint in
     the way to its edge, so buildings side by side are passed as one) or "blocker" (the
@@ -258,6 +268,10 @@ TRAIN_RULES = (
     Rule("extra_family_probability", lambda c: c.extra_family_probability == 0 or bool(c.extra_family),
          "needs extra_family"),
     Rule("extra_family", lambda c: not c.extra_family or all(size == 1 for size in c.group_sizes),
+         "the evaluation families have no swarm scenes; needs groups of 1"),
+    Rule("extra_family_2_probability", lambda c: c.extra_family_2_probability == 0 or bool(c.extra_family_2),
+         "needs extra_family_2"),
+    Rule("extra_family_2", lambda c: not c.extra_family_2 or all(size == 1 for size in c.group_sizes),
          "the evaluation families have no swarm scenes; needs groups of 1"),
     Rule("margin_min", lambda c: c.margin_min <= c.margin_max, "need 0 < margin_min <= margin_max"),
     Rule("group_sizes", lambda c: all(c.batch_size % size == 0 for size in c.group_sizes),

@@ -196,6 +196,22 @@ def test_extra_family_replaces_an_iterations_scenes_by_an_evaluation_family():
     assert 8 <= sum(mixed) <= 32
 
 
+def test_a_second_extra_family_flies_in_a_share_of_the_other_iterations():
+    cfg = tiny(extra_family="urban", extra_family_probability=0.5, extra_family_2="dynamic",
+               extra_family_2_probability=1.0)
+    names = [T.draw_episodes(cfg, T.iteration_generator(0, i))[0].name for i in range(40)]
+    assert set(names) == {"urban", "dynamic"} and 8 <= names.count("urban") <= 32
+    # The first family's iterations are the ones it flies without the second.
+    alone = [T.draw_episodes(tiny(extra_family="urban", extra_family_probability=0.5),
+                             T.iteration_generator(0, i))[0].name == "urban" for i in range(40)]
+    assert alone == [name == "urban" for name in names]
+    # Probability 0 draws nothing: the run without it.
+    off = T.draw_episodes(tiny(extra_family="urban", extra_family_probability=0.5, extra_family_2="dynamic"),
+                          T.iteration_generator(0, 3))
+    plain = T.draw_episodes(tiny(extra_family="urban", extra_family_probability=0.5), T.iteration_generator(0, 3))
+    assert off[0].name == plain[0].name and torch.equal(off[1], plain[1])
+
+
 @pytest.mark.parametrize("changes, field", [
     ({"extra_family_probability": 0.5}, "extra_family_probability"),
     ({"extra_family": "random", "extra_family_probability": 0.5}, "extra_family"),

@@ -48,6 +48,11 @@ def test_a_drone_sliding_sideways_keeps_its_side():
     assert still[1] < 0 and sliding_left[0, 1] > 0       # the far edge, on the side it is moving to
     slow = detour_target(wall(-4.0, 6.0), ORIGIN, GOAL, velocity=torch.tensor([[1.0, 0.1, 0.0]], dtype=F64))
     torch.testing.assert_close(slow[0], still, rtol=0, atol=0)
+    # A lower commit speed lets a slower slide choose the side.
+    for around in ("blocker", "cluster"):
+        drifting = detour_target(wall(-4.0, 6.0), ORIGIN, GOAL, velocity=torch.tensor([[1.0, 0.1, 0.0]], dtype=F64),
+                                 commit_speed=0.05, around=around)
+        assert drifting[0, 1] > 0
 
 
 def test_a_trunk_bends_the_target_to_a_tangent_point_outside_it():

@@ -39,12 +39,16 @@ def iteration_generator(seed: int, iteration: int) -> torch.Generator:
 def draw_episodes(cfg: TrainConfig, generator: torch.Generator, swarm=None):
     """Random training scenes with start, goal, maximum speed and margin per env (with a
     `swarm` of groups of G: one scene per group, `taichi_quad.swarm.group_scenes`); in a
-    share `extra_family_probability` of the iterations, evaluation scenes of `extra_family`."""
+    share `extra_family_probability` of the iterations, evaluation scenes of `extra_family`
+    (and of the others, a share `extra_family_2_probability`, of `extra_family_2`)."""
     gates = cfg.gate_probability > 0 and bool(torch.rand(1, generator=generator) < cfg.gate_probability)
-    extra = cfg.extra_family_probability > 0 and bool(
-        torch.rand(1, generator=generator) < cfg.extra_family_probability)
+    extra = cfg.extra_family if cfg.extra_family_probability > 0 and bool(
+        torch.rand(1, generator=generator) < cfg.extra_family_probability) else ""
+    if not extra and cfg.extra_family_2_probability > 0 and bool(
+            torch.rand(1, generator=generator) < cfg.extra_family_2_probability):
+        extra = cfg.extra_family_2
     if extra:
-        scene, start, goal, max_speed = scene_family(cfg.extra_family, cfg.batch_size, generator,
+        scene, start, goal, max_speed = scene_family(extra, cfg.batch_size, generator,
                                                      speed_multiplier=cfg.speed_multiplier)
     else:
         scene, start, goal, max_speed = (random_scenes if swarm is None else swarm.scenes)(
@@ -179,7 +183,7 @@ def loss_target_for(cfg: TrainConfig):
         if env.scene is None:
             return plain
         return detour_target(env.scene, env.p, env.goal, env.v, cfg.detour_lookahead, cfg.detour_clearance,
-                             plain=plain, around=cfg.detour_around)
+                             cfg.detour_commit_speed, plain=plain, around=cfg.detour_around)
     return detour
 
 
