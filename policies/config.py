@@ -109,6 +109,11 @@ class TrainConfig:
     """A drone sliding sideways (across the line to the goal) faster than this keeps the
     "detour" target on that side; slower, the side is the edge needing the smaller turn
     (which a policy facing a wall wider than its view cannot see)."""
+    detour_blind_side: str = option("nearer", choices=("nearer", "left"))
+    """Where neither edge of the blocker is in the camera's view (both turn further than
+    its horizontal half-angle from the line to the goal) and the drone is not sliding:
+    "nearer" (the edge needing the smaller turn, which the policy cannot see) or "left"
+    (a fixed side it can learn to take)."""
     detour_around: str = option("cluster", choices=DETOUR_AROUND)
     """What the "detour" target goes around: "cluster" (the blocker and every footprint in
     the way to its edge, so buildings side by side are passed as one) or "blocker" (the

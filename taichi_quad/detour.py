@@ -109,16 +109,20 @@ def _segment_hits_circles(p, d, length, centre, radius):
 def detour_target(scene: Scene, p: torch.Tensor, goal: torch.Tensor, velocity: torch.Tensor | None = None,
                   lookahead: float = DETOUR_LOOKAHEAD, clearance: float = DETOUR_CLEARANCE,
                   commit_speed: float = COMMIT_SPEED, plain: torch.Tensor | None = None,
-                  around: str = "blocker") -> torch.Tensor:
+                  around: str = "blocker", view_half_angle: float | None = None) -> torch.Tensor:
     """The target vector [B, 3] (see the module docstring) for drones at `p [B, 3]` flying
     to `goal [B, 3]` with `velocity [B, 3]` (None: at rest) in `scene` (batch 1 or B; its
     obstacles where they are now). `plain [B, 3]`: the target where the line is clear
     (default goal - p; e.g. the drifting target of yaw drift). `around`: "blocker" or
-    "cluster" (`DETOUR_AROUND`)."""
+    "cluster" (`DETOUR_AROUND`). `view_half_angle` (rad; None: off): a drone not sliding
+    whose blocker's edges both turn further than this from the line to the goal (neither
+    in view of a camera facing the goal) takes the left edge, a side it can learn to
+    take; which edge is nearer it cannot see."""
     if around not in DETOUR_AROUND:
         raise ValueError(f"around must be one of {', '.join(DETOUR_AROUND)}, got {around!r}")
     if around == "cluster":
-        return _cluster_detour(scene, p, goal, velocity, lookahead, clearance, commit_speed, plain)
+        return _cluster_detour(scene, p, goal, velocity, lookahead, clearance, commit_speed, plain,
+                               view_half_angle)
     with torch.no_grad():
         B, dtype = p.shape[0], p.dtype
         p, goal = p.detach().double(), goal.detach().double()
@@ -182,15 +186,18 @@ def detour_target(scene: Scene, p: torch.Tensor, goal: torch.Tensor, velocity: t
         right_edge = candidates[rows, angle.argmin(dim=1)]
         left_turn, right_turn = angle.amax(dim=1), -angle.amin(dim=1)
         return _bend(p2, d, to_goal, blocked, (left_edge, left_turn), (right_edge, right_turn), velocity,
-                     commit_speed, plain).to(dtype)
+                     commit_speed, plain, view_half_angle).to(dtype)
 
 
-def _bend(p2, d, to_goal, blocked, left, right, velocity, commit_speed, plain):
+def _bend(p2, d, to_goal, blocked, left, right, velocity, commit_speed, plain, view_half_angle=None):
     """The target: towards the (edge, turn) `left` or `right` of the blocked drones (the
-    smaller turn, or the side they slide to faster than `commit_speed`), with the plain
-    target's length and climb (the detour is horizontal); the plain target elsewhere."""
+    smaller turn, the left one where both turn further than `view_half_angle`, or the side
+    they slide to faster than `commit_speed`), with the plain target's length and climb
+    (the detour is horizontal); the plain target elsewhere."""
     (left_edge, left_turn), (right_edge, right_turn) = left, right
     prefer_left = left_turn <= right_turn
+    if view_half_angle is not None:
+        prefer_left |= torch.minimum(left_turn, right_turn) > view_half_angle
     if velocity is not None:
         lateral = _cross(d, velocity.detach().double()[:, :2])
         moving = lateral.abs() > commit_speed
@@ -292,7 +299,7 @@ def _joined(scene: Scene, p: torch.Tensor, clearance: float, n_cylinders: int) -
     return out
 
 
-def _cluster_detour(scene, p, goal, velocity, lookahead, clearance, commit_speed, plain):
+def _cluster_detour(scene, p, goal, velocity, lookahead, clearance, commit_speed, plain, view_half_angle):
     """`detour_target` with around="cluster"."""
     with torch.no_grad():
         B, dtype = p.shape[0], p.dtype
@@ -328,4 +335,4 @@ def _cluster_detour(scene, p, goal, velocity, lookahead, clearance, commit_speed
                     break
                 index = torch.where(move, out, index)
             turns.append((points[rows, index], sign * angles[rows, index]))
-        return _bend(p2, d, to_goal, blocked, *turns, velocity, commit_speed, plain).to(dtype)
+        return _bend(p2, d, to_goal, blocked, *turns, velocity, commit_speed, plain, view_half_angle).to(dtype)

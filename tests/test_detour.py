@@ -205,3 +205,18 @@ def test_a_swarm_groups_drones_share_their_groups_scene(around):
         torch.testing.assert_close(target[row:row + 1], alone, rtol=0, atol=0)
     with pytest.raises(ValueError, match="a scene batch of 2 cannot serve 5 drones"):
         detour_target(both, p[:5], goal[:5], around=around)
+
+
+@pytest.mark.parametrize("around", ["blocker", "cluster"])
+def test_a_wall_wider_than_the_view_sends_a_drone_at_rest_left_when_asked(around):
+    view = math.atan(0.82)                                  # the single-agent camera's half-angle
+    wide = wall(-4.0, 6.0, x=2.0)                           # both edges far outside the view
+    nearer = detour_target(wide, ORIGIN, GOAL, around=around)[0]
+    left = detour_target(wide, ORIGIN, GOAL, around=around, view_half_angle=view)[0]
+    assert nearer[1] < 0 < left[1]                          # the nearer edge is the right one
+    # An edge in view keeps the nearer side; a sliding drone keeps its own.
+    narrow = wall(-0.5, 3.0, x=5.0)
+    torch.testing.assert_close(detour_target(narrow, ORIGIN, GOAL, around=around, view_half_angle=view),
+                               detour_target(narrow, ORIGIN, GOAL, around=around), rtol=0, atol=0)
+    sliding_right = torch.tensor([[1.0, -1.0, 0.0]], dtype=F64)
+    assert detour_target(wide, ORIGIN, GOAL, sliding_right, around=around, view_half_angle=view)[0, 1] < 0

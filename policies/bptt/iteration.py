@@ -179,11 +179,14 @@ def loss_target_for(cfg: TrainConfig):
     if cfg.velocity_target == "goal":
         return None
 
+    view_half_angle = math.atan(cfg.sim.camera_fov_x_half_tan) if cfg.detour_blind_side == "left" else None
+
     def detour(env, plain):
         if env.scene is None:
             return plain
         return detour_target(env.scene, env.p, env.goal, env.v, cfg.detour_lookahead, cfg.detour_clearance,
-                             cfg.detour_commit_speed, plain=plain, around=cfg.detour_around)
+                             cfg.detour_commit_speed, plain=plain, around=cfg.detour_around,
+                             view_half_angle=view_half_angle)
     return detour
 
 
