@@ -33,6 +33,9 @@ EXTRA_FAMILIES = tuple(name for name in scene_family_names() if name != "random"
 """Evaluation families a run may mix into its training scenes (`extra_family`)."""
 RETIRED_FIELDS = ("split_obstacle_loss", "obstacle_split_weights")
 """Fields of checkpoints written by taichi-quad 0.1.0 that no longer exist (ignored on load)."""
+ADDED_FIELDS = {"detour_around": "blocker"}
+"""Fields added since taichi-quad 0.2.0 whose default differs from what a config written
+before them meant: a config without the field reads back with this value."""
 
 
 @dataclass
@@ -230,12 +233,18 @@ class TrainConfig:
         if unknown:
             raise ValueError(f"unknown TrainConfig fields: {sorted(unknown)}")
         d["sim"] = SimConfig.from_dict(d.get("sim", {}))
-        # Configs written before `detour_around` existed had the first-blocker rule.
-        d.setdefault("detour_around", "blocker")
+        d = {**ADDED_FIELDS, **d}
         for name in ("group_sizes", "drone_radius_range"):  # JSON gives lists
             if isinstance(d.get(name), list):
                 d[name] = tuple(d[name])
         return cls(**d)
+
+    def mixed_families(self) -> tuple[tuple[str, float], ...]:
+        """(family, probability) of each evaluation family the run mixes into its training
+        scenes (`extra_family`, then `extra_family_2`), in the order they are drawn."""
+        return tuple((family, probability) for family, probability in (
+            (self.extra_family, self.extra_family_probability),
+            (self.extra_family_2, self.extra_family_2_probability)) if family)
 
     def validate(self, sync: bool = False) -> None:
         """ConfigError (a ValueError) naming the first invalid field: every field's type,
@@ -267,17 +276,18 @@ def _stem_rule(name: str) -> Rule:
                                 f"{POLICY_POOL * (4 * c.first_stride + 2)})"), owner="SimConfig")
 
 
+def _extra_family_rules(name: str) -> tuple[Rule, Rule]:
+    """An extra family's probability needs the family; the family needs groups of 1."""
+    return (Rule(f"{name}_probability", lambda c: getattr(c, f"{name}_probability") == 0 or bool(getattr(c, name)),
+                 f"needs {name}"),
+            Rule(name, lambda c: not getattr(c, name) or all(size == 1 for size in c.group_sizes),
+                 "the evaluation families have no swarm scenes; needs groups of 1"))
+
+
 TRAIN_RULES = (
     Rule("batch_size", lambda c: c.sim.batch_size == c.batch_size,
          lambda c: f"sim.batch_size = {c.sim.batch_size} must equal it"),
-    Rule("extra_family_probability", lambda c: c.extra_family_probability == 0 or bool(c.extra_family),
-         "needs extra_family"),
-    Rule("extra_family", lambda c: not c.extra_family or all(size == 1 for size in c.group_sizes),
-         "the evaluation families have no swarm scenes; needs groups of 1"),
-    Rule("extra_family_2_probability", lambda c: c.extra_family_2_probability == 0 or bool(c.extra_family_2),
-         "needs extra_family_2"),
-    Rule("extra_family_2", lambda c: not c.extra_family_2 or all(size == 1 for size in c.group_sizes),
-         "the evaluation families have no swarm scenes; needs groups of 1"),
+    *(rule for name in ("extra_family", "extra_family_2") for rule in _extra_family_rules(name)),
     Rule("margin_min", lambda c: c.margin_min <= c.margin_max, "need 0 < margin_min <= margin_max"),
     Rule("group_sizes", lambda c: all(c.batch_size % size == 0 for size in c.group_sizes),
          lambda c: f"each must divide batch_size = {c.batch_size}"),

@@ -36,7 +36,6 @@ scene, without gradient; the policy never sees it (the loss does).
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import torch
@@ -60,22 +59,6 @@ below and above it)."""
 TOUCH = 1e-6
 """(m) Footprints shrink by this when the way to an edge is tested: touching one at its
 edge is not entering it."""
-
-
-def scene_per_drone(scene: Scene, batch_size: int) -> Scene:
-    """`scene` with one row per drone: as it is for a batch of `batch_size`; one scene
-    repeated; or, for a swarm, each group's scene repeated for its drones (a group's
-    drones are consecutive rows, `batch_size / scene.batch_size` of them)."""
-    n = scene.batch_size
-    if n == batch_size:
-        return scene
-    if n == 1:
-        return scene.repeat(batch_size)
-    if batch_size % n:
-        raise ValueError(f"a scene batch of {n} cannot serve {batch_size} drones (not a multiple)")
-    rep = lambda x: None if x is None else x.repeat_interleave(batch_size // n, dim=0)
-    return dataclasses.replace(scene, **{f.name: rep(getattr(scene, f.name))
-                                         for f in dataclasses.fields(scene) if f.name != "name"})
 
 
 def _cross(a, b):
@@ -126,7 +109,7 @@ def detour_target(scene: Scene, p: torch.Tensor, goal: torch.Tensor, velocity: t
     with torch.no_grad():
         B, dtype = p.shape[0], p.dtype
         p, goal = p.detach().double(), goal.detach().double()
-        scene = scene_per_drone(scene, B)
+        scene = scene.per_drone(B)
         to_goal = goal - p
         flat = to_goal[:, :2]
         distance = flat.norm(dim=1)
@@ -218,21 +201,18 @@ def _in_height_band(boxes: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
             & (boxes[..., 3:6] > 0).all(-1))
 
 
-def _footprints(scene: Scene, p: torch.Tensor, clearance: float):
-    """The horizontal footprints at the drones' height (`_in_height_band`), each grown by the clearance or,
-    where the drone is nearer, by NEAR_FRACTION of its distance: (lo, hi) [B, Nb, 2] of
-    the boxes (empty ones and those out of the height band collapsed to a far point),
-    centres [B, Nc, 2] and radii [B, Nc] of the vertical cylinders (0 where absent)."""
-    p2 = p[:, :2]
-    boxes = scene.boxes.double()
-    in_band = _in_height_band(boxes, p)
+def _footprints(boxes, cylinders, p2, in_band, clearance: float):
+    """The horizontal footprints of `boxes` [B, Nb, 6] in the drones' height band
+    (`_in_height_band`) and of the vertical `cylinders` [B, Nc, 3], each grown by the
+    clearance or, where the drone is nearer, by NEAR_FRACTION of its distance: (lo, hi)
+    [B, Nb, 2] of the boxes (empty ones and those out of the band collapsed to a far
+    point), centres [B, Nc, 2] and radii [B, Nc] of the cylinders (0 where absent)."""
     centre, half = boxes[..., 0:2], boxes[..., 3:5]
     gap = (p2[:, None] - p2[:, None].clamp(centre - half, centre + half)).norm(dim=-1)
     grow = torch.minimum(torch.full_like(gap, clearance), NEAR_FRACTION * gap)[..., None]
     far = torch.full_like(centre, 1e9)
     lo = torch.where(in_band[..., None], centre - half - grow, far)
     hi = torch.where(in_band[..., None], centre + half + grow, far)
-    cylinders = scene.cylinders.double()
     present = cylinders[..., 2] > 0
     gap = ((p2[:, None] - cylinders[..., :2]).norm(dim=-1) - cylinders[..., 2]).clamp(min=0.0)
     radius = torch.where(present, cylinders[..., 2] + torch.minimum(torch.full_like(gap, clearance),
@@ -276,25 +256,23 @@ def _extreme_edges(p2, d, lo, hi, centre, radius):
     return pick(left_i), pick(right_i), left_angle, right_angle
 
 
-def _joined(scene: Scene, p: torch.Tensor, clearance: float, n_cylinders: int) -> torch.Tensor:
+def _joined(boxes: torch.Tensor, in_band: torch.Tensor, clearance: float, n_cylinders: int) -> torch.Tensor:
     """[B, N, N] bool: footprints i and j are in one cluster (boxes first, then the
     cylinders, as in `_first_entry`). Boxes in the drone's height band join when their
     bare footprints are less than `clearance` apart (no way between them), directly or
     through a chain of such boxes; a cylinder is a cluster of its own (trunks a metre
     apart are a way through a forest)."""
-    boxes = scene.boxes.double()
-    in_band = _in_height_band(boxes, p)
     lo = boxes[..., 0:2] - boxes[..., 3:5] - 0.5 * clearance
     hi = boxes[..., 0:2] + boxes[..., 3:5] + 0.5 * clearance
     touch = ((lo[:, :, None] <= hi[:, None]) & (lo[:, None] <= hi[:, :, None])).all(-1)
     touch &= in_band[:, :, None] & in_band[:, None]
-    n_box = boxes.shape[1]
-    touch |= torch.eye(n_box, dtype=torch.bool, device=p.device)
+    B, n_box = boxes.shape[:2]
+    touch |= torch.eye(n_box, dtype=torch.bool, device=boxes.device)
     joined = touch.float()
     for _ in range(math.ceil(math.log2(max(n_box, 2)))):   # chains of up to n_box links
         joined = ((joined @ joined) > 0).float()
-    B, n = p.shape[0], n_box + n_cylinders
-    out = torch.eye(n, dtype=torch.bool, device=p.device).expand(B, n, n).clone()
+    n = n_box + n_cylinders
+    out = torch.eye(n, dtype=torch.bool, device=boxes.device).expand(B, n, n).clone()
     out[:, :n_box, :n_box] = joined > 0
     return out
 
@@ -304,18 +282,20 @@ def _cluster_detour(scene, p, goal, velocity, lookahead, clearance, commit_speed
     with torch.no_grad():
         B, dtype = p.shape[0], p.dtype
         p, goal = p.detach().double(), goal.detach().double()
-        scene = scene_per_drone(scene, B)
+        scene = scene.per_drone(B)
         to_goal = goal - p
         distance = to_goal[:, :2].norm(dim=1)
         d = to_goal[:, :2] / distance.clamp(min=1e-9)[:, None]
         p2 = p[:, :2]
-        lo, hi, centre, radius = _footprints(scene, p, clearance)
-        narrow = _footprints(scene, p, 0.5 * clearance)   # a gap of c between footprints is a way
+        boxes, cylinders = scene.boxes.double(), scene.cylinders.double()
+        in_band = _in_height_band(boxes, p)
+        lo, hi, centre, radius = _footprints(boxes, cylinders, p2, in_band, clearance)
+        narrow = _footprints(boxes, cylinders, p2, in_band, 0.5 * clearance)   # a gap of c is a way
         reach = torch.minimum(distance, torch.full_like(distance, lookahead))
         t_block, blocker = _first_entry(p2, d, reach, lo, hi, centre, radius)
         blocked = torch.isfinite(t_block) & (distance > 1e-6)
         left, right, left_angle, right_angle = _extreme_edges(p2, d, lo, hi, centre, radius)
-        joined = _joined(scene, p, clearance, centre.shape[1])
+        joined = _joined(boxes, in_band, clearance, centre.shape[1])
         rows = torch.arange(B, device=p.device)
         turns = []
         for points, angles, sign in ((left, left_angle, 1.0), (right, right_angle, -1.0)):

@@ -266,6 +266,22 @@ class Scene:
         return dataclasses.replace(self, **{f.name: rep(getattr(self, f.name))
                                             for f in dataclasses.fields(self) if f.name != "name"})
 
+    def per_drone(self, batch_size: int) -> Scene:
+        """The scene with one row per drone of a batch of `batch_size`: itself when it has
+        that batch; a batch of one repeated; or, for a swarm, each group's scene repeated
+        for its drones (a group's drones are consecutive rows, `batch_size /
+        self.batch_size` of them)."""
+        n = self.batch_size
+        if n == batch_size:
+            return self
+        if n == 1:
+            return self.repeat(batch_size)
+        if batch_size % n:
+            raise ValueError(f"a scene batch of {n} cannot serve {batch_size} drones (not a multiple)")
+        rep = lambda x: None if x is None else x.repeat_interleave(batch_size // n, dim=0)
+        return dataclasses.replace(self, **{f.name: rep(getattr(self, f.name))
+                                            for f in dataclasses.fields(self) if f.name != "name"})
+
     # -- moving obstacles ----------------------------------------------------------------
     def advance(self, dt: TensorOrFloat, check_finite: bool = True) -> Scene:
         """The scene dt seconds later: sphere centres += sphere_velocities * dt, vertical

@@ -42,11 +42,8 @@ def draw_episodes(cfg: TrainConfig, generator: torch.Generator, swarm=None):
     share `extra_family_probability` of the iterations, evaluation scenes of `extra_family`
     (and of the others, a share `extra_family_2_probability`, of `extra_family_2`)."""
     gates = cfg.gate_probability > 0 and bool(torch.rand(1, generator=generator) < cfg.gate_probability)
-    extra = cfg.extra_family if cfg.extra_family_probability > 0 and bool(
-        torch.rand(1, generator=generator) < cfg.extra_family_probability) else ""
-    if not extra and cfg.extra_family_2_probability > 0 and bool(
-            torch.rand(1, generator=generator) < cfg.extra_family_2_probability):
-        extra = cfg.extra_family_2
+    extra = next((family for family, probability in cfg.mixed_families()
+                  if probability > 0 and bool(torch.rand(1, generator=generator) < probability)), "")
     if extra:
         scene, start, goal, max_speed = scene_family(extra, cfg.batch_size, generator,
                                                      speed_multiplier=cfg.speed_multiplier)

@@ -189,7 +189,7 @@ def train_ppo(cfg: TrainConfig, ppo: PPOConfig, out_dir: str, progress: bool = T
     if cfg.init_from:
         raise ValueError("--init-from starts a BPTT run from a CRNN policy; PPO trains its own actor-critic "
                          "from scratch")
-    if cfg.extra_family or cfg.extra_family_2:
+    if cfg.mixed_families():
         raise ValueError("--extra-family mixes evaluation scenes into BPTT training; PPO's environment "
                          "(taichi_quad.gym) draws the training distribution only")
     ppo_scene_options(cfg)   # ValueError for gates in a share of the scenes, or a scaffold
