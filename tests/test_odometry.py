@@ -10,12 +10,12 @@ import torch
 from policies.checkpoint import load_policy, save_checkpoint
 from policies.cli.main import main
 from policies.config import preset
-from policies.evaluation.evaluate import evaluate_batch, policy_observer
+from policies.evaluation.evaluate import Weather, evaluate_batch, policy_observer
 from policies.evaluation.odometry import compare_odometry, reached_behind
 from policies.evaluation.state_estimate import DriftingOdometry, DriftModel, drift_generator, resolve_velocity_input
 from policies.network import policy_for
 from policies.rollout import Observer
-from taichi_quad import QuadEnv
+from taichi_quad import QuadEnv, Scene, camera_rotation, render_depth
 
 
 @pytest.fixture(scope="module")
@@ -247,3 +247,82 @@ def test_comparison_of_one_policy_alone(checkpoints, tmp_path):
                               time_limit=0.5, progress=None)
     assert [r["mode"] for r in report["results"]] == ["none"]
     assert report["checkpoints"]["odometry"] is None
+
+
+# -- the weather: what an odometry-free policy cannot see ---------------------------------------
+def test_weather_replaces_only_the_wind_and_the_disturbance():
+    cfg = preset("odometry-free")
+    assert Weather().apply(cfg) is cfg
+    calm = Weather(wind_std=(0.0, 0.0, 0.0), disturbance_std=0.0).apply(cfg)
+    changed = {k for k, v in calm.sim.to_dict().items() if v != cfg.sim.to_dict()[k]}
+    assert changed == {"wind_std", "disturbance_std"}
+    assert calm.replace(sim=cfg.sim) == cfg
+
+
+def test_calm_air_flies_without_wind_and_a_side_wind_pushes_the_drone(checkpoints):
+    policy, cfg = load_policy(checkpoints["no_odometry"])
+    B = 8
+    start = torch.zeros(B, 3)
+    goal = torch.tensor([[40.0, 0.0, 0.0]]).expand(B, 3).clone()
+    scene = Scene.create(ground_z=-1.0, batch_size=B, dtype=torch.float32)
+    flights = {}
+    for name, weather in (("calm", Weather(wind_std=(0.0, 0.0, 0.0), disturbance_std=0.0)),
+                          ("side wind", Weather(wind_std=(0.0, 3.0, 0.0), disturbance_std=0.0))):
+        traj, _, env = evaluate_batch(policy, weather.apply(cfg), scene, start, goal, 4.0, 0, 0.15, 5.0,
+                                      time_limit=2.0)
+        flights[name] = (traj, env.wind.clone())
+    (calm, calm_wind), (windy, side_wind) = flights["calm"], flights["side wind"]
+    assert torch.all(calm_wind == 0) and torch.all(side_wind[:, [0, 2]] == 0) and side_wind[:, 1].abs().min() > 0
+    # The same episodes, the same policy: the side wind carries each drone its way.
+    drift = (windy.p[-1, :, 1] - calm.p[-1, :, 1]).double()
+    assert torch.all(torch.sign(drift) == torch.sign(side_wind[:, 1])), (drift, side_wind[:, 1])
+
+
+def test_a_drone_drifting_over_open_ground_sees_the_same_depth_image():
+    """Why a steady wind is invisible to an odometry-free policy on the fig5 run-up: the
+    depth image of a ground plane does not change with the camera's horizontal position,
+    only with its height."""
+    scene = Scene.create(ground_z=-1.0, dtype=torch.float64)
+    R = camera_rotation(torch.eye(3, dtype=torch.float64)[None], -15.0)      # looking down at the ground
+    pos = torch.tensor([[0.0, 0.0, 0.0], [0.0, 3.0, 0.0], [7.0, -2.0, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    depth = render_depth(scene, pos, R.expand(4, 3, 3).contiguous())
+    assert (depth[0] < 50).any()                                    # the ground is in view
+    for moved in (1, 2):
+        torch.testing.assert_close(depth[moved], depth[0], rtol=0, atol=1e-9)
+    assert (depth[3] - depth[0]).abs().max() > 0.1                  # height is seen
+
+
+def test_comparison_records_the_air_it_flew_in(checkpoints, tmp_path):
+    out = tmp_path / "calm"
+    assert main(["odometry-compare", "--no-odometry", checkpoints["no_odometry"], "--speeds", "4", "--episodes",
+                 "2", "--time-limit", "0.5", "--wind-std", "0,0.5,0", "--disturbance-std", "0", "--out", str(out),
+                 "--quiet"]) == 0
+    row, = json.loads((out / "odometry.json").read_text())["results"]
+    assert row["wind_std"] == [0.0, 0.5, 0.0] and row["disturbance_std"] == 0.0
+    report = compare_odometry(None, checkpoints["no_odometry"], str(tmp_path / "own"), speeds=(4.0,), episodes=2,
+                              time_limit=0.5, progress=None)
+    sim = preset("tiny").sim
+    assert report["results"][0]["wind_std"] == list(sim.wind_std)
+    assert report["results"][0]["disturbance_std"] == sim.disturbance_std
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--wind-std", "1,1"], "expected 3 comma-separated values"),
+    (["--wind-std", "1,1,1,1"], "got 4"),
+    (["--wind-std", "1,-1,0"], "entry '-1'"),
+    (["--disturbance-std", "nan"], "--disturbance-std"),
+])
+def test_bad_weather_is_refused_with_one_line(checkpoints, tmp_path, capsys, argv, message):
+    with pytest.raises(SystemExit) as exc:
+        main(["odometry-compare", "--no-odometry", checkpoints["no_odometry"], "--out", str(tmp_path / "x"), *argv])
+    assert exc.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_eval_flies_the_weather_of_single_drones_only(checkpoints, tmp_path, capsys):
+    path = tmp_path / "eval.json"
+    assert main(["eval", checkpoints["odometry"], "--scenes", "random", "--speeds", "4", "--episodes", "2",
+                 "--time-limit", "0.5", "--wind-std", "0,0,0", "--json", str(path), "--quiet"]) == 0
+    report = json.loads(path.read_text())
+    assert report["wind_std"] == [0.0, 0.0, 0.0] and report["disturbance_std"] == preset("tiny").sim.disturbance_std
+    assert main(["eval", checkpoints["odometry"], "--task", "swap", "--wind-std", "0,0,0"]) == 2
+    assert "--wind-std applies to --task single" in capsys.readouterr().err

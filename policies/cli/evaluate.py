@@ -44,6 +44,33 @@ def add_drift_options(p: argparse.ArgumentParser) -> None:
                    help=f"drift: std of the per-episode velocity scale error, in [0, 10] (default {SCALE_STD:g})")
 
 
+def wind_std(text) -> tuple:
+    """Three comma-separated stds (m/s) of the wind per world axis, each in [0, 1000]."""
+    values = float_list(float_in_range(0.0, 1000.0))(text)
+    if len(values) != 3:
+        raise argparse.ArgumentTypeError(f"expected 3 comma-separated values (x, y, z in m/s), got {len(values)}")
+    return tuple(values)
+
+
+def add_weather_options(p: argparse.ArgumentParser) -> None:
+    """--wind-std, --disturbance-std: the air the episodes fly in (the checkpoint's
+    training draw where not given; policies.evaluation.evaluate.Weather)."""
+    p.add_argument("--wind-std", type=wind_std, metavar="VX,VY,VZ",
+                   help="std (m/s) per world axis of the constant wind drawn per episode (default: the "
+                        "checkpoint's training draw, the published 1,1,0.2); 0,0,0 with --disturbance-std 0 is "
+                        "calm air")
+    p.add_argument("--disturbance-std", type=float_in_range(0.0, 1e4), metavar="A",
+                   help="std (m/s^2) of the disturbance acceleration process, in [0, 10000] (default: the "
+                        "checkpoint's, the published 0.2)")
+
+
+def weather(args):
+    """The Weather of --wind-std / --disturbance-std (the checkpoint's own where not given)."""
+    from ..evaluation.evaluate import Weather
+
+    return Weather(wind_std=args.wind_std, disturbance_std=args.disturbance_std)
+
+
 def drift_model(args):
     """The DriftModel of --drift-bias-walk / --drift-scale-std (defaults where not given)."""
     from ..evaluation.state_estimate import DriftModel
@@ -107,6 +134,7 @@ def add_parser(sub) -> None:
                         "estimate of both), none (odometry-free: no velocity, the target frozen at goal - start); "
                         "default true for a policy trained with velocity input, none without (docs/odometry-free.md)")
     add_drift_options(p)
+    add_weather_options(p)
     p.add_argument("--dynamics", choices=DYNAMICS_MODELS, default=None,
                    help="the simulator model the episodes fly in: the paper's point mass or the full quadrotor "
                         "with its flight controller (taichi_quad.rigid) (default: the checkpoint's own)")
@@ -176,13 +204,11 @@ def run(args) -> int:
               file=sys.stderr)
         return 2
     if args.task != "single":
-        if args.dynamics is not None:
-            print(f"taichi-quad eval: error: --dynamics applies to --task single, not {args.task}", file=sys.stderr)
-            return 2
-        if args.velocity_input is not None:
-            print(f"taichi-quad eval: error: --velocity-input applies to --task single, not {args.task}",
-                  file=sys.stderr)
-            return 2
+        for flag, value in (("--dynamics", args.dynamics), ("--velocity-input", args.velocity_input),
+                            ("--wind-std", args.wind_std), ("--disturbance-std", args.disturbance_std)):
+            if value is not None:
+                print(f"taichi-quad eval: error: {flag} applies to --task single, not {args.task}", file=sys.stderr)
+                return 2
         return run_swarm(args)
     scenes = list(args.scenes or [])
     if args.scenes is None and not args.scene_file:
@@ -192,7 +218,8 @@ def run(args) -> int:
         report = run_evaluation(args.checkpoint, scenes, args.scene_file or [], args.speeds or list(DEFAULT_SPEEDS),
                                 args.episodes, args.seed, args.plots, args.quiet, drone_radius=args.drone_radius,
                                 time_limit=args.time_limit, velocity_input=args.velocity_input,
-                                drift=drift_model(args), dynamics=args.dynamics, device=args.device, **radius)
+                                drift=drift_model(args), dynamics=args.dynamics, weather=weather(args),
+                                device=args.device, **radius)
     except ValueError as exc:
         print(f"taichi-quad eval: error: {exc}", file=sys.stderr)
         return 2

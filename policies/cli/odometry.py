@@ -7,7 +7,16 @@ import sys
 
 from ..evaluation.odometry import DEFAULT_COMPARE_SCENES, DEFAULT_COMPARE_SPEEDS, SITE_HALF_WIDTH
 from .checks import float_in_range, overwrite_error, writable_dir_path
-from .evaluate import add_drift_options, add_episode_options, drift_model, episodes, scene_names, speeds
+from .evaluate import (
+    add_drift_options,
+    add_episode_options,
+    add_weather_options,
+    drift_model,
+    episodes,
+    scene_names,
+    speeds,
+    weather,
+)
 from .options import add_command, add_device, add_quiet, device_refused
 from .pretrained import checkpoint_argument
 
@@ -36,6 +45,7 @@ def add_parser(sub) -> None:
                         "open run-up then trunks and blocks; forest and the others are options)")
     add_episode_options(p)
     add_drift_options(p)
+    add_weather_options(p)
     p.add_argument("--site-half-width", type=float_in_range(0.0, 1000.0, low_open=True), default=SITE_HALF_WIDTH,
                    metavar="M", help="half-width (m) of the test site of the paper's criterion, reached the area "
                                      "behind the obstacles (reached_behind_rate): a drone farther than this from "
@@ -70,7 +80,8 @@ def run(args) -> int:
                                       episodes=args.episodes, scenes=args.scenes, seed=args.seed,
                                       drone_radius=args.drone_radius, goal_radius=args.goal_radius,
                                       time_limit=args.time_limit, drift=drift_model(args),
-                                      site_half_width=args.site_half_width, progress=bar, device=args.device)
+                                      site_half_width=args.site_half_width, weather=weather(args), progress=bar,
+                                      device=args.device)
     except ValueError as exc:
         print(f"taichi-quad odometry-compare: error: {exc}", file=sys.stderr)
         return 2

@@ -54,6 +54,30 @@ class EpisodeOutcome:
     stalled: torch.Tensor      # [B] bool: a timeout hovering over the last STALL_WINDOW_S
 
 
+@dataclass(frozen=True)
+class Weather:
+    """The air the episodes fly in. None keeps what the checkpoint trained in (the
+    published randomisation: a constant wind drawn per episode, N(0, (1, 1, 0.2)^2) m/s
+    per world axis, and the disturbance acceleration's std 0.2 m/s^2); `Weather(wind_std=
+    (0, 0, 0), disturbance_std=0)` is calm air. An odometry-free policy cannot see a
+    steady wind over open ground (the depth of a plane does not change as the drone
+    drifts across it), so it is the condition that separates it from odometry."""
+    wind_std: tuple[float, float, float] | None = None
+    """Std (m/s) per world axis of the per-episode wind."""
+    disturbance_std: float | None = None
+    """Std (m/s^2) of the disturbance acceleration process."""
+
+    def apply(self, cfg: TrainConfig) -> TrainConfig:
+        """`cfg` with its simulator's wind and disturbance replaced where given."""
+        given = {name: value for name, value in dataclasses.asdict(self).items() if value is not None}
+        return cfg.replace(sim=cfg.sim.replace(**given)) if given else cfg
+
+
+def flown_weather(cfg: TrainConfig) -> dict:
+    """The wind and disturbance stds an evaluation flew in (its report's record)."""
+    return {"wind_std": list(cfg.sim.wind_std), "disturbance_std": cfg.sim.disturbance_std}
+
+
 def first_step(event: torch.Tensor) -> torch.Tensor:
     """[B] index of the first step at which `event` [T, B] holds, T where it never does."""
     never = torch.full(event.shape[1:], event.shape[0], dtype=torch.long, device=event.device)
@@ -193,9 +217,10 @@ def evaluate(checkpoint: str, scenes=DEFAULT_SCENES, scene_files=(), speeds=DEFA
              goal_radius: float = PROTOCOL.goal_radius,
              time_limit: float | None = None, plots_dir: str | None = None, progress=print,
              velocity_input: str | None = None, drift: DriftModel | None = None,
-             dynamics: str | None = None, device: str = "cpu") -> dict:
+             dynamics: str | None = None, weather: Weather | None = None, device: str = "cpu") -> dict:
     """Fly `checkpoint` over the families and speeds; `dynamics` ("point-mass" or
-    "rigid"; None: the checkpoint's own) is the simulator model the episodes fly in;
+    "rigid"; None: the checkpoint's own) is the simulator model the episodes fly in,
+    `weather` the wind and disturbance (None: the checkpoint's own);
     `device` ("cpu" or "cuda") where the simulator and the policy run (the episodes are
     the same on either)."""
     torch_device = use_device(device)
@@ -203,6 +228,7 @@ def evaluate(checkpoint: str, scenes=DEFAULT_SCENES, scene_files=(), speeds=DEFA
     policy = policy.to(torch_device)
     if dynamics is not None:
         cfg = cfg.replace(sim=cfg.sim.replace(dynamics=dynamics))
+    cfg = (weather or Weather()).apply(cfg)
     feed = {"velocity_input": resolve_velocity_input(policy.use_velocity, velocity_input), "drift": drift}
     names = list(scenes)
     for speed in speeds:  # the scene files' episodes, before any is flown
@@ -228,7 +254,7 @@ def evaluate(checkpoint: str, scenes=DEFAULT_SCENES, scene_files=(), speeds=DEFA
                 progress(format_row(row))
     report = {"results": results, "checkpoint": checkpoint, "seed": seed,
               "drone_radius": drone_radius, "goal_radius": goal_radius, "velocity_input": feed["velocity_input"],
-              "dynamics": cfg.sim.dynamics}
+              "dynamics": cfg.sim.dynamics, **flown_weather(cfg)}
     if feed["velocity_input"] == "drift":
         report["drift"] = dataclasses.asdict(drift or DriftModel())
     if plots_dir:

@@ -14,7 +14,7 @@ import torch
 from taichi_quad.eval_scenes import FIG5_HALF_WIDTH
 
 from .. import runfolder
-from .evaluate import evaluate_batch, first_step, policy_observer, scene_batches, summarize
+from .evaluate import Weather, evaluate_batch, first_step, flown_weather, policy_observer, scene_batches, summarize
 from .protocol import PROTOCOL
 from .state_estimate import DriftModel
 
@@ -90,7 +90,8 @@ def compare_odometry(odometry_checkpoint: str | None, no_odometry_checkpoint: st
                      seed: int = 0, drone_radius: float = PROTOCOL.collision_radius,
                      goal_radius: float = PROTOCOL.goal_radius,
                      time_limit: float | None = None, drift: DriftModel | None = None,
-                     site_half_width: float = SITE_HALF_WIDTH, progress=print, device: str = "cpu") -> dict:
+                     site_half_width: float = SITE_HALF_WIDTH, weather: Weather | None = None, progress=print,
+                     device: str = "cpu") -> dict:
     """Fly the odometry policy with true and drifting state and the odometry-free policy
     on the same episodes (the evaluator's scene batches) at each target speed; write
     `out_dir/odometry.json` and the figures (all or none); return the report. Per row: success,
@@ -99,15 +100,16 @@ def compare_odometry(odometry_checkpoint: str | None, no_odometry_checkpoint: st
     successful ones); `reached_behind_rate` the paper's criterion (`reached_behind`), as
     against ours (`success_rate`: the goal within `goal_radius`); `velocity_estimate_rmse`
     the head's v_pred against the true velocity and `fed_velocity_rmse` the fed
-    velocity's (0 true, null odometry-free). `device`: where the simulator and the
-    policies run."""
+    velocity's (0 true, null odometry-free); `wind_std` and `disturbance_std` the air
+    flown in (`weather`; None: each checkpoint's own). `device`: where the simulator and
+    the policies run."""
     from ..device import use_device
     from . import figures
 
     torch_device = use_device(device)
     drift = drift or DriftModel()
     checkpoints = {"odometry": odometry_checkpoint, "no_odometry": no_odometry_checkpoint}
-    policies = {role: (policy.to(torch_device), cfg)
+    policies = {role: (policy.to(torch_device), (weather or Weather()).apply(cfg))
                 for role, (policy, cfg) in load_compared(odometry_checkpoint, no_odometry_checkpoint).items()}
     results, flights = [], {}
     for velocity_input, role in MODES:
@@ -133,7 +135,8 @@ def compare_odometry(odometry_checkpoint: str | None, no_odometry_checkpoint: st
                        "velocity_estimate_rmse": _rms(head_error, until),
                        "fed_velocity_rmse": None if velocity_input == "none" else _rms(fed, until),
                        "velocity_estimate_error": _mean_error_curve(head_error, until),
-                       "fed_velocity_error": None if velocity_input == "none" else _mean_error_curve(fed, until)}
+                       "fed_velocity_error": None if velocity_input == "none" else _mean_error_curve(fed, until),
+                       **flown_weather(cfg)}
                 row.pop("peak_speed")
                 results.append(row)
                 flights.setdefault((velocity_input, float(speed)), []).append(peaks)
