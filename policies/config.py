@@ -28,7 +28,7 @@ SMOOTHNESS_TARGETS = ("command", "acceleration")
 DEPTH_TIMINGS = ("previous", "same")
 SCENE_DISTRIBUTIONS = ("code", "legacy")
 SWARM_GRADIENTS = ("own", "both")
-VELOCITY_TARGETS = ("goal", "detour")
+VELOCITY_TARGETS = ("goal", "detour", "true-goal")
 EXTRA_FAMILIES = tuple(name for name in scene_family_names() if name != "random")
 """Evaluation families a run may mix into its training scenes (`extra_family`)."""
 RETIRED_FIELDS = ("split_obstacle_loss", "obstacle_split_weights")
@@ -99,11 +99,14 @@ class TrainConfig:
     """The 2 s velocity average: "forward" (the next 30 steps, published code; T - 30
     terms) or "trailing" (the last 30 steps)."""
     velocity_target: str = option("goal", choices=VELOCITY_TARGETS)
-    """The velocity loss's target: "goal" (v_set, what the policy is given: the paper) or
+    """The velocity loss's target: "goal" (v_set, what the policy is given: the paper),
     "detour" (ours): where a wall, building or trunk blocks the straight line within
     `detour_lookahead`, v_set bent towards its nearer edge, or towards the side the drone
     already slides to (`taichi_quad.detour`); computed from the scene, never fed to the
-    policy, which still sees v_set."""
+    policy, which still sees v_set; or "true-goal" (ours, for odometry-free runs):
+    goal - p_k from the true position, while the policy sees its frozen (and drifting)
+    target, so that a drone that dodged or drifted off the start-goal line is asked to
+    come back to it (the same as "goal" for a policy that sees its position)."""
     detour_lookahead: float = option(6.0, low=0, low_open=True, high=100, unit="m")
     """Obstacles further than this (m) along the line to the goal do not bend the "detour" target."""
     detour_clearance: float = option(0.5, low=0, high=10, unit="m")

@@ -97,3 +97,30 @@ def test_approach_speed_is_the_rate_at_which_the_distance_shrinks():
                       dt=torch.full((T, 1), 0.5, dtype=torch.float64), goal=zeros[0], max_speed=torch.ones(1),
                       margin=torch.ones(1), start=zeros[0])
     assert traj.approach_speed[:, 0].tolist() == [0.0, 2.0, 3.0, 0.0]
+
+
+def test_the_true_goal_target_asks_an_odometry_free_drone_back_to_its_line():
+    """velocity_target="true-goal": the loss's target is goal - p_k of the true position
+    (clipped), the policy's input the frozen, drifting target; for a policy that sees its
+    position the two are the same."""
+    from policies.bptt.iteration import loss_target_for
+
+    cfg = preset("tiny").replace(batch_size=3, use_velocity=False, yaw_drift=True, velocity_target="true-goal")
+    torch.manual_seed(0)
+    policy = policy_for(cfg)
+    start, goal = torch.zeros(3, 3), torch.tensor([[30.0, 0.0, 0.0], [0.0, 30.0, 0.0], [20.0, -20.0, 1.0]])
+    max_speed = torch.full((3,), 4.0)
+    env = QuadEnv(cfg.sim, seed=3).reset(start=start, goal=goal, velocity=torch.tensor([[0.0, 2.0, 0.0]] * 3))
+    drift = torch.tensor([0.02, -0.03, 0.01])   # rad per step
+    traj = rollout(policy, env, 8, max_speed, torch.full((3,), 0.2), torch.Generator().manual_seed(4),
+                   yaw_drift=drift, loss_target=loss_target_for(cfg))
+    before = torch.cat([start[None], traj.p[:-1].detach()])           # p_k at each step's observation
+    to_goal = goal[None] - before
+    expected = to_goal * (max_speed[None, :, None] / to_goal.norm(dim=-1, keepdim=True)).clamp(max=1)
+    torch.testing.assert_close(traj.v_loss, expected)
+    assert (traj.v_loss - traj.v_set).norm(dim=-1)[-1].min() > 0.1      # the input drifted and froze; the loss did not
+    seeing = cfg.replace(use_velocity=True, yaw_drift=False)
+    env = QuadEnv(cfg.sim, seed=3).reset(start=start, goal=goal)
+    traj = rollout(policy_for(seeing), env, 4, max_speed, torch.full((3,), 0.2), torch.Generator().manual_seed(4),
+                   loss_target=loss_target_for(seeing))
+    torch.testing.assert_close(traj.v_loss, traj.v_set)

@@ -172,9 +172,12 @@ def fly(cfg: TrainConfig, policy: CRNNPolicy, episodes: Episodes, batched_stem: 
 
 def loss_target_for(cfg: TrainConfig):
     """The rollout's `loss_target` of `cfg.velocity_target`: None for "goal"; for
-    "detour", `taichi_quad.detour.detour_target` in the env's current scene."""
+    "true-goal", goal - p_k of the true position; for "detour",
+    `taichi_quad.detour.detour_target` in the env's current scene."""
     if cfg.velocity_target == "goal":
         return None
+    if cfg.velocity_target == "true-goal":
+        return lambda env, plain: (env.goal - env.p).detach()
 
     view_half_angle = math.atan(cfg.sim.camera_fov_x_half_tan) if cfg.detour_blind_side == "left" else None
 
