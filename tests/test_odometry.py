@@ -207,8 +207,10 @@ def test_reached_behind_classifies_scripted_flights():
     assert behind([(5, 4), (15, 9), (21, 10)], half_width=12.0)
     # ... but that flight left a 6 m site on the way.
     assert not behind([(5, 4), (15, 9), (21, 10)])
-    # Within the goal radius, short of the plane: behind (our success implies the paper's).
+    # Within the goal radius, short of the plane: behind.
     assert behind([(10, 0), (16, 1)])
+    # ... but not after straying off the site on the way (our success, not the paper's).
+    assert not behind([(5, 7), (16, 1)])
     # Short of both: not behind.
     assert not behind([(10, 0), (14, 1)])
     # A collision before the crossing fails; one after it does not count.
@@ -233,7 +235,8 @@ def test_comparison_writes_its_json_and_figures(checkpoints, tmp_path, capsys):
     assert [(r["mode"], r["target_speed"]) for r in rows] == [(m, s) for m in ("true", "drift", "none")
                                                               for s in (4.0, 10.0)]
     for r in rows:
-        assert r["episodes"] == 3 and 0 <= r["success_rate"] <= r["reached_behind_rate"] <= 1 and r["max_speed"] > 0
+        assert r["episodes"] == 3 and r["max_speed"] > 0
+        assert 0 <= r["success_rate"] <= 1 and 0 <= r["reached_behind_rate"] <= 1
         assert r["velocity_estimate_rmse"] > 0 and len(r["velocity_estimate_error"]) >= 1
     fed = {r["mode"]: r["fed_velocity_rmse"] for r in rows}
     assert fed["true"] == 0 and fed["drift"] > 0 and fed["none"] is None

@@ -39,8 +39,9 @@ def reached_behind(p: torch.Tensor, start: torch.Tensor, goal: torch.Tensor, dis
     bounded test site: [B] bool, the drone gets within `goal_radius` of its goal (our
     success) or crosses the plane through the goal normal to the start-goal line, before
     its first collision (`distance` [T, B] below `drone_radius`) and without leaving the
-    site (more than `site_half_width` from that line at any step until then). So it
-    holds wherever our success does. p [T, B, 3] after each step, start and goal [B, 3]."""
+    site (more than `site_half_width` from that line at any step until then). A drone
+    that strays off the site and then comes within `goal_radius` of its goal succeeds
+    by ours and not by this one. p [T, B, 3] after each step, start and goal [B, 3]."""
     p, start, goal = p.double(), start.double(), goal.double()
     length = (goal - start).norm(dim=1)
     axis = (goal - start) / length.clamp(min=1e-9)[:, None]
