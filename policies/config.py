@@ -139,6 +139,14 @@ class TrainConfig:
     and single-agent configs)."""
     yaw_drift_deg_per_s: float = option(5.0, low=0, high=90, unit="deg/s")
     """Std of the per-episode drift rate (deg/s)."""
+    explore_push_std: float = option(0.0, low=0, high=100, unit="m/s^2")
+    """Exploration in BPTT (ours): the std (m/s^2) per horizontal world axis of a push
+    added to each episode's command for `explore_push_steps` steps from a step drawn
+    uniformly in the horizon, so that some rollouts leave a hover the policy would keep
+    and the gradient can prefer them; an external force (no gradient, not in the
+    smoothness terms). 0: off (the draws of a run without it are unchanged)."""
+    explore_push_steps: int = option(15, low=1, high=100_000)
+    """How many control steps a push lasts (15: one second)."""
     scene_distribution: str = option("code", choices=SCENE_DISTRIBUTIONS)
     """`random_scenes` distribution: "code" (published) or "legacy" (denser, one direction)."""
     ground_voxels: bool = False

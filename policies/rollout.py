@@ -126,7 +126,8 @@ TRAINING_OBSERVER = Observer()
 def rollout(policy: CRNNPolicy, env, horizon: int, max_speed: torch.Tensor, margin: torch.Tensor,
             generator: torch.Generator, substeps: int = 10, distance_sampling: str = "chord",
             depth_timing: str = "same", damped_command: bool = True, yaw_drift: torch.Tensor | None = None,
-            batched_stem: bool = False, loss_target=None, observer: Observer = TRAINING_OBSERVER) -> Trajectory:
+            batched_stem: bool = False, loss_target=None, observer: Observer = TRAINING_OBSERVER,
+            command_push: torch.Tensor | None = None) -> Trajectory:
     """Fly `policy` for `horizon` steps in `env` (already reset); see the module docstring.
 
     `yaw_drift [B]` (rad per step): the target vector is frozen at goal - p_0 and turned
@@ -146,7 +147,11 @@ def rollout(policy: CRNNPolicy, env, horizon: int, max_speed: torch.Tensor, marg
     keeping the activations of one chunk instead of all T steps.
 
     `observer` (evaluation): what the policy is fed beyond the true state, when the
-    rollout stops and whether it keeps the depth inputs (`Observer`)."""
+    rollout stops and whether it keeps the depth inputs (`Observer`).
+
+    `command_push [T, B, 3]` (training's exploration): added to the policy's command
+    at each step before the simulator takes it, an external force (the trajectory's
+    `action` and `command` stay the policy's)."""
     if depth_timing not in DEPTH_TIMINGS:
         raise ValueError(f"depth_timing must be one of {DEPTH_TIMINGS}, got {depth_timing!r}")
     if distance_sampling not in DISTANCE_SAMPLINGS:
@@ -215,7 +220,7 @@ def rollout(policy: CRNNPolicy, env, horizon: int, max_speed: torch.Tensor, marg
         records["v_set"].append(v_set)
         # 3. The simulator step and the obstacle distances of the new state.
         p_prev = env.p
-        env.step(action, heading=heading)
+        env.step(action if command_push is None else action + command_push[k], heading=heading)
         if distance_sampling == "velocity":
             points = env.p[:, None, :] + env.v[:, None, :] * offsets[None, :, None]
         else:

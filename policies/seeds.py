@@ -49,8 +49,13 @@ every other stream's seed of a small base seed."""
 HELD_OUT_SCENES = SeedStream("held-out scenes", offset=7_777_777)
 """`compare`'s evaluation scenes: seed + 7 777 777."""
 
+EXPLORATION_PUSH = SeedStream("exploration push", multiplier=1_000_003, offset=2**42, strides=(1,))
+"""Iteration i's exploration pushes (`--explore-push-std`): seed x 1 000 003 + 2**42 + i,
+apart from the iteration's own stream, so that a run with pushes flies the episodes of
+the run without them."""
+
 STREAMS = (POLICY_WEIGHTS, TRAINING_ITERATION, DATA_PARALLEL_RANK, PPO_RESUME, EVALUATION_TASK, SCENE_FILE,
-           VELOCITY_DRIFT, HELD_OUT_SCENES)
+           VELOCITY_DRIFT, HELD_OUT_SCENES, EXPLORATION_PUSH)
 
 
 def derive_seed(stream: SeedStream, seed: int, *indices: int) -> int:

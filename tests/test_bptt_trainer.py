@@ -237,3 +237,37 @@ def test_odometry_free_policy_trains_without_velocity_input(tmp_path):
     assert metrics["loss_velocity_estimate"] > 0
     policy, loaded = C.load_policy(str(tmp_path / "checkpoint.pt"))
     assert loaded.use_velocity is False and policy.state_proj.in_features == 7
+
+
+def test_exploration_pushes_the_command_in_one_window_per_episode():
+    from policies.bptt.iteration import episode_env, exploration_pushes, fly
+    from policies.network import policy_for
+
+    cfg = tiny(batch_size=6, horizon=12, explore_push_std=2.0, explore_push_steps=4)
+    push = exploration_pushes(cfg, T.iteration_generator(0, 0))
+    assert push.shape == (12, 6, 3) and torch.all(push[..., 2] == 0)
+    pushed = push[..., :2].norm(dim=-1) > 0
+    assert torch.all(pushed.sum(0) == 4)                                       # 4 steps each
+    first = pushed.double().argmax(0)
+    assert torch.all(pushed[first + 3, torch.arange(6)])                        # one window of 4
+    assert torch.all(push[first + 3, torch.arange(6)] == push[first, torch.arange(6)])   # one push each
+    # Off: no push drawn, the iteration's draws unchanged; on: the same episodes, each drone
+    # carried along its push from its window on, and not before it.
+    policy = policy_for(cfg)
+    plain = episode_env(tiny(batch_size=6, horizon=12), 0)
+    assert plain.push is None
+    on = episode_env(cfg, 0)
+    torch.testing.assert_close(on.env.p, plain.env.p)
+    torch.manual_seed(0)
+    with torch.no_grad():
+        free = fly(tiny(batch_size=6, horizon=12), policy, plain)
+        kicked = fly(cfg, policy, on)
+    push = on.push.cpu()
+    first = (push[..., :2].norm(dim=-1) > 0).double().argmax(0)
+    apart = (kicked.p - free.p).norm(dim=-1)                                   # [T, B]
+    for b in range(6):
+        k0 = int(first[b])
+        if k0 > 0:
+            assert apart[:k0, b].max() == 0, b                                  # the same flight until the push
+        moved = (kicked.p[k0 + 3, b] - free.p[k0 + 3, b])[:2]
+        assert (moved * push[k0, b, :2]).sum() > 0, (b, moved)                 # carried the way it was pushed

@@ -31,7 +31,8 @@ def test_a_valid_seed_never_wraps():
     TrainConfig's bound, six task numbers, 100 m/s), every stream but the rank's (whose
     base is a drawn 62-bit seed) stays below 2**63 without the modulo."""
     largest = {seeds.TRAINING_ITERATION: (10**8,), seeds.PPO_RESUME: (10**8,),
-               seeds.EVALUATION_TASK: (5, 100_000), seeds.SCENE_FILE: (100_000,)}
+               seeds.EVALUATION_TASK: (5, 100_000), seeds.SCENE_FILE: (100_000,),
+               seeds.EXPLORATION_PUSH: (10**8,)}
     for stream in seeds.STREAMS:
         if stream is seeds.DATA_PARALLEL_RANK:
             continue

@@ -27,7 +27,7 @@ from ..network import CRNNPolicy, policy_for
 from ..observation import state_dim
 from ..rollout import Trajectory, replay_stem, rollout, yaw_drift_angles
 from ..runloop import TrainingDiverged
-from ..seeds import POLICY_WEIGHTS, TRAINING_ITERATION, derived_generator
+from ..seeds import EXPLORATION_PUSH, POLICY_WEIGHTS, TRAINING_ITERATION, derived_generator
 from ..shipped import resolve_checkpoint
 from .losses import loss_terms
 
@@ -120,6 +120,7 @@ class Episodes:
     margin: torch.Tensor        # [B]
     yaw_drift: torch.Tensor | None  # [B] rad per step, or None
     generator: torch.Generator  # the rest of the iteration's draws (depth noise)
+    push: torch.Tensor | None = None  # [T, B, 3] exploration pushes added to the command, or None
 
 
 def episode_env(cfg: TrainConfig, iteration: int, env_type=QuadEnv, share=None) -> Episodes:
@@ -137,6 +138,9 @@ def episode_env(cfg: TrainConfig, iteration: int, env_type=QuadEnv, share=None) 
     scene, start, goal, max_speed, margin = draw_episodes(cfg, generator, swarm)
     env_seed = int(torch.randint(0, 2**62, (1,), generator=generator))
     drift = yaw_drift_angles(B, cfg.yaw_drift_deg_per_s, cfg.sim.dt, generator) if cfg.yaw_drift else None
+    push = None
+    if cfg.explore_push_std > 0:
+        push = exploration_pushes(cfg, derived_generator(EXPLORATION_PUSH, cfg.seed, iteration))
     sim = cfg.sim
     if share is not None:
         generator, env_seed = share.own_draws(generator, env_seed)
@@ -145,11 +149,28 @@ def episode_env(cfg: TrainConfig, iteration: int, env_type=QuadEnv, share=None) 
         start, goal = start[lo:hi].contiguous(), goal[lo:hi].contiguous()
         max_speed, margin = max_speed[lo:hi], margin[lo:hi]
         drift = None if drift is None else drift[lo:hi]
+        push = None if push is None else push[:, lo:hi]
     env = env_type(sim, seed=env_seed)
     device = env.device  # drawn on the CPU (the same episodes on every device), moved once
     env.reset(start=start.to(device), goal=goal.to(device), scene=scene, swarm=swarm)
     drift = None if drift is None else drift.to(device)
-    return Episodes(env, max_speed.to(device), margin.to(device), drift, generator)
+    push = None if push is None else push.to(device, env.dtype)
+    return Episodes(env, max_speed.to(device), margin.to(device), drift, generator, push)
+
+
+# Exploration (ours): episode b is pushed by a_b ~ N(0, sigma^2 I_2) (horizontal, world
+# frame) added to its command for the steps k0_b <= k < k0_b + n, k0_b ~ U{0, .., T - n}.
+def exploration_pushes(cfg: TrainConfig, generator: torch.Generator) -> torch.Tensor:
+    """[T, B, 3] the pushes of one iteration's episodes (`cfg.explore_push_std`,
+    `cfg.explore_push_steps`; T the horizon)."""
+    T, B = cfg.horizon, cfg.batch_size
+    steps = min(cfg.explore_push_steps, T)
+    push = torch.zeros(B, 3, dtype=torch.float64)
+    push[:, :2] = cfg.explore_push_std * torch.randn(B, 2, generator=generator, dtype=torch.float64)
+    first = torch.randint(0, T - steps + 1, (B,), generator=generator)
+    k = torch.arange(T)[:, None]
+    window = (k >= first[None]) & (k < first[None] + steps)                               # [T, B]
+    return window[..., None] * push[None]
 
 
 def scene_rows(scene, lo: int, hi: int):
@@ -167,7 +188,8 @@ def fly(cfg: TrainConfig, policy: CRNNPolicy, episodes: Episodes, batched_stem: 
     return rollout(policy, episodes.env, cfg.horizon, episodes.max_speed, episodes.margin, episodes.generator,
                    substeps=cfg.substeps, distance_sampling="chord" if cfg.obstacle_loss == "chord" else "velocity",
                    depth_timing=cfg.depth_timing, damped_command=cfg.damped_command,
-                   yaw_drift=episodes.yaw_drift, batched_stem=batched_stem, loss_target=loss_target_for(cfg))
+                   yaw_drift=episodes.yaw_drift, batched_stem=batched_stem, loss_target=loss_target_for(cfg),
+                   command_push=episodes.push)
 
 
 def loss_target_for(cfg: TrainConfig):
