@@ -123,7 +123,7 @@ class TrainConfig:
     detour_around: str = option("cluster", choices=DETOUR_AROUND)
     """What the "detour" target goes around: "cluster" (the blocker and every footprint in
     the way to its edge, so buildings side by side are passed as one) or "blocker" (the
-    first blocker alone; `single_agent_detour` was trained with it)."""
+    first blocker alone; `single_agent_detour`'s first two stages were trained with it)."""
     smoothness_on: str = option("command", choices=SMOOTHNESS_TARGETS)
     """The acceleration and jerk penalties act on the "command" (commanded net
     acceleration, published code) or on the simulated "acceleration"."""

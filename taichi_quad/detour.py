@@ -19,7 +19,7 @@ passes through the blocker. With no blocker the target is g - p. Computed from t
 scene, without gradient; the policy never sees it (the loss does).
 
 `around` says what the edge is the edge of:
-    "blocker": the first blocker alone (the rule `single_agent_detour` was trained with);
+    "blocker": the first blocker alone (the rule of `single_agent_detour`'s first two stages);
     "cluster": the blocker's cluster, passed as one: buildings (boxes) side by side,
         less than c apart (no way between them), directly or through a chain of such
         buildings; a trunk or pole is a cluster of its own (a metre between trunks is a
