@@ -161,10 +161,6 @@ def goal_task() -> FlightTask:
     return FlightTask(state_dim=9, observe_state=observe_state, command_to_thrust=command_to_thrust, reward=reward)
 
 
-def _rows(x, idx):
-    return None if not isinstance(x, torch.Tensor) else x[idx].clone()
-
-
 def _splice_rows(full, part, rows: torch.Tensor):
     """`full` with `part`'s rows written at `rows`; both tensors with a leading batch axis."""
     out = full.clone()
@@ -288,8 +284,7 @@ class QuadVectorEnv(VectorEnv):
             scene, start, goal, max_speed = random_scenes(m, g, speed_multiplier=self.speed_multiplier,
                                                           **self.scene_options)
             pick = torch.randperm(m, generator=g)[:n]
-            scene = dataclasses.replace(scene, **{f.name: _rows(getattr(scene, f.name), pick)
-                                                  for f in dataclasses.fields(scene) if f.name != "name"})
+            scene = scene.map_rows(lambda x: x[pick].clone())
             start, goal, max_speed = start[pick], goal[pick], max_speed[pick]
         low, high = self.margin_range
         margin = low + (high - low) * torch.rand(n, generator=g)

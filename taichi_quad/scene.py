@@ -236,9 +236,7 @@ class Scene:
         device = self.device if device is None else torch.device(device)
         if dtype == self.dtype and device.type == self.device.type:
             return self
-        conv = lambda x: None if x is None else x.to(device=device, dtype=dtype)
-        moved = dataclasses.replace(self, **{f.name: conv(getattr(self, f.name))
-                                             for f in dataclasses.fields(self) if f.name != "name"})
+        moved = self.map_rows(lambda x: x.to(device=device, dtype=dtype))
         if "_has_motion" in self.__dict__:
             object.__setattr__(moved, "_has_motion", self.__dict__["_has_motion"])
         return moved
@@ -252,9 +250,7 @@ class Scene:
         if k is None or not -self.batch_size <= k < self.batch_size:
             raise IndexError(f"scene index {i!r} is not an integer in [0, {self.batch_size}) (the batch size)")
         i = k % self.batch_size
-        sl = lambda x: None if x is None else x[i:i + 1].clone()
-        return dataclasses.replace(self, **{f.name: sl(getattr(self, f.name))
-                                            for f in dataclasses.fields(self) if f.name != "name"})
+        return self.map_rows(lambda x: x[i:i + 1].clone())
 
     def repeat(self, batch_size: int) -> Scene:
         """A batch of one repeated `batch_size` times (so each copy can move on its own)."""
@@ -262,9 +258,7 @@ class Scene:
             raise ValueError(f"repeat needs a scene batch of 1, got {self.batch_size}")
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
             raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
-        rep = lambda x: None if x is None else x.expand(batch_size, *x.shape[1:]).clone()
-        return dataclasses.replace(self, **{f.name: rep(getattr(self, f.name))
-                                            for f in dataclasses.fields(self) if f.name != "name"})
+        return self.map_rows(lambda x: x.expand(batch_size, *x.shape[1:]).clone())
 
     def per_drone(self, batch_size: int) -> Scene:
         """The scene with one row per drone of a batch of `batch_size`: itself when it has
@@ -278,9 +272,14 @@ class Scene:
             return self.repeat(batch_size)
         if batch_size % n:
             raise ValueError(f"a scene batch of {n} cannot serve {batch_size} drones (not a multiple)")
-        rep = lambda x: None if x is None else x.repeat_interleave(batch_size // n, dim=0)
-        return dataclasses.replace(self, **{f.name: rep(getattr(self, f.name))
-                                            for f in dataclasses.fields(self) if f.name != "name"})
+        return self.map_rows(lambda x: x.repeat_interleave(batch_size // n, dim=0))
+
+    def map_rows(self, fn) -> Scene:
+        """The scene with `fn` applied to each of its tensors (every field but the name,
+        each with the scene batch as its leading axis; an absent start or goal stays None):
+        the one way to slice, repeat or move a scene batch."""
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "name"}
+        return dataclasses.replace(self, **{name: None if x is None else fn(x) for name, x in values.items()})
 
     # -- moving obstacles ----------------------------------------------------------------
     def advance(self, dt: TensorOrFloat, check_finite: bool = True) -> Scene:

@@ -10,7 +10,6 @@ whole iteration as a single process does and keeps its rows.
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -177,9 +176,7 @@ def scene_rows(scene, lo: int, hi: int):
     """Scenes lo .. hi - 1 of a scene batch (a batch of one is shared and kept whole)."""
     if scene.batch_size == 1:
         return scene
-    rows = lambda x: None if x is None else x[lo:hi].contiguous()
-    return dataclasses.replace(scene, **{f.name: rows(getattr(scene, f.name))
-                                         for f in dataclasses.fields(scene) if f.name != "name"})
+    return scene.map_rows(lambda x: x[lo:hi].contiguous())
 
 
 def fly(cfg: TrainConfig, policy: CRNNPolicy, episodes: Episodes, batched_stem: bool = False) -> Trajectory:

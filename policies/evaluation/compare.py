@@ -305,9 +305,10 @@ def compare(cfg: TrainConfig, budget: int, out_dir: str, eval_every: int, episod
     if cfg.init_from:
         raise ValueError("every method of a comparison starts from its seed's random weights; "
                          f"init_from {cfg.init_from!r} is not allowed here")
-    if cfg.mixed_families():
+    mixed = cfg.mixed_families()
+    if mixed:
         raise ValueError("every method of a comparison trains on the same scenes, and PPO's environment "
-                         f"has no extra family; extra_family {cfg.mixed_families()[0][0]!r} is not allowed here")
+                         f"has no extra family; extra_family {mixed[0][0]!r} is not allowed here")
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     unknown = set(methods) - set(METHODS)

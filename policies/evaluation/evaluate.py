@@ -73,6 +73,10 @@ class Weather:
         return cfg.replace(sim=cfg.sim.replace(**given)) if given else cfg
 
 
+TRAINING_WEATHER = Weather()
+"""The air each checkpoint trained in (every evaluation's default)."""
+
+
 def flown_weather(cfg: TrainConfig) -> dict:
     """The wind and disturbance stds an evaluation flew in (its report's record)."""
     return {"wind_std": list(cfg.sim.wind_std), "disturbance_std": cfg.sim.disturbance_std}
@@ -217,10 +221,10 @@ def evaluate(checkpoint: str, scenes=DEFAULT_SCENES, scene_files=(), speeds=DEFA
              goal_radius: float = PROTOCOL.goal_radius,
              time_limit: float | None = None, plots_dir: str | None = None, progress=print,
              velocity_input: str | None = None, drift: DriftModel | None = None,
-             dynamics: str | None = None, weather: Weather | None = None, device: str = "cpu") -> dict:
+             dynamics: str | None = None, weather: Weather = TRAINING_WEATHER, device: str = "cpu") -> dict:
     """Fly `checkpoint` over the families and speeds; `dynamics` ("point-mass" or
     "rigid"; None: the checkpoint's own) is the simulator model the episodes fly in,
-    `weather` the wind and disturbance (None: the checkpoint's own);
+    `weather` the wind and disturbance (default: the checkpoint's own);
     `device` ("cpu" or "cuda") where the simulator and the policy run (the episodes are
     the same on either)."""
     torch_device = use_device(device)
@@ -228,7 +232,7 @@ def evaluate(checkpoint: str, scenes=DEFAULT_SCENES, scene_files=(), speeds=DEFA
     policy = policy.to(torch_device)
     if dynamics is not None:
         cfg = cfg.replace(sim=cfg.sim.replace(dynamics=dynamics))
-    cfg = (weather or Weather()).apply(cfg)
+    cfg = weather.apply(cfg)
     feed = {"velocity_input": resolve_velocity_input(policy.use_velocity, velocity_input), "drift": drift}
     names = list(scenes)
     for speed in speeds:  # the scene files' episodes, before any is flown

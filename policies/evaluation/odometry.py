@@ -14,7 +14,16 @@ import torch
 from taichi_quad.eval_scenes import FIG5_HALF_WIDTH
 
 from .. import runfolder
-from .evaluate import Weather, evaluate_batch, first_step, flown_weather, policy_observer, scene_batches, summarize
+from .evaluate import (
+    TRAINING_WEATHER,
+    Weather,
+    evaluate_batch,
+    first_step,
+    flown_weather,
+    policy_observer,
+    scene_batches,
+    summarize,
+)
 from .protocol import PROTOCOL
 from .state_estimate import DriftModel
 
@@ -91,7 +100,7 @@ def compare_odometry(odometry_checkpoint: str | None, no_odometry_checkpoint: st
                      seed: int = 0, drone_radius: float = PROTOCOL.collision_radius,
                      goal_radius: float = PROTOCOL.goal_radius,
                      time_limit: float | None = None, drift: DriftModel | None = None,
-                     site_half_width: float = SITE_HALF_WIDTH, weather: Weather | None = None, progress=print,
+                     site_half_width: float = SITE_HALF_WIDTH, weather: Weather = TRAINING_WEATHER, progress=print,
                      device: str = "cpu") -> dict:
     """Fly the odometry policy with true and drifting state and the odometry-free policy
     on the same episodes (the evaluator's scene batches) at each target speed; write
@@ -102,15 +111,15 @@ def compare_odometry(odometry_checkpoint: str | None, no_odometry_checkpoint: st
     against ours (`success_rate`: the goal within `goal_radius`); `velocity_estimate_rmse`
     the head's v_pred against the true velocity and `fed_velocity_rmse` the fed
     velocity's (0 true, null odometry-free); `wind_std` and `disturbance_std` the air
-    flown in (`weather`; None: each checkpoint's own). `device`: where the simulator and
-    the policies run."""
+    flown in (`weather`; default: each checkpoint's own). `device`: where the simulator
+    and the policies run."""
     from ..device import use_device
     from . import figures
 
     torch_device = use_device(device)
     drift = drift or DriftModel()
     checkpoints = {"odometry": odometry_checkpoint, "no_odometry": no_odometry_checkpoint}
-    policies = {role: (policy.to(torch_device), (weather or Weather()).apply(cfg))
+    policies = {role: (policy.to(torch_device), weather.apply(cfg))
                 for role, (policy, cfg) in load_compared(odometry_checkpoint, no_odometry_checkpoint).items()}
     results, flights = [], {}
     for velocity_input, role in MODES:
