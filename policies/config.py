@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 from taichi_quad import SimConfig
 from taichi_quad.detour import COMMIT_SPEED, DETOUR_AROUND
-from taichi_quad.eval_scenes import scene_family_names
+from taichi_quad.eval_scenes import WALLS_HALF_WIDTH, scene_family_names
 from taichi_quad.options import Rule, check_config, option
 from taichi_quad.swarm import DRONE_HEIGHT_RATIO, DRONE_RADIUS_RANGE, GROUP_SIZES, MAX_GROUP_SIZE
 
@@ -31,6 +31,10 @@ SWARM_GRADIENTS = ("own", "both")
 VELOCITY_TARGETS = ("goal", "detour", "true-goal")
 EXTRA_FAMILIES = tuple(name for name in scene_family_names() if name != "random")
 """Evaluation families a run may mix into its training scenes (`extra_family`)."""
+SWAP_GATE_CURRICULUM = (1.5, 4.0)
+"""The largest gate side (m) of the swap training scenes: after the curriculum, and at its start."""
+SWAP_GATE_SMALLEST = 1.0
+"""The smallest gate side (m) of the swap training scenes (the task's)."""
 RETIRED_FIELDS = ("split_obstacle_loss", "obstacle_split_weights")
 """Fields of checkpoints written by taichi-quad 0.1.0 that no longer exist (ignored on load)."""
 ADDED_FIELDS = {"detour_around": "blocker"}
@@ -74,6 +78,17 @@ class TrainConfig:
     extra_family_2_probability: float = option(0.0, low=0, high=1)
     """Probability that an iteration that does not fly `extra_family` flies
     `extra_family_2` (so its share of all iterations is (1 - P1) x P2)."""
+    extra_family_3: str = option("", choices=("", *EXTRA_FAMILIES))
+    """A third evaluation family mixed in the same way (e.g. walls beside urban and
+    dynamic); "" = none."""
+    extra_family_3_probability: float = option(0.0, low=0, high=1)
+    """Probability that an iteration that flies neither `extra_family` nor
+    `extra_family_2` flies `extra_family_3`."""
+    wall_curriculum_iters: int = option(0, low=0, high=100_000_000)
+    """A curriculum of walls (ours): the largest half-width of the `walls` family's walls
+    grows linearly from 1 m (a sideways step clears it) at iteration 0 to 10 m (20 m
+    across, far wider than the view) at this iteration and stays there; 0 = every width
+    from the first iteration. Needs `walls` among the extra families."""
     margin_min: float = option(0.1, low=0, low_open=True, high=10, unit="m")
     """Lower end of r_q, the drone's radius/margin in the avoidance loss, drawn from U(min, max) (m)."""
     margin_max: float = option(0.3, low=0, low_open=True, high=10, unit="m")
@@ -171,6 +186,15 @@ class TrainConfig:
     """Which drone the distance to another drone of the group is differentiated for:
     "own" (the drone's own position; the other is held fixed, as in the published code)
     or "both" (the exact derivative: the avoidance loss pushes both drones apart)."""
+    swap_probability: float = option(0.0, low=0, high=1)
+    """Share of a swarm run's iterations (ours) in which every group flies the swap task's
+    scene instead of the training distribution (`policies.evaluation.swarm.swap_task`: a
+    wall with one square gate, G / 2 drones a side 1.5 m apart, each to the start of the
+    drone facing it; the gate side ~ U(1, s) m, `swap_gate_side`); 0 = off (published)."""
+    swap_curriculum_iters: int = option(0, low=0, high=100_000_000)
+    """A curriculum of gates for the swap scenes: s narrows linearly from 4 m (the
+    opening spans the drones' lines) at iteration 0 to 1.5 m (the training gates'
+    largest) at this iteration; 0 = s = 1.5 m from the first iteration."""
     loss_velocity: float = option(1.0, low=0, high=1e6)
     """lambda_v, weight of the velocity-tracking term."""
     loss_obstacle: float = option(2.0, low=0, high=1e6)
@@ -252,10 +276,27 @@ class TrainConfig:
 
     def mixed_families(self) -> tuple[tuple[str, float], ...]:
         """(family, probability) of each evaluation family the run mixes into its training
-        scenes (`extra_family`, then `extra_family_2`), in the order they are drawn."""
+        scenes (`extra_family`, then `extra_family_2`, then `extra_family_3`), in the order
+        they are drawn."""
         return tuple((family, probability) for family, probability in (
             (self.extra_family, self.extra_family_probability),
-            (self.extra_family_2, self.extra_family_2_probability)) if family)
+            (self.extra_family_2, self.extra_family_2_probability),
+            (self.extra_family_3, self.extra_family_3_probability)) if family)
+
+    def swap_gate_side(self, iteration: int) -> float:
+        """The largest gate side s (m) of the swap scenes at `iteration` (`swap_curriculum_iters`)."""
+        low, high = SWAP_GATE_CURRICULUM
+        if self.swap_curriculum_iters == 0:
+            return low
+        return high + (low - high) * min(1.0, iteration / self.swap_curriculum_iters)
+
+    def wall_half_width(self, iteration: int) -> float:
+        """The largest half-width (m) of the `walls` family's walls at `iteration`
+        (`wall_curriculum_iters`)."""
+        low, high = WALLS_HALF_WIDTH
+        if self.wall_curriculum_iters == 0:
+            return high
+        return low + (high - low) * min(1.0, iteration / self.wall_curriculum_iters)
 
     def validate(self, sync: bool = False) -> None:
         """ConfigError (a ValueError) naming the first invalid field: every field's type,
@@ -298,7 +339,14 @@ def _extra_family_rules(name: str) -> tuple[Rule, Rule]:
 TRAIN_RULES = (
     Rule("batch_size", lambda c: c.sim.batch_size == c.batch_size,
          lambda c: f"sim.batch_size = {c.sim.batch_size} must equal it"),
-    *(rule for name in ("extra_family", "extra_family_2") for rule in _extra_family_rules(name)),
+    *(rule for name in ("extra_family", "extra_family_2", "extra_family_3") for rule in _extra_family_rules(name)),
+    Rule("swap_probability", lambda c: c.swap_probability == 0
+         or all(size >= 2 and size % 2 == 0 for size in c.group_sizes),
+         "a swap needs even groups of >= 2 drones (group_sizes)"),
+    Rule("swap_curriculum_iters", lambda c: c.swap_curriculum_iters == 0 or c.swap_probability > 0,
+         "needs swap_probability > 0"),
+    Rule("wall_curriculum_iters", lambda c: c.wall_curriculum_iters == 0
+         or "walls" in (family for family, _ in c.mixed_families()), "needs walls among the extra families"),
     Rule("margin_min", lambda c: c.margin_min <= c.margin_max, "need 0 < margin_min <= margin_max"),
     Rule("group_sizes", lambda c: all(c.batch_size % size == 0 for size in c.group_sizes),
          lambda c: f"each must divide batch_size = {c.batch_size}"),

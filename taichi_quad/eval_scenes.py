@@ -1,6 +1,7 @@
 """Evaluation scene families: scenes that differ from the training distribution on
-purpose (forest, urban, dynamic, gate), "random" (the training distribution) and "fig5"
-(the paper's odometry-free test site). The registry `SCENE_FAMILIES` is the one list of
+purpose (forest, urban, dynamic, gate), "random" (the training distribution), "fig5"
+(the paper's odometry-free test site) and "walls" (one wall across the line, as wide as
+asked: the wall curriculum's scenes). The registry `SCENE_FAMILIES` is the one list of
 family names; `EVALUATION_FAMILIES`, the README's evaluation protocol, is all but fig5."""
 from __future__ import annotations
 
@@ -66,6 +67,14 @@ FIG5_BLOCKS = 6
 FIG5_BLOCK_HALF_XY = (0.4, 0.9)
 FIG5_BLOCK_HALF_Z = (1.0, 2.0)
 FIG5_START_Y = (-1.0, 1.0)
+WALLS_HALF_WIDTH = (1.0, 10.0)
+"""Half-width (m) of the "walls" family's wall: 2 m (a sideways step clears it) to 20 m
+across (at 4 m from it the camera's view, tan(fov_x / 2) = 0.82, spans 6.6 m)."""
+WALLS_HALF_DEPTH = (0.2, 1.0)
+WALLS_INSIDE = 0.3
+"""The start-goal line meets the wall at least this far (m) inside its nearer edge."""
+WALLS_AT = (0.3, 0.6)
+"""The wall stands at this fraction of the corridor."""
 
 
 def _forest(B, g, v_max, dtype):
@@ -163,6 +172,29 @@ def _gate(B, g, v_max, dtype):
     return scene, start, goal
 
 
+def _walls(B, g, v_max, dtype, max_half_width=WALLS_HALF_WIDTH[1]):
+    """One building across the start-goal line, standing on the ground (4-10 m tall,
+    0.4-2 m deep), of half-width U(1, `max_half_width`) m, placed so that the line meets
+    it between `WALLS_INSIDE` of its nearer edge and its middle; nothing else. The draws do
+    not depend on `max_half_width` (the wall curriculum changes only the width)."""
+    if not WALLS_HALF_WIDTH[0] <= max_half_width:
+        raise ValueError(f"walls: max_half_width = {max_half_width} m, needs >= {WALLS_HALF_WIDTH[0]} m")
+    length = corridor_length(v_max)
+    start, goal, x0 = _start_goal(B, g, length)
+    half_y = WALLS_HALF_WIDTH[0] + (max_half_width - WALLS_HALF_WIDTH[0]) * torch.rand(
+        B, generator=g, dtype=torch.float64)
+    half_x = _uniform(g, (B,), *WALLS_HALF_DEPTH)
+    half_z = _uniform(g, (B,), *URBAN_BUILDING_HALF_Z)
+    wall_x = x0 + length * _uniform(g, (B,), *WALLS_AT)
+    line_y = start[:, 1] + (wall_x - start[:, 0]) / (goal[:, 0] - start[:, 0]) * (goal[:, 1] - start[:, 1])
+    # The line meets the wall at an offset u in [-(h - inside), h - inside] from its middle.
+    offset = _uniform(g, (B,), -1.0, 1.0) * (half_y - WALLS_INSIDE)
+    boxes = torch.stack([wall_x, line_y - offset, GROUND_Z + half_z, half_x, half_y, half_z], -1)[:, None]
+    scene = Scene.create(boxes=boxes, ground_z=GROUND_Z, start=start, goal=goal, name="walls",
+                         batch_size=B, dtype=dtype)
+    return scene, start, goal
+
+
 def _fig5(B, g, v_max, dtype):
     """The paper's Fig. 5 site ("a relatively open area at the front designed to enable
     the drone to achieve high speeds, along with obstacles of cubes and trees at the
@@ -195,12 +227,12 @@ def _random_family(B, g, v_max, dtype):
 
 
 SCENE_FAMILIES = {"random": _random_family, "forest": _forest, "urban": _urban,
-                  "dynamic": _dynamic, "gate": _gate, "fig5": _fig5}
+                  "dynamic": _dynamic, "gate": _gate, "fig5": _fig5, "walls": _walls}
 """Family name -> generator (B, generator, v_max [B], dtype) -> (scene, start, goal).
 The one list of family names: the CLI and the evaluator read it via `scene_family_names`."""
 EVALUATION_FAMILIES = ("random", "forest", "urban", "dynamic", "gate")
 """`taichi-quad eval`'s default families (the README's protocol, the shipped tables);
-fig5 is `odometry-compare`'s site."""
+fig5 is `odometry-compare`'s site, walls the wall curriculum's."""
 
 
 def scene_family_names() -> tuple[str, ...]:
@@ -210,13 +242,18 @@ def scene_family_names() -> tuple[str, ...]:
 
 def scene_family(name: str, batch_size: int, generator: torch.Generator | None = None,
                  max_speed: TensorOrFloat | None = None, speed_multiplier: float = 1.0,
-                 dtype: torch.dtype = torch.float32):
+                 dtype: torch.dtype = torch.float32, wall_half_width: float | None = None):
     """B evaluation scenes of family `name` (see SCENE_FAMILIES; each generator's
     docstring says how it differs from training). Returns the same as `random_scenes`:
-    (scene, start [B, 3], goal [B, 3], max_speed [B]). Deterministic given the generator."""
+    (scene, start [B, 3], goal [B, 3], max_speed [B]). Deterministic given the generator.
+    `wall_half_width` (walls only): the largest half-width of its walls (m), default
+    `WALLS_HALF_WIDTH[1]`."""
     if name not in SCENE_FAMILIES:
         raise ValueError(f"unknown scene family {name!r}; known: {sorted(SCENE_FAMILIES)}")
+    if wall_half_width is not None and name != "walls":
+        raise ValueError(f"wall_half_width is the walls family's; family {name!r} has no such option")
+    options = {} if wall_half_width is None else {"max_half_width": float(wall_half_width)}
     g = generator if generator is not None else torch.Generator().manual_seed(0)
     v_max = _draw_max_speed(batch_size, g, max_speed, speed_multiplier)
-    scene, start, goal = SCENE_FAMILIES[name](batch_size, g, v_max, dtype)
+    scene, start, goal = SCENE_FAMILIES[name](batch_size, g, v_max, dtype, **options)
     return scene.to(dtype), start.to(dtype), goal.to(dtype), v_max.to(dtype)

@@ -212,11 +212,41 @@ def test_a_second_extra_family_flies_in_a_share_of_the_other_iterations():
     assert off[0].name == plain[0].name and torch.equal(off[1], plain[1])
 
 
+def test_a_third_extra_family_flies_in_a_share_of_the_iterations_that_fly_neither():
+    two = tiny(extra_family="urban", extra_family_probability=0.3, extra_family_2="dynamic",
+               extra_family_2_probability=0.3)
+    three = tiny(extra_family="urban", extra_family_probability=0.3, extra_family_2="dynamic",
+                 extra_family_2_probability=0.3, extra_family_3="walls", extra_family_3_probability=1.0)
+    names2 = [T.draw_episodes(two, T.iteration_generator(0, i))[0].name for i in range(40)]
+    names3 = [T.draw_episodes(three, T.iteration_generator(0, i))[0].name for i in range(40)]
+    assert {"urban", "dynamic"} <= set(names2) and "walls" not in names2
+    assert names3 == [name if name in ("urban", "dynamic") else "walls" for name in names2]
+
+
+def test_the_wall_curriculum_widens_the_walls_from_a_step_to_wider_than_the_view():
+    cfg = tiny(extra_family="walls", extra_family_probability=1.0, wall_curriculum_iters=100)
+    cfg.validate()
+    assert [cfg.wall_half_width(i) for i in (0, 50, 100, 400)] == [1.0, 5.5, 10.0, 10.0]
+    assert tiny(extra_family="walls", extra_family_probability=1.0).wall_half_width(0) == 10.0
+    first = T.draw_episodes(cfg, T.iteration_generator(0, 0), iteration=0)[0]
+    last = T.draw_episodes(cfg, T.iteration_generator(0, 0), iteration=100)[0]
+    assert first.name == last.name == "walls"
+    assert torch.equal(first.boxes[:, 0, 4], torch.ones(cfg.batch_size))
+    assert last.boxes[:, 0, 4].max() > 1.5
+    # A run's iterations fly their own widths, drawn again alike by a resumed run.
+    assert torch.equal(T.episode_env(cfg, 0).env.scene.boxes[:, 0, 4], torch.ones(cfg.batch_size))
+    assert torch.equal(T.episode_env(cfg, 70).env.scene.boxes, T.episode_env(cfg, 70).env.scene.boxes)
+    assert T.episode_env(cfg, 70).env.scene.boxes[:, 0, 4].max() > 1.5
+
+
 @pytest.mark.parametrize("changes, field", [
     ({"extra_family_probability": 0.5}, "extra_family_probability"),
     ({"extra_family": "random", "extra_family_probability": 0.5}, "extra_family"),
     ({"extra_family": "urban", "extra_family_probability": 1.5}, "extra_family_probability"),
     ({"extra_family": "urban", "group_sizes": (2, 2)}, "extra_family"),
+    ({"extra_family_3_probability": 0.5}, "extra_family_3_probability"),
+    ({"extra_family": "urban", "extra_family_probability": 0.5, "wall_curriculum_iters": 10},
+     "wall_curriculum_iters"),
 ])
 def test_extra_family_refuses_what_it_cannot_draw(changes, field):
     with pytest.raises(ValueError, match=field):

@@ -46,7 +46,7 @@ def test_a_familys_episodes_do_not_depend_on_the_other_families_of_the_run():
 
 def test_family_numbers_are_fixed_and_new_families_are_appended():
     # The committed evaluations flew these numbers (the default families in order).
-    assert [protocol.family_number(n) for n in ("random", "forest", "urban", "dynamic", "gate", "fig5")] == \
-        list(range(6))
+    assert [protocol.family_number(n) for n in ("random", "forest", "urban", "dynamic", "gate", "fig5",
+                                                "walls")] == list(range(7))
     with pytest.raises(ValueError, match="unknown scene family 'moon'"):
         protocol.family_generator(0, "moon", 4.0)

@@ -5,6 +5,7 @@ law (`src/dynamics_kernel.cu`, `update_state_vec`), the state projection (`model
 import math
 
 import numpy as np
+import pytest
 import torch
 
 from policies.bptt import trainer as T
@@ -14,7 +15,7 @@ from policies.observation import state_dim
 from taichi_quad import QuadEnv, Scene, SimConfig, obstacle_distance, random_scenes
 from taichi_quad import dynamics as dyn
 from taichi_quad import training_scenes as tsc
-from taichi_quad.swarm import Swarm
+from taichi_quad.swarm import Swarm, draw_swarm
 
 from conftest import random_state_and_params
 
@@ -226,3 +227,38 @@ def test_swarm_presets_use_the_codes_own_drone_gradient():
     for gradient, flag in (("own", False), ("both", True)):
         episodes = T.episode_env(cfg.replace(swarm_gradient=gradient), 0)
         assert episodes.env.swarm.other_drone_gradient is flag
+
+
+def test_swap_scenes_train_a_share_of_a_swarm_runs_iterations_with_gates_narrowing():
+    """`swap_probability`: the groups of an iteration fly the swap task's wall, G / 2 drones
+    a side, each to the start of the one facing it; the curriculum narrows the gates from
+    up to 4 m at iteration 0 to up to 1.5 m at `swap_curriculum_iters`."""
+    cfg = preset("swarm-cpu").replace(batch_size=16, horizon=4, group_sizes=(8, 8), swap_probability=1.0,
+                                      swap_curriculum_iters=100)
+    cfg.validate()
+    assert [cfg.swap_gate_side(i) for i in (0, 50, 100, 300)] == [4.0, 2.75, 1.5, 1.5]
+
+    swarm = draw_swarm((8, 8), (0.1, 0.15), 0.5, torch.Generator().manual_seed(0))
+
+    def gate_sides(iteration):
+        scene, start, goal, max_speed, _ = T.draw_episodes(cfg, T.iteration_generator(0, iteration), swarm,
+                                                           iteration)
+        assert scene.name == "swap" and scene.batch_size == 2 and start.shape == (16, 3)
+        # Each drone's goal is the start of the drone facing it, across the wall at x = 0.
+        assert torch.equal(torch.sign(start[:, 0]), -torch.sign(goal[:, 0]))
+        assert torch.equal(max_speed[:8], max_speed[:1].expand(8))  # one speed a group
+        below = scene.boxes[:, 2]   # the box below the opening: its y half-extent is half the side
+        return 2 * below[:, 4]
+
+    early = torch.cat([gate_sides(i) for i in range(0, 8)])
+    late = torch.cat([gate_sides(i) for i in range(100, 108)])
+    assert early.min() >= 1.0 - 1e-6 and early.max() > 2.0 and early.max() <= 4.0 + 1e-6
+    assert late.min() >= 1.0 - 1e-6 and late.max() <= 1.5 + 1e-6
+    # Off (the preset), the swarm iteration is the training distribution's, drawn as before.
+    plain = preset("swarm-cpu").replace(batch_size=16, horizon=4, group_sizes=(8, 8))
+    assert T.draw_episodes(plain, T.iteration_generator(0, 0), swarm)[0].name != "swap"
+    for changes in ({"swap_probability": 0.5, "group_sizes": (1, 1)},
+                    {"swap_probability": 0.5, "group_sizes": (3, 3), "batch_size": 6},
+                    {"swap_curriculum_iters": 10}):
+        with pytest.raises(ValueError, match="swap"):
+            preset("swarm-cpu").replace(**changes).validate()

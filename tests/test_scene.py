@@ -216,7 +216,37 @@ def test_fig5_is_the_papers_site_an_open_run_up_then_trunks_and_blocks():
     clear = obstacle_distance(obstacles_only(scene), (start[:, None, :] * torch.tensor([0, 1, 1]) +
                                                       run_up[None]).contiguous())
     assert clear.min() > 0.5
-    assert "fig5" not in EVALUATION_FAMILIES and set(EVALUATION_FAMILIES) == set(SCENE_FAMILIES) - {"fig5"}
+    assert "fig5" not in EVALUATION_FAMILIES and set(EVALUATION_FAMILIES) == set(SCENE_FAMILIES) - {"fig5", "walls"}
+
+
+def test_walls_put_one_wall_across_the_line_as_wide_as_asked():
+    """The wall curriculum's scenes: one building on the ground across the start-goal
+    line, which meets it at least WALLS_INSIDE inside its nearer edge; the width is
+    the only draw that the largest half-width changes."""
+    from taichi_quad import eval_scenes as es
+
+    def walls(max_half_width):
+        return scene_family("walls", 256, torch.Generator().manual_seed(3), max_speed=4.0, dtype=torch.float64,
+                            wall_half_width=max_half_width)
+
+    narrow, wide = walls(1.0), walls(10.0)
+    for scene, start, goal, _ in (narrow, wide):
+        x, y, z, _, hy, hz = scene.boxes[:, 0].unbind(-1)
+        assert scene.boxes.shape[1] == 1 and scene.num_primitives == 1
+        torch.testing.assert_close(z - hz, torch.full_like(z, tsc.GROUND_Z))
+        line_y = start[:, 1] + (x - start[:, 0]) / (goal[:, 0] - start[:, 0]) * (goal[:, 1] - start[:, 1])
+        inside = hy - (line_y - y).abs()  # how far the line meets the wall inside its nearer edge
+        assert inside.min() >= es.WALLS_INSIDE - 1e-9 and (x > start[:, 0] + 1.0).all() and (x < goal[:, 0]).all()
+    assert torch.equal(narrow[0].boxes[:, 0, 4], torch.ones(256, dtype=torch.float64))
+    hy = wide[0].boxes[:, 0, 4]
+    assert hy.min() >= 1.0 and hy.max() <= 10.0 and hy.max() > 8.0
+    assert torch.equal(narrow[1], wide[1]) and torch.equal(narrow[2], wide[2])
+    for column in (0, 2, 3, 5):  # x, z, depth and height: drawn alike whatever the width
+        assert torch.equal(narrow[0].boxes[:, 0, column], wide[0].boxes[:, 0, column])
+    with pytest.raises(ValueError, match="wall_half_width is the walls family's"):
+        scene_family("urban", 2, wall_half_width=3.0)
+    with pytest.raises(ValueError, match="max_half_width = 0.5 m, needs >= 1"):
+        scene_family("walls", 2, wall_half_width=0.5)
 
 
 def test_unknown_family_lists_the_known_ones():

@@ -19,9 +19,11 @@ from taichi_quad import QuadEnv, random_scenes
 from taichi_quad.detour import detour_target
 from taichi_quad.eval_scenes import scene_family
 from taichi_quad.swarm import draw_swarm
+from taichi_quad.training_scenes import MAX_SPEED_RANGE
 
 from ..checkpoint import is_ppo, load_checkpoint, load_weights
-from ..config import TrainConfig
+from ..config import SWAP_GATE_SMALLEST, TrainConfig
+from ..evaluation.swarm import swap_task
 from ..network import CRNNPolicy, policy_for
 from ..observation import state_dim
 from ..rollout import Trajectory, replay_stem, rollout, yaw_drift_angles
@@ -35,23 +37,44 @@ def iteration_generator(seed: int, iteration: int) -> torch.Generator:
     return derived_generator(TRAINING_ITERATION, seed, iteration)
 
 
-def draw_episodes(cfg: TrainConfig, generator: torch.Generator, swarm=None):
+def draw_episodes(cfg: TrainConfig, generator: torch.Generator, swarm=None, iteration: int = 0):
     """Random training scenes with start, goal, maximum speed and margin per env (with a
     `swarm` of groups of G: one scene per group, `taichi_quad.swarm.group_scenes`); in a
     share `extra_family_probability` of the iterations, evaluation scenes of `extra_family`
-    (and of the others, a share `extra_family_2_probability`, of `extra_family_2`)."""
+    (and of the others, a share `extra_family_2_probability`, of `extra_family_2`, and so
+    on); `walls` scenes as wide as the wall curriculum allows at `iteration`."""
     gates = cfg.gate_probability > 0 and bool(torch.rand(1, generator=generator) < cfg.gate_probability)
     extra = next((family for family, probability in cfg.mixed_families()
                   if probability > 0 and bool(torch.rand(1, generator=generator) < probability)), "")
+    swap = (swarm is not None and cfg.swap_probability > 0
+            and bool(torch.rand(1, generator=generator) < cfg.swap_probability))
     if extra:
+        width = cfg.wall_half_width(iteration) if extra == "walls" else None
         scene, start, goal, max_speed = scene_family(extra, cfg.batch_size, generator,
-                                                     speed_multiplier=cfg.speed_multiplier)
+                                                     speed_multiplier=cfg.speed_multiplier, wall_half_width=width)
+    elif swap:
+        scene, start, goal, max_speed = swap_episodes(cfg, swarm.group_size, generator, iteration)
     else:
         scene, start, goal, max_speed = (random_scenes if swarm is None else swarm.scenes)(
             cfg.batch_size, generator, speed_multiplier=cfg.speed_multiplier, gates=gates, **cfg.scene_options())
     margin = cfg.margin_min + (cfg.margin_max - cfg.margin_min) * torch.rand(
         cfg.batch_size, generator=generator, dtype=torch.float64)
     return scene, start.float(), goal.float(), max_speed.float(), margin.float()
+
+
+def swap_episodes(cfg: TrainConfig, group_size: int, generator: torch.Generator, iteration: int):
+    """B / G swap scenes (`policies.evaluation.swarm.swap_task` with groups of G), each
+    with its gate side ~ U(1, s) m, s = `cfg.swap_gate_side(iteration)`, and one maximum
+    speed per group drawn as in training; (scene, start, goal, max_speed) as `random_scenes`."""
+    groups = cfg.batch_size // group_size
+    largest = cfg.swap_gate_side(iteration)
+    side = SWAP_GATE_SMALLEST + (largest - SWAP_GATE_SMALLEST) * torch.rand(groups, generator=generator,
+                                                                            dtype=torch.float64)
+    scene, start, goal, _ = swap_task(groups, generator, dtype=torch.float64, gate_side=side, group_size=group_size)
+    low, high = MAX_SPEED_RANGE
+    max_speed = cfg.speed_multiplier * (low + (high - low) * torch.rand(groups, generator=generator,
+                                                                         dtype=torch.float64))
+    return scene.to(torch.float32), start, goal, max_speed.repeat_interleave(group_size)
 
 
 def flight_metrics(traj: Trajectory, collision_radius: float) -> dict[str, float]:
@@ -134,7 +157,7 @@ def episode_env(cfg: TrainConfig, iteration: int, env_type=QuadEnv, share=None) 
                        cfg.swarm_gradient == "both")
     G = 1 if swarm is None else swarm.group_size
     lo, hi = (0, B) if share is None else share.claim(B, G, iteration)
-    scene, start, goal, max_speed, margin = draw_episodes(cfg, generator, swarm)
+    scene, start, goal, max_speed, margin = draw_episodes(cfg, generator, swarm, iteration)
     env_seed = int(torch.randint(0, 2**62, (1,), generator=generator))
     drift = yaw_drift_angles(B, cfg.yaw_drift_deg_per_s, cfg.sim.dt, generator) if cfg.yaw_drift else None
     push = None

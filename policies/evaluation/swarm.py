@@ -50,8 +50,9 @@ SUBSTEPS = 10
 """Collision checks per step along the flown segment."""
 SWAP_SIDE_X = 4.0
 """The two sides start at x = -+4 m, the wall at x = 0."""
-SWAP_LATERAL = (-1.5, 0.0, 1.5)
-"""y (m) of a side's three drones."""
+SWAP_LATERAL_SPACING = 1.5
+"""A side's drones start this far (m) apart in y, centred on y = 0: -1.5, 0, 1.5 for
+the task's three (`swap_lateral`)."""
 SWAP_HEIGHT = 0.0
 """z (m) of starts and goals (ground at -1)."""
 SWAP_GATE_SIDE = 1.0
@@ -93,15 +94,25 @@ class SwapOptions:
             raise ValueError(f"unknown swap reference {self.reference!r}; known: {', '.join(SWAP_REFERENCES)}")
 
 
-def swap_task(runs: int, generator: torch.Generator, dtype=torch.float32, gate_side: float = SWAP_GATE_SIDE):
-    """`runs` swap scenes and their 6 x runs starts, goals and gate centres: (scene [runs],
-    start [6 runs, 3], goal [6 runs, 3], gate [6 runs, 3] the centre of each drone's run's
-    opening); drones 0-2 of a run start at x = -4, 3-5 at x = +4.
-    `gate_side` (m): the opening's side (default the narrowest training gate)."""
-    SwapOptions(gate_side=gate_side)   # checks the side
+def swap_lateral(per_side: int) -> list[float]:
+    """y (m) of a side's `per_side` drones, SWAP_LATERAL_SPACING apart around y = 0."""
+    return [(i - 0.5 * (per_side - 1)) * SWAP_LATERAL_SPACING for i in range(per_side)]
+
+
+def swap_task(runs: int, generator: torch.Generator, dtype=torch.float32,
+              gate_side: float | torch.Tensor = SWAP_GATE_SIDE, group_size: int = SWARM_DRONES):
+    """`runs` swap scenes and their G x runs starts, goals and gate centres: (scene [runs],
+    start [G runs, 3], goal [G runs, 3], gate [G runs, 3] the centre of each drone's run's
+    opening); drones 0..G/2-1 of a run start at x = -4, the others at x = +4 (the task:
+    G = 6, drones 0-2 and 3-5). `gate_side` (m): the opening's side (default the
+    narrowest training gate), or one per run ([runs]; a training curriculum's)."""
+    if group_size < 2 or group_size % 2:
+        raise ValueError(f"a swap needs an even group of >= 2 drones, got {group_size}")
+    side = torch.as_tensor(gate_side, dtype=torch.float64).expand(runs).clone()
+    for value in (side.min(), side.max()):
+        SwapOptions(gate_side=float(value))   # checks the side
     hole_y = SWAP_GATE_JITTER[0] * (2 * torch.rand(runs, generator=generator, dtype=torch.float64) - 1)
     hole_z = SWAP_GATE_JITTER[1] * (2 * torch.rand(runs, generator=generator, dtype=torch.float64) - 1)
-    side = torch.full((runs,), float(gate_side), dtype=torch.float64)
     wall = gate_wall_boxes(0.0, hole_y, hole_z, side, GROUND_Z, SWAP_WALL_TOP)
     inner = float(wall[0, :, 1:2].abs().add(wall[0, :, 4:5]).max())   # |y| where the gate wall ends
     half_z, centre_z = 0.5 * (SWAP_WALL_TOP - GROUND_Z), 0.5 * (SWAP_WALL_TOP + GROUND_Z)
@@ -110,12 +121,12 @@ def swap_task(runs: int, generator: torch.Generator, dtype=torch.float32, gate_s
                               for sign in (-1.0, 1.0)], dtype=torch.float64)
     wall = torch.cat([wall, extension.expand(runs, 2, 6)], dim=1)
     scene = Scene.create(boxes=wall, ground_z=GROUND_Z, name="swap", batch_size=runs, dtype=dtype)
-    left = [(-SWAP_SIDE_X, y, SWAP_HEIGHT) for y in SWAP_LATERAL]
-    right = [(SWAP_SIDE_X, y, SWAP_HEIGHT) for y in SWAP_LATERAL]
+    left = [(-SWAP_SIDE_X, y, SWAP_HEIGHT) for y in swap_lateral(group_size // 2)]
+    right = [(SWAP_SIDE_X, y, SWAP_HEIGHT) for y in swap_lateral(group_size // 2)]
     start = torch.tensor(left + right, dtype=torch.float64).repeat(runs, 1)
     goal = torch.tensor(right + left, dtype=torch.float64).repeat(runs, 1)
     start = start + START_JITTER * torch.randn(start.shape, generator=generator, dtype=torch.float64)
-    gate = torch.stack([torch.zeros(runs, dtype=torch.float64), hole_y, hole_z], -1).repeat_interleave(SWARM_DRONES, 0)
+    gate = torch.stack([torch.zeros(runs, dtype=torch.float64), hole_y, hole_z], -1).repeat_interleave(group_size, 0)
     return scene, start.to(dtype), goal.to(dtype), gate.to(dtype)
 
 
