@@ -290,13 +290,13 @@ class TrainConfig:
             return low
         return high + (low - high) * min(1.0, iteration / self.swap_curriculum_iters)
 
-    def wall_half_width(self, iteration: int) -> float:
-        """The largest half-width (m) of the `walls` family's walls at `iteration`
-        (`wall_curriculum_iters`)."""
+    def wall_half_width(self, iteration: int) -> tuple[float, float]:
+        """(low, high): the half-widths (m) the `walls` family's walls are drawn in at
+        `iteration` (`wall_curriculum_iters`)."""
         low, high = WALLS_HALF_WIDTH
         if self.wall_curriculum_iters == 0:
-            return high
-        return low + (high - low) * min(1.0, iteration / self.wall_curriculum_iters)
+            return low, high
+        return low, low + (high - low) * min(1.0, iteration / self.wall_curriculum_iters)
 
     def validate(self, sync: bool = False) -> None:
         """ConfigError (a ValueError) naming the first invalid field: every field's type,

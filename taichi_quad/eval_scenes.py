@@ -68,8 +68,11 @@ FIG5_BLOCK_HALF_XY = (0.4, 0.9)
 FIG5_BLOCK_HALF_Z = (1.0, 2.0)
 FIG5_START_Y = (-1.0, 1.0)
 WALLS_HALF_WIDTH = (1.0, 10.0)
-"""Half-width (m) of the "walls" family's wall: 2 m (a sideways step clears it) to 20 m
-across (at 4 m from it the camera's view, tan(fov_x / 2) = 0.82, spans 6.6 m)."""
+"""Half-width (m) of the "walls" family's wall, drawn uniformly: 2 m (a sideways step
+clears it) to 20 m across (at 4 m from it the camera's view, tan(fov_x / 2) = 0.82,
+spans 6.6 m)."""
+WALLS_HALF_WIDTH_LIMITS = (0.5, 30.0)
+"""What `scene_family("walls", wall_half_width=(low, high))` accepts (m)."""
 WALLS_HALF_DEPTH = (0.2, 1.0)
 WALLS_INSIDE = 0.3
 """The start-goal line meets the wall at least this far (m) inside its nearer edge."""
@@ -172,17 +175,18 @@ def _gate(B, g, v_max, dtype):
     return scene, start, goal
 
 
-def _walls(B, g, v_max, dtype, max_half_width=WALLS_HALF_WIDTH[1]):
+def _walls(B, g, v_max, dtype, half_width=WALLS_HALF_WIDTH):
     """One building across the start-goal line, standing on the ground (4-10 m tall,
-    0.4-2 m deep), of half-width U(1, `max_half_width`) m, placed so that the line meets
-    it between `WALLS_INSIDE` of its nearer edge and its middle; nothing else. The draws do
-    not depend on `max_half_width` (the wall curriculum changes only the width)."""
-    if not WALLS_HALF_WIDTH[0] <= max_half_width:
-        raise ValueError(f"walls: max_half_width = {max_half_width} m, needs >= {WALLS_HALF_WIDTH[0]} m")
+    0.4-2 m deep), of half-width U(`half_width`) m, placed so that the line meets it
+    between `WALLS_INSIDE` of its nearer edge and its middle; nothing else. The draws do
+    not depend on `half_width` (the wall curriculum changes only the width)."""
+    low, high = half_width
+    if not WALLS_HALF_WIDTH_LIMITS[0] <= low <= high <= WALLS_HALF_WIDTH_LIMITS[1]:
+        raise ValueError(f"walls: wall_half_width = ({low:g}, {high:g}) m, needs "
+                         f"{WALLS_HALF_WIDTH_LIMITS[0]:g} <= low <= high <= {WALLS_HALF_WIDTH_LIMITS[1]:g}")
     length = corridor_length(v_max)
     start, goal, x0 = _start_goal(B, g, length)
-    half_y = WALLS_HALF_WIDTH[0] + (max_half_width - WALLS_HALF_WIDTH[0]) * torch.rand(
-        B, generator=g, dtype=torch.float64)
+    half_y = low + (high - low) * torch.rand(B, generator=g, dtype=torch.float64)
     half_x = _uniform(g, (B,), *WALLS_HALF_DEPTH)
     half_z = _uniform(g, (B,), *URBAN_BUILDING_HALF_Z)
     wall_x = x0 + length * _uniform(g, (B,), *WALLS_AT)
@@ -242,17 +246,17 @@ def scene_family_names() -> tuple[str, ...]:
 
 def scene_family(name: str, batch_size: int, generator: torch.Generator | None = None,
                  max_speed: TensorOrFloat | None = None, speed_multiplier: float = 1.0,
-                 dtype: torch.dtype = torch.float32, wall_half_width: float | None = None):
+                 dtype: torch.dtype = torch.float32, wall_half_width: tuple[float, float] | None = None):
     """B evaluation scenes of family `name` (see SCENE_FAMILIES; each generator's
     docstring says how it differs from training). Returns the same as `random_scenes`:
     (scene, start [B, 3], goal [B, 3], max_speed [B]). Deterministic given the generator.
-    `wall_half_width` (walls only): the largest half-width of its walls (m), default
-    `WALLS_HALF_WIDTH[1]`."""
+    `wall_half_width` (walls only): (low, high), its walls' half-widths ~ U(low, high) m,
+    default `WALLS_HALF_WIDTH`; (h, h) makes every wall 2 h wide."""
     if name not in SCENE_FAMILIES:
         raise ValueError(f"unknown scene family {name!r}; known: {sorted(SCENE_FAMILIES)}")
     if wall_half_width is not None and name != "walls":
         raise ValueError(f"wall_half_width is the walls family's; family {name!r} has no such option")
-    options = {} if wall_half_width is None else {"max_half_width": float(wall_half_width)}
+    options = {} if wall_half_width is None else {"half_width": tuple(map(float, wall_half_width))}
     g = generator if generator is not None else torch.Generator().manual_seed(0)
     v_max = _draw_max_speed(batch_size, g, max_speed, speed_multiplier)
     scene, start, goal = SCENE_FAMILIES[name](batch_size, g, v_max, dtype, **options)

@@ -226,8 +226,8 @@ def test_a_third_extra_family_flies_in_a_share_of_the_iterations_that_fly_neithe
 def test_the_wall_curriculum_widens_the_walls_from_a_step_to_wider_than_the_view():
     cfg = tiny(extra_family="walls", extra_family_probability=1.0, wall_curriculum_iters=100)
     cfg.validate()
-    assert [cfg.wall_half_width(i) for i in (0, 50, 100, 400)] == [1.0, 5.5, 10.0, 10.0]
-    assert tiny(extra_family="walls", extra_family_probability=1.0).wall_half_width(0) == 10.0
+    assert [cfg.wall_half_width(i) for i in (0, 50, 100, 400)] == [(1.0, 1.0), (1.0, 5.5), (1.0, 10.0), (1.0, 10.0)]
+    assert tiny(extra_family="walls", extra_family_probability=1.0).wall_half_width(0) == (1.0, 10.0)
     first = T.draw_episodes(cfg, T.iteration_generator(0, 0), iteration=0)[0]
     last = T.draw_episodes(cfg, T.iteration_generator(0, 0), iteration=100)[0]
     assert first.name == last.name == "walls"

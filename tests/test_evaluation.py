@@ -186,3 +186,22 @@ def test_an_episode_that_cannot_be_flown_is_refused_naming_it(tmp_path, capsys):
     for path, text in ((inside, "inside an obstacle"), (at_goal, "within the goal radius")):
         assert cli(["eval", "single_agent", "--scene-file", path, "--speeds", "4", "--episodes", "2", "--quiet"]) == 2
         assert text in capsys.readouterr().err
+
+
+def test_eval_flies_walls_of_the_width_asked_and_records_it(tiny_checkpoint, tmp_path, capsys):
+    from policies.cli.main import main
+
+    path = tmp_path / "walls.json"
+    assert main(["eval", tiny_checkpoint, "--scenes", "walls,random", "--speeds", "4", "--episodes", "3",
+                 "--time-limit", "0.5", "--wall-half-width", "6", "--json", str(path), "--quiet"]) == 0
+    report = json.loads(path.read_text())
+    assert report["wall_half_width"] == [6.0, 6.0] and [r["scene"] for r in report["results"]] == ["walls", "random"]
+    # The same walls as scene_family draws them, 12 m wide; the random rows are the evaluation's own.
+    batches = dict((name, scene) for name, scene, *_ in E.scene_batches(["walls", "random"], (), 3, 4.0, 0, (6.0, 6.0)))
+    assert torch.equal(batches["walls"].boxes[:, 0, 4], torch.full((3,), 6.0))
+    plain = dict((name, scene) for name, scene, *_ in E.scene_batches(["random"], (), 3, 4.0, 0))
+    assert torch.equal(batches["random"].packed(), plain["random"].packed())
+    assert main(["eval", tiny_checkpoint, "--scenes", "urban", "--wall-half-width", "6"]) == 2
+    assert "--wall-half-width applies to --scenes walls" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="wall_half_width applies to the walls family"):
+        E.evaluate(tiny_checkpoint, scenes=["urban"], wall_half_width=(6.0, 6.0))

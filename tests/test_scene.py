@@ -225,9 +225,9 @@ def test_walls_put_one_wall_across_the_line_as_wide_as_asked():
     the only draw that the largest half-width changes."""
     from taichi_quad import eval_scenes as es
 
-    def walls(max_half_width):
+    def walls(high):
         return scene_family("walls", 256, torch.Generator().manual_seed(3), max_speed=4.0, dtype=torch.float64,
-                            wall_half_width=max_half_width)
+                            wall_half_width=(1.0, high))
 
     narrow, wide = walls(1.0), walls(10.0)
     for scene, start, goal, _ in (narrow, wide):
@@ -243,10 +243,12 @@ def test_walls_put_one_wall_across_the_line_as_wide_as_asked():
     assert torch.equal(narrow[1], wide[1]) and torch.equal(narrow[2], wide[2])
     for column in (0, 2, 3, 5):  # x, z, depth and height: drawn alike whatever the width
         assert torch.equal(narrow[0].boxes[:, 0, column], wide[0].boxes[:, 0, column])
+    assert torch.equal(scene_family("walls", 256, torch.Generator().manual_seed(3), max_speed=4.0,
+                                    dtype=torch.float64)[0].boxes, wide[0].boxes)  # the default widths
     with pytest.raises(ValueError, match="wall_half_width is the walls family's"):
-        scene_family("urban", 2, wall_half_width=3.0)
-    with pytest.raises(ValueError, match="max_half_width = 0.5 m, needs >= 1"):
-        scene_family("walls", 2, wall_half_width=0.5)
+        scene_family("urban", 2, wall_half_width=(3.0, 3.0))
+    with pytest.raises(ValueError, match=r"wall_half_width = \(4, 3\) m, needs 0.5 <= low <= high <= 30"):
+        scene_family("walls", 2, wall_half_width=(4.0, 3.0))
 
 
 def test_unknown_family_lists_the_known_ones():

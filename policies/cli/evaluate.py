@@ -7,6 +7,7 @@ import sys
 
 from taichi_quad import scene_family_names
 from taichi_quad.config import DYNAMICS_MODELS
+from taichi_quad.eval_scenes import WALLS_HALF_WIDTH, WALLS_HALF_WIDTH_LIMITS
 
 from ..config import MAX_SEED
 from ..evaluation.protocol import PROTOCOL
@@ -135,6 +136,10 @@ def add_parser(sub) -> None:
                         "default true for a policy trained with velocity input, none without (docs/odometry-free.md)")
     add_drift_options(p)
     add_weather_options(p)
+    low, high = WALLS_HALF_WIDTH_LIMITS
+    p.add_argument("--wall-half-width", type=float_in_range(low, high), metavar="M",
+                   help=f"--scenes walls: every wall exactly 2 M wide, M in [{low:g}, {high:g}] (default: "
+                        f"half-widths drawn in [{WALLS_HALF_WIDTH[0]:g}, {WALLS_HALF_WIDTH[1]:g}] m)")
     p.add_argument("--dynamics", choices=DYNAMICS_MODELS, default=None,
                    help="the simulator model the episodes fly in: the paper's point mass or the full quadrotor "
                         "with its flight controller (taichi_quad.rigid) (default: the checkpoint's own)")
@@ -205,7 +210,8 @@ def run(args) -> int:
         return 2
     if args.task != "single":
         for flag, value in (("--dynamics", args.dynamics), ("--velocity-input", args.velocity_input),
-                            ("--wind-std", args.wind_std), ("--disturbance-std", args.disturbance_std)):
+                            ("--wind-std", args.wind_std), ("--disturbance-std", args.disturbance_std),
+                            ("--wall-half-width", args.wall_half_width)):
             if value is not None:
                 print(f"taichi-quad eval: error: {flag} applies to --task single, not {args.task}", file=sys.stderr)
                 return 2
@@ -214,12 +220,16 @@ def run(args) -> int:
     if args.scenes is None and not args.scene_file:
         scenes = list(DEFAULT_SCENES)
     radius = {} if args.goal_radius is None else {"goal_radius": args.goal_radius}
+    if args.wall_half_width is not None and "walls" not in scenes:
+        print("taichi-quad eval: error: --wall-half-width applies to --scenes walls", file=sys.stderr)
+        return 2
+    walls = {} if args.wall_half_width is None else {"wall_half_width": (args.wall_half_width,) * 2}
     try:
         report = run_evaluation(args.checkpoint, scenes, args.scene_file or [], args.speeds or list(DEFAULT_SPEEDS),
                                 args.episodes, args.seed, args.plots, args.quiet, drone_radius=args.drone_radius,
                                 time_limit=args.time_limit, velocity_input=args.velocity_input,
                                 drift=drift_model(args), dynamics=args.dynamics, weather=weather(args),
-                                device=args.device, **radius)
+                                device=args.device, **radius, **walls)
     except ValueError as exc:
         print(f"taichi-quad eval: error: {exc}", file=sys.stderr)
         return 2

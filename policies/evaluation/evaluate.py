@@ -200,10 +200,14 @@ def check_episodes(name: str, scene, start, goal, drone_radius: float, goal_radi
         raise ValueError(f"{name}: the start of {unit} {i} lies {where} (the drone radius is {drone_radius:g} m)")
 
 
-def scene_batches(scenes, scene_files, episodes: int, speed: float, seed: int):
-    """Yield (name, scene, start, goal) for each requested family and scene file."""
+def scene_batches(scenes, scene_files, episodes: int, speed: float, seed: int,
+                  wall_half_width: tuple[float, float] | None = None):
+    """Yield (name, scene, start, goal) for each requested family and scene file
+    (`wall_half_width`: the walls family's, `scene_family`'s option)."""
     for name in scenes:
-        scene, start, goal, _ = scene_family(name, episodes, family_generator(seed, name, speed), max_speed=speed)
+        options = {"wall_half_width": wall_half_width} if name == "walls" and wall_half_width else {}
+        scene, start, goal, _ = scene_family(name, episodes, family_generator(seed, name, speed), max_speed=speed,
+                                             **options)
         yield name, scene, start, goal
     for path in scene_files:
         scene = load_scene(path)
@@ -221,12 +225,16 @@ def evaluate(checkpoint: str, scenes=DEFAULT_SCENES, scene_files=(), speeds=DEFA
              goal_radius: float = PROTOCOL.goal_radius,
              time_limit: float | None = None, plots_dir: str | None = None, progress=print,
              velocity_input: str | None = None, drift: DriftModel | None = None,
-             dynamics: str | None = None, weather: Weather = TRAINING_WEATHER, device: str = "cpu") -> dict:
+             dynamics: str | None = None, weather: Weather = TRAINING_WEATHER, device: str = "cpu",
+             wall_half_width: tuple[float, float] | None = None) -> dict:
     """Fly `checkpoint` over the families and speeds; `dynamics` ("point-mass" or
     "rigid"; None: the checkpoint's own) is the simulator model the episodes fly in,
     `weather` the wind and disturbance (default: the checkpoint's own);
+    `wall_half_width` (low, high) the walls family's half-widths (default its own);
     `device` ("cpu" or "cuda") where the simulator and the policy run (the episodes are
     the same on either)."""
+    if wall_half_width is not None and "walls" not in scenes:
+        raise ValueError("wall_half_width applies to the walls family, which this evaluation does not fly")
     torch_device = use_device(device)
     policy, cfg = load_policy(checkpoint)
     policy = policy.to(torch_device)
@@ -246,7 +254,7 @@ def evaluate(checkpoint: str, scenes=DEFAULT_SCENES, scene_files=(), speeds=DEFA
                 names.append(name)
     results, examples = [], {}
     for speed in speeds:
-        for name, scene, start, goal in scene_batches(scenes, scene_files, episodes, speed, seed):
+        for name, scene, start, goal in scene_batches(scenes, scene_files, episodes, speed, seed, wall_half_width):
             check_episodes(name, scene, start, goal, drone_radius, goal_radius)
             observer = policy_observer(policy, cfg, start.shape[0], seed, **feed)
             traj, outcome, _ = evaluate_batch(policy, cfg, scene, start, goal, speed, seed,
@@ -259,6 +267,8 @@ def evaluate(checkpoint: str, scenes=DEFAULT_SCENES, scene_files=(), speeds=DEFA
     report = {"results": results, "checkpoint": checkpoint, "seed": seed,
               "drone_radius": drone_radius, "goal_radius": goal_radius, "velocity_input": feed["velocity_input"],
               "dynamics": cfg.sim.dynamics, **flown_weather(cfg)}
+    if wall_half_width is not None:
+        report["wall_half_width"] = list(wall_half_width)
     if feed["velocity_input"] == "drift":
         report["drift"] = dataclasses.asdict(drift or DriftModel())
     if plots_dir:
