@@ -193,7 +193,7 @@ class TrainConfig:
     drone facing it; the gate side ~ U(1, s) m, `swap_gate_side`); 0 = off (published)."""
     swap_curriculum_iters: int = option(0, low=0, high=100_000_000)
     """A curriculum of gates for the swap scenes: s narrows linearly from 4 m (the
-    opening spans the drones' lines) at iteration 0 to 1.5 m (the training gates'
+    opening spans the lines of all but a group of 8's outer drones) at iteration 0 to 1.5 m (the training gates'
     largest) at this iteration; 0 = s = 1.5 m from the first iteration."""
     loss_velocity: float = option(1.0, low=0, high=1e6)
     """lambda_v, weight of the velocity-tracking term."""

@@ -2,7 +2,8 @@
 purpose (forest, urban, dynamic, gate), "random" (the training distribution), "fig5"
 (the paper's odometry-free test site) and "walls" (one wall across the line, as wide as
 asked: the wall curriculum's scenes). The registry `SCENE_FAMILIES` is the one list of
-family names; `EVALUATION_FAMILIES`, the README's evaluation protocol, is all but fig5."""
+family names; `EVALUATION_FAMILIES`, the README's evaluation protocol, is all but fig5
+and walls."""
 from __future__ import annotations
 
 import dataclasses
