@@ -31,8 +31,9 @@ SWARM_GRADIENTS = ("own", "both")
 VELOCITY_TARGETS = ("goal", "detour", "true-goal")
 EXTRA_FAMILIES = tuple(name for name in scene_family_names() if name != "random")
 """Evaluation families a run may mix into its training scenes (`extra_family`)."""
-SWAP_GATE_CURRICULUM = (1.5, 4.0)
-"""The largest gate side (m) of the swap training scenes: after the curriculum, and at its start."""
+SWAP_GATE_LARGEST = (4.0, 1.5)
+"""The largest gate side (m) of the swap training scenes: at the curriculum's start, and
+from its end on."""
 SWAP_GATE_SMALLEST = 1.0
 """The smallest gate side (m) of the swap training scenes (the task's)."""
 RETIRED_FIELDS = ("split_obstacle_loss", "obstacle_split_weights")
@@ -40,6 +41,14 @@ RETIRED_FIELDS = ("split_obstacle_loss", "obstacle_split_weights")
 ADDED_FIELDS = {"detour_around": "blocker"}
 """Fields added since taichi-quad 0.2.0 whose default differs from what a config written
 before them meant: a config without the field reads back with this value."""
+
+
+def linear_schedule(start: float, end: float, iteration: int, iterations: int) -> float:
+    """A curriculum's value at `iteration`: `start` at 0, linear to `end` at `iterations`,
+    `end` from then on (and throughout when `iterations` is 0)."""
+    if iterations == 0:
+        return end
+    return start + (end - start) * min(1.0, iteration / iterations)
 
 
 @dataclass
@@ -285,18 +294,13 @@ class TrainConfig:
 
     def swap_gate_side(self, iteration: int) -> float:
         """The largest gate side s (m) of the swap scenes at `iteration` (`swap_curriculum_iters`)."""
-        low, high = SWAP_GATE_CURRICULUM
-        if self.swap_curriculum_iters == 0:
-            return low
-        return high + (low - high) * min(1.0, iteration / self.swap_curriculum_iters)
+        return linear_schedule(*SWAP_GATE_LARGEST, iteration, self.swap_curriculum_iters)
 
     def wall_half_width(self, iteration: int) -> tuple[float, float]:
         """(low, high): the half-widths (m) the `walls` family's walls are drawn in at
         `iteration` (`wall_curriculum_iters`)."""
         low, high = WALLS_HALF_WIDTH
-        if self.wall_curriculum_iters == 0:
-            return low, high
-        return low, low + (high - low) * min(1.0, iteration / self.wall_curriculum_iters)
+        return low, linear_schedule(low, high, iteration, self.wall_curriculum_iters)
 
     def validate(self, sync: bool = False) -> None:
         """ConfigError (a ValueError) naming the first invalid field: every field's type,

@@ -25,10 +25,10 @@ from .training_scenes import (
     START_CLEARANCE,
     START_Z,
     _corridor_xy,
-    _draw_max_speed,
     _start_goal,
     _uniform,
     corridor_length,
+    draw_max_speed,
     gate_wall_boxes,
     random_scenes,
 )
@@ -259,6 +259,6 @@ def scene_family(name: str, batch_size: int, generator: torch.Generator | None =
         raise ValueError(f"wall_half_width is the walls family's; family {name!r} has no such option")
     options = {} if wall_half_width is None else {"half_width": tuple(map(float, wall_half_width))}
     g = generator if generator is not None else torch.Generator().manual_seed(0)
-    v_max = _draw_max_speed(batch_size, g, max_speed, speed_multiplier)
+    v_max = draw_max_speed(batch_size, g, max_speed, speed_multiplier)
     scene, start, goal = SCENE_FAMILIES[name](batch_size, g, v_max, dtype, **options)
     return scene.to(dtype), start.to(dtype), goal.to(dtype), v_max.to(dtype)

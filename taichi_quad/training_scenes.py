@@ -48,7 +48,9 @@ def _uniform(generator, shape, low, high, dtype=torch.float64):
     return low + (high - low) * torch.rand(*shape, generator=generator, dtype=dtype)
 
 
-def _draw_max_speed(batch_size, generator, max_speed, speed_multiplier):
+def draw_max_speed(batch_size, generator, max_speed=None, speed_multiplier=1.0):
+    """[B] v_max per environment: drawn from U(MAX_SPEED_RANGE) x speed_multiplier, or
+    `max_speed` (a float or [B]) as given."""
     if max_speed is None:
         return _uniform(generator, (batch_size,), *MAX_SPEED_RANGE) * speed_multiplier
     return _per_env(max_speed, batch_size, torch.float64, 0.0)
@@ -195,7 +197,7 @@ def random_scenes(batch_size: int, generator: torch.Generator | None = None,
         raise ValueError("swarm groups (group_size > 1) exist only in distribution='code'")
     g = generator if generator is not None else torch.Generator().manual_seed(0)
     B = batch_size
-    v_max = _draw_max_speed(B, g, max_speed, speed_multiplier)
+    v_max = draw_max_speed(B, g, max_speed, speed_multiplier)
     counts = (num_spheres, num_boxes, num_cylinders, num_cylinders_h)
     if distribution == "legacy":
         parts, ground, ceiling, start, goal = _legacy_scenes(

@@ -19,7 +19,7 @@ from taichi_quad import QuadEnv, random_scenes
 from taichi_quad.detour import detour_target
 from taichi_quad.eval_scenes import scene_family
 from taichi_quad.swarm import draw_swarm
-from taichi_quad.training_scenes import MAX_SPEED_RANGE
+from taichi_quad.training_scenes import draw_max_speed
 
 from ..checkpoint import is_ppo, load_checkpoint, load_weights
 from ..config import SWAP_GATE_SMALLEST, TrainConfig
@@ -70,11 +70,9 @@ def swap_episodes(cfg: TrainConfig, group_size: int, generator: torch.Generator,
     largest = cfg.swap_gate_side(iteration)
     side = SWAP_GATE_SMALLEST + (largest - SWAP_GATE_SMALLEST) * torch.rand(groups, generator=generator,
                                                                             dtype=torch.float64)
-    scene, start, goal, _ = swap_task(groups, generator, dtype=torch.float64, gate_side=side, group_size=group_size)
-    low, high = MAX_SPEED_RANGE
-    max_speed = cfg.speed_multiplier * (low + (high - low) * torch.rand(groups, generator=generator,
-                                                                         dtype=torch.float64))
-    return scene.to(torch.float32), start, goal, max_speed.repeat_interleave(group_size)
+    scene, start, goal, _ = swap_task(groups, generator, gate_side=side, group_size=group_size)
+    max_speed = draw_max_speed(groups, generator, speed_multiplier=cfg.speed_multiplier)
+    return scene, start, goal, max_speed.repeat_interleave(group_size)
 
 
 def flight_metrics(traj: Trajectory, collision_radius: float) -> dict[str, float]:
