@@ -204,6 +204,12 @@ class TrainConfig:
     """A curriculum of gates for the swap scenes: s narrows linearly from 4 m (the
     opening spans the lines of all but a group of 8's outer drones) at iteration 0 to 1.5 m (the training gates'
     largest) at this iteration; 0 = s = 1.5 m from the first iteration."""
+    swarm_forest_probability: float = option(0.0, low=0, high=1)
+    """Share of a swarm run's iterations (ours) in which every group flies the
+    swarm-forest task's scene instead of the training distribution
+    (`policies.evaluation.swarm.swarm_forest_task`: a `forest` family scene, the G drones
+    abreast 1 m apart, each to its own goal; one maximum speed per group drawn as in
+    training); with `swap_probability`, the two shares add up to at most 1; 0 = off (published)."""
     loss_velocity: float = option(1.0, low=0, high=1e6)
     """lambda_v, weight of the velocity-tracking term."""
     loss_obstacle: float = option(2.0, low=0, high=1e6)
@@ -347,6 +353,10 @@ TRAIN_RULES = (
     Rule("swap_probability", lambda c: c.swap_probability == 0
          or all(size >= 2 and size % 2 == 0 for size in c.group_sizes),
          "a swap needs even groups of >= 2 drones (group_sizes)"),
+    Rule("swarm_forest_probability", lambda c: c.swarm_forest_probability == 0
+         or all(size >= 2 for size in c.group_sizes), "swarm forests need groups of >= 2 drones (group_sizes)"),
+    Rule("swarm_forest_probability", lambda c: c.swarm_forest_probability + c.swap_probability <= 1,
+         "swarm_forest_probability + swap_probability must be <= 1"),
     Rule("swap_curriculum_iters", lambda c: c.swap_curriculum_iters == 0 or c.swap_probability > 0,
          "needs swap_probability > 0"),
     Rule("wall_curriculum_iters", lambda c: c.wall_curriculum_iters == 0

@@ -262,3 +262,34 @@ def test_swap_scenes_train_a_share_of_a_swarm_runs_iterations_with_gates_narrowi
                     {"swap_curriculum_iters": 10}):
         with pytest.raises(ValueError, match="swap"):
             preset("swarm-cpu").replace(**changes).validate()
+
+
+def test_swarm_forest_scenes_train_their_share_of_a_swarm_runs_iterations_abreast():
+    """`swarm_forest_probability`: the groups of an iteration fly `forest` family scenes,
+    G drones abreast 1 m apart, each to the goal straight ahead of it, one speed a group;
+    the share is of all iterations, beside the swap's."""
+    cfg = preset("swarm-cpu").replace(batch_size=16, horizon=4, group_sizes=(8, 8), swap_probability=0.3,
+                                      swarm_forest_probability=0.4)
+    cfg.validate()
+    swarm = draw_swarm((8, 8), (0.1, 0.15), 0.5, torch.Generator().manual_seed(0))
+    names = []
+    for iteration in range(200):
+        scene, start, goal, max_speed, _ = T.draw_episodes(cfg, T.iteration_generator(0, iteration), swarm,
+                                                           iteration)
+        names.append(scene.name)
+        if scene.name != "forest":
+            continue
+        assert scene.batch_size == 2 and start.shape == (16, 3)
+        lateral = (start[:, 1] - start[:, 1].reshape(2, 8).mean(1).repeat_interleave(8)).reshape(2, 8)
+        # Abreast 1 m apart (each start jittered by 0.1 m), each goal straight across the forest.
+        assert torch.allclose(lateral, torch.arange(-3.5, 4.0, 1.0).expand(2, 8), atol=0.5)
+        assert torch.allclose(goal[:, 1] - start[:, 1], (goal[:, 1] - start[:, 1]).reshape(2, 8)[:, :1]
+                              .repeat_interleave(8, 0).flatten(), atol=0.5)
+        assert torch.equal(max_speed[:8], max_speed[:1].expand(8)) and max_speed.min() > 0
+        assert (obstacle_distance(scene.to(torch.float64), start.double().reshape(2, 8, 3)) > 0).all()
+    share = {name: names.count(name) / len(names) for name in ("forest", "swap")}
+    assert abs(share["forest"] - 0.4) < 0.1 and abs(share["swap"] - 0.3) < 0.1, share
+    for changes in ({"swarm_forest_probability": 0.5, "group_sizes": (1, 1)},
+                    {"swarm_forest_probability": 0.6, "swap_probability": 0.5}):
+        with pytest.raises(ValueError, match="swarm_forest_probability"):
+            preset("swarm-cpu").replace(**changes).validate()

@@ -23,7 +23,7 @@ from taichi_quad.training_scenes import draw_max_speed
 
 from ..checkpoint import is_ppo, load_checkpoint, load_weights
 from ..config import SWAP_GATE_SMALLEST, TrainConfig
-from ..evaluation.swarm import swap_task
+from ..evaluation.swarm import swap_task, swarm_forest_task
 from ..network import CRNNPolicy, policy_for
 from ..observation import state_dim
 from ..rollout import Trajectory, replay_stem, rollout, yaw_drift_angles
@@ -42,18 +42,27 @@ def draw_episodes(cfg: TrainConfig, generator: torch.Generator, swarm=None, iter
     `swarm` of groups of G: one scene per group, `taichi_quad.swarm.group_scenes`); in a
     share `extra_family_probability` of the iterations, evaluation scenes of `extra_family`
     (and of the others, a share `extra_family_2_probability`, of `extra_family_2`, and so
-    on); `walls` scenes as wide as the wall curriculum allows at `iteration`."""
+    on); `walls` scenes as wide as the wall curriculum allows at `iteration`; in a swarm
+    run, the swap's and the swarm forest's scenes in their shares of the iterations."""
     gates = cfg.gate_probability > 0 and bool(torch.rand(1, generator=generator) < cfg.gate_probability)
     extra = next((family for family, probability in cfg.mixed_families()
                   if probability > 0 and bool(torch.rand(1, generator=generator) < probability)), "")
     swap = (swarm is not None and cfg.swap_probability > 0
             and bool(torch.rand(1, generator=generator) < cfg.swap_probability))
+    # Of the iterations that do not fly the swap, the share that makes forests a share of all.
+    forest = (swarm is not None and not swap and cfg.swarm_forest_probability > 0
+              and bool(torch.rand(1, generator=generator) * (1 - cfg.swap_probability)
+                       < cfg.swarm_forest_probability))
     if extra:
         width = cfg.wall_half_width(iteration) if extra == "walls" else None
         scene, start, goal, max_speed = scene_family(extra, cfg.batch_size, generator,
                                                      speed_multiplier=cfg.speed_multiplier, wall_half_width=width)
     elif swap:
         scene, start, goal, max_speed = swap_episodes(cfg, swarm.group_size, generator, iteration)
+    elif forest:
+        scene, start, goal, max_speed = swarm_forest_task(cfg.batch_size // swarm.group_size, generator, None,
+                                                          group_size=swarm.group_size,
+                                                          speed_multiplier=cfg.speed_multiplier)
     else:
         scene, start, goal, max_speed = (random_scenes if swarm is None else swarm.scenes)(
             cfg.batch_size, generator, speed_multiplier=cfg.speed_multiplier, gates=gates, **cfg.scene_options())

@@ -66,8 +66,9 @@ SWAP_WALL_HALF_WIDTH = 60.0
 the gate is the only way across."""
 START_JITTER = 0.1
 """Std (m) of the Gaussian jitter of each start coordinate."""
-FOREST_LATERAL = (-2.5, -1.5, -0.5, 0.5, 1.5, 2.5)
-"""y offsets (m) of the six forest drones from the family's start and goal line."""
+FOREST_LATERAL_SPACING = 1.0
+"""The forest drones fly abreast this far apart (m), centred on the family's start and
+goal line: the task's six at y = -2.5, -1.5, ..., 2.5."""
 
 
 SWAP_GATE_SIDE_RANGE = (0.4, 8.0)
@@ -94,9 +95,14 @@ class SwapOptions:
             raise ValueError(f"unknown swap reference {self.reference!r}; known: {', '.join(SWAP_REFERENCES)}")
 
 
+def abreast(drones: int, spacing: float) -> list[float]:
+    """y (m) of `drones` drones abreast, `spacing` apart around y = 0."""
+    return [(i - 0.5 * (drones - 1)) * spacing for i in range(drones)]
+
+
 def swap_lateral(per_side: int) -> list[float]:
     """y (m) of a side's `per_side` drones, SWAP_LATERAL_SPACING apart around y = 0."""
-    return [(i - 0.5 * (per_side - 1)) * SWAP_LATERAL_SPACING for i in range(per_side)]
+    return abreast(per_side, SWAP_LATERAL_SPACING)
 
 
 def swap_task(runs: int, generator: torch.Generator, dtype=torch.float32,
@@ -145,15 +151,20 @@ def gate_reference(start: torch.Tensor, goal: torch.Tensor, gate: torch.Tensor):
     return reference
 
 
-def swarm_forest_task(runs: int, generator: torch.Generator, speed: float, dtype=torch.float32):
-    """`runs` forest scenes (the `forest` family) with six drones abreast each."""
-    scene, start, goal, _ = scene_family("forest", runs, generator, max_speed=speed, dtype=torch.float64)
-    offset = torch.zeros(SWARM_DRONES, 3, dtype=torch.float64)
-    offset[:, 1] = torch.tensor(FOREST_LATERAL, dtype=torch.float64)
-    start = (start.repeat_interleave(SWARM_DRONES, 0) + offset.repeat(runs, 1))
-    goal = (goal.repeat_interleave(SWARM_DRONES, 0) + offset.repeat(runs, 1))
+def swarm_forest_task(runs: int, generator: torch.Generator, speed: float | None, dtype=torch.float32,
+                      group_size: int = SWARM_DRONES, speed_multiplier: float = 1.0):
+    """`runs` forest scenes (the `forest` family) with G drones abreast each,
+    FOREST_LATERAL_SPACING apart (the task: G = 6): (scene [runs], start [G runs, 3], goal
+    [G runs, 3], max_speed [G runs]). `speed`: every run's target speed (m/s), or None for
+    one drawn per run as in training (times `speed_multiplier`)."""
+    scene, start, goal, max_speed = scene_family("forest", runs, generator, max_speed=speed,
+                                                 speed_multiplier=speed_multiplier, dtype=torch.float64)
+    offset = torch.zeros(group_size, 3, dtype=torch.float64)
+    offset[:, 1] = torch.tensor(abreast(group_size, FOREST_LATERAL_SPACING), dtype=torch.float64)
+    start = (start.repeat_interleave(group_size, 0) + offset.repeat(runs, 1))
+    goal = (goal.repeat_interleave(group_size, 0) + offset.repeat(runs, 1))
     start = start + START_JITTER * torch.randn(start.shape, generator=generator, dtype=torch.float64)
-    return scene.to(dtype), start.to(dtype), goal.to(dtype)
+    return scene.to(dtype), start.to(dtype), goal.to(dtype), max_speed.repeat_interleave(group_size).to(dtype)
 
 
 @dataclass
@@ -226,7 +237,7 @@ def task_batch(task: str, runs: int, speed: float, seed: int, swap: SwapOptions 
     g = numbered_generator(seed, TASKS.index(task), speed)
     if task == "swap":
         return swap_task(runs, g, gate_side=swap.gate_side)
-    return (*swarm_forest_task(runs, g, speed), None)
+    return (*swarm_forest_task(runs, g, speed)[:3], None)
 
 
 def task_swarm(cfg) -> Swarm:
